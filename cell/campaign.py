@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from cell import messages as msg
-from cell.mcaplog import list_segments, read_segment
+from cell.record import messages as msg
+from cell.record.segments import list_segments, read_segment
 from cell.plan import Plan, load_plan
 from solver.errors import InputError
 from solver.fileio import write_text_atomic

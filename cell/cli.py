@@ -325,9 +325,9 @@ def cmd_resume(args: argparse.Namespace, console: Console) -> int:
 def cmd_record(args: argparse.Namespace, console: Console) -> int:
     import signal
     import threading
-    from cell.bus import Bus
+    from cell.record.bus import Bus
     from cell.config import load_config
-    from cell.recorder import Recorder
+    from cell.record.recorder import Recorder
     config = load_config(args.config)
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
@@ -341,7 +341,7 @@ def cmd_record(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_mcap(args: argparse.Namespace, console: Console) -> int:
-    from cell.mcaplog import SegmentFormatError, recover_segment
+    from cell.record.segments import SegmentFormatError, recover_segment
     if not args.file.is_file():
         raise InputError(args.file, "no such file")
     try:
@@ -360,7 +360,7 @@ def cmd_plan(args: argparse.Namespace, console: Console) -> int:
     import os
     import numpy as np
     import yaml
-    from cell.planner import PlannerSettings, plan_campaign, plan_document
+    from cell.planning.planner import PlannerSettings, plan_campaign, plan_document
     robot = load_robot(args.robot)
     if args.n < 1 or not 0 <= args.holdout < args.n:
         raise InputError(None, f"--n {args.n} --holdout {args.holdout}: need n >= 1 and 0 <= holdout < n")
@@ -403,7 +403,7 @@ def cmd_daemon(args: argparse.Namespace, console: Console) -> int:
 
 def cmd_ctl(args: argparse.Namespace, console: Console) -> int:
     import json
-    from cell.bus import Bus, BusError, BusTimeout
+    from cell.record.bus import Bus, BusError, BusTimeout
     from cell.config import load_config
     from cell.daemon import ctl_bus_config
     config = load_config(args.config)

@@ -13,7 +13,7 @@ from __future__ import annotations
 from pathlib import Path
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
 
-from cell.bus import BusConfig
+from cell.record.bus import BusConfig
 from drivers.base import DriverSpec
 from solver.yamlio import LocatedYaml, load_located
 

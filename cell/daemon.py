@@ -8,7 +8,7 @@ worker is healthy.
 
 Without listen/connect endpoints in the config the daemon listens on ``DEFAULT_ENDPOINT``
 (loopback) so that ``cell ctl`` on the same machine finds it; exposing it beyond loopback needs
-authentication and an ACL (``cell.bus``).
+authentication and an ACL (``cell.record.bus``).
 """
 from __future__ import annotations
 
@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cell import messages as msg
-from cell.bus import Bus, BusConfig
+from cell.record import messages as msg
+from cell.record.bus import Bus, BusConfig
 from cell.config import CellConfig
 from cell.runner import RunHooks, RunOptions, RunResult, resume_store, run_campaign, start_campaign
 from cell.sequencer import Sequencer

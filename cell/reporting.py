@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 
-from cell import messages as msg
+from cell.record import messages as msg
 from cell.campaign import CampaignStore
-from cell.mcaplog import list_segments, read_segment
+from cell.record.segments import list_segments, read_segment
 from cell.plan import Plan
 from solver.errors import InputError
 from solver.exports import load_calibration

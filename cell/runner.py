@@ -12,14 +12,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from cell import messages as msg
-from cell.bus import Bus
+from cell.record import messages as msg
+from cell.record.bus import Bus
 from cell.campaign import CampaignStore
 from cell.config import CellConfig
 from cell.devices import open_devices
-from cell.mcaplog import SegmentInUseError, recover_segment
+from cell.record.segments import SegmentInUseError, recover_segment
 from cell.plan import Plan, load_plan
-from cell.recorder import Recorder
+from cell.record.recorder import Recorder
 from cell.sequencer import CampaignPaused, CampaignStopped, Sequencer
 from solver.errors import InputError
 

@@ -27,9 +27,9 @@ from typing import Callable, Iterator
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cell import messages as msg
+from cell.record import messages as msg
 from cell.campaign import CampaignRecord, CampaignStore
-from cell.foxglove import frame_transform, frame_transforms, log_message, scene_update, smr_sphere
+from cell.record.foxglove import frame_transform, frame_transforms, log_message, scene_update, smr_sphere
 from cell.plan import Plan
 from drivers.base import (LimitError, RobotDriver, RobotFault, TrackerDriver, TrackerFailure,
                           TrackerFailureKind, TrackerReading)

@@ -1,4 +1,4 @@
-"""cell.bus over real Zenoh on loopback: no mocks.
+"""cell.record.bus over real Zenoh on loopback: no mocks.
 
 Each test gets its own free port and router. The product runs one Bus per process; here several
 Bus objects share the test process (each is a full Zenoh node), and a subprocess stands in where
@@ -26,7 +26,7 @@ from typing import Any, Callable, Iterator
 import pytest
 import zenoh
 
-from cell.bus import (
+from cell.record.bus import (
     EXPOSED,
     AclConfig,
     Bus,
@@ -203,7 +203,7 @@ def test_closed_bus_refuses_work(router: tuple[Bus, str]) -> None:
 
 HOLDER = """
 import sys, time
-from cell.bus import Bus, BusConfig
+from cell.record.bus import Bus, BusConfig
 bus = Bus(sys.argv[1], BusConfig(mode="client", connect=(sys.argv[2],)))
 bus.alive_token("alive")
 print("ready", flush=True)

@@ -39,7 +39,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from cell.mcaplog import list_segments, read_segment
+from cell.record.segments import list_segments, read_segment
 
 REPO = Path(__file__).resolve().parents[1]
 QUICK = REPO / "plans" / "irb2600-quick.yaml"      # 30 configurations
@@ -427,7 +427,7 @@ class Observer:
     """A Zenoh peer of the cell, from the test process: what the sequencer publishes, when."""
 
     def __init__(self, cell: str, port: int) -> None:
-        from cell.bus import Bus, BusConfig
+        from cell.record.bus import Bus, BusConfig
         self.lock = threading.Lock()
         self.samples: list[tuple[float, str, dict]] = []
         self.bus = Bus(cell, BusConfig(mode="peer", connect=(f"tcp/127.0.0.1:{port}",)))

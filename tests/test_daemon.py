@@ -17,7 +17,7 @@ from typing import Iterator
 import pytest
 import yaml
 
-from cell.mcaplog import list_segments, read_segment
+from cell.record.segments import list_segments, read_segment
 
 REPO = Path(__file__).resolve().parents[1]
 QUICK = REPO / "plans" / "irb2600-quick.yaml"
@@ -126,7 +126,7 @@ def test_sigterm_finishes_the_reading_in_hand_and_exits_0(local_daemon, tmp_path
 
 
 def test_liveliness_token_follows_the_process(local_daemon) -> None:
-    from cell.bus import Bus, BusConfig
+    from cell.record.bus import Bus, BusConfig
     daemon, config = local_daemon
     endpoint = yaml.safe_load(config.read_text())["bus"]["listen"][0]
     with Bus("dtest", BusConfig(mode="client", connect=(endpoint,))) as bus:

@@ -13,7 +13,7 @@ import yaml
 
 from cell.campaign import CampaignStore
 from cell.config import load_config
-from cell.mcaplog import list_segments, read_segment
+from cell.record.segments import list_segments, read_segment
 from cell.runner import RunOptions, run_campaign, start_campaign
 
 REPO = Path(__file__).resolve().parents[1]

@@ -136,7 +136,7 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def daemon():
-    from cell.bus import Bus, BusConfig
+    from cell.record.bus import Bus, BusConfig
     from cell.config import CellConfig
     from cell.daemon import Daemon
     endpoint = f"tcp/127.0.0.1:{_free_port()}"
@@ -159,7 +159,7 @@ payloads = st.one_of(st.none(), st.dictionaries(st.sampled_from(["plan", "campai
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(command=st.sampled_from(["start", "resume", "pause", "abort", "status"]), payload=payloads)
 def test_daemon_survives_any_command_payload(daemon, tmp_path_factory, command: str, payload) -> None:
-    from cell.bus import BusError
+    from cell.record.bus import BusError
     if isinstance(payload, dict) and isinstance(payload.get("campaign"), str):
         payload["campaign"] = str(tmp_path_factory.mktemp("d") / "campaign")   # never outside tmp
     if isinstance(payload, dict) and isinstance(payload.get("plan"), str):

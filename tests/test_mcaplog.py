@@ -1,4 +1,4 @@
-"""cell.mcaplog, for real: segments written on disk, read back with mcap's own readers, child
+"""cell.record.segments, for real: segments written on disk, read back with mcap's own readers, child
 processes SIGKILLed while they write, files cut at every byte, a write failing with EFBIG.
 
 What must hold (DESIGN.md, Data flow): a measurement acknowledged after a durable write is in the
@@ -23,7 +23,7 @@ from typing import Any
 import pytest
 from mcap.reader import make_reader
 
-from cell.foxglove import (
+from cell.record.foxglove import (
     FOXGLOVE_SCHEMAS,
     LOG_LEVELS,
     entity_deletion,
@@ -34,7 +34,7 @@ from cell.foxglove import (
     smr_sphere,
     sphere_entity,
 )
-from cell.mcaplog import (
+from cell.record.segments import (
     LogWriteError,
     SegmentInUseError,
     SegmentWriter,
@@ -219,7 +219,7 @@ def test_bad_messages_are_refused_without_touching_the_segment(tmp_path: Path) -
 
 CHILD = r"""
 import os, signal, sys, time
-from cell.mcaplog import SegmentWriter
+from cell.record.segments import SegmentWriter
 path, mode, seed = sys.argv[1], sys.argv[2], int(sys.argv[3])
 import random
 rng = random.Random(seed)
@@ -524,7 +524,7 @@ def test_foxglove_messages_round_trip_through_a_segment(tmp_path: Path) -> None:
 
 FULL_CHILD = r"""
 import resource, signal, sys, time
-from cell.mcaplog import SegmentWriter, LogWriteError
+from cell.record.segments import SegmentWriter, LogWriteError
 path, limit = sys.argv[1], int(sys.argv[2])
 signal.signal(signal.SIGXFSZ, signal.SIG_IGN)      # get EFBIG instead of being killed
 resource.setrlimit(resource.RLIMIT_FSIZE, (limit, resource.RLIM_INFINITY))

@@ -22,10 +22,10 @@ import pinocchio as pin
 import pytest
 import yaml
 
-from cell.clearance import (UrdfCollision, capsule_model, collision_spec, default_radii,
+from cell.planning.clearance import (UrdfCollision, capsule_model, collision_spec, default_radii,
                             fixture_segment, segment_distance)
 from cell.plan import load_plan
-from cell.planner import (Observability, PlannerSettings, d_optimal_exchange, default_motion,
+from cell.planning.planner import (Observability, PlannerSettings, d_optimal_exchange, default_motion,
                           feasibility, feasible_configurations, order_campaign, plan_campaign,
                           plan_document, sequence_motion_s, tracker_facing_robot)
 from drivers.sim.world import make_world, sample_configurations

@@ -16,10 +16,10 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from cell import messages as msg
-from cell.bus import Bus, BusConfig
-from cell.mcaplog import SegmentWriter
-from cell.recorder import Recorder
+from cell.record import messages as msg
+from cell.record.bus import Bus, BusConfig
+from cell.record.segments import SegmentWriter
+from cell.record.recorder import Recorder
 from cell.sequencer import AckWaiter
 
 

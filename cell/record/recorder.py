@@ -18,9 +18,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from cell import messages as msg
-from cell.foxglove import FOXGLOVE_SCHEMAS
-from cell.mcaplog import LogWriteError, SegmentWriter
+from cell.record import messages as msg
+from cell.record.foxglove import FOXGLOVE_SCHEMAS
+from cell.record.segments import LogWriteError, SegmentWriter
 
 log = logging.getLogger(__name__)
 

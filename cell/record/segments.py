@@ -1,5 +1,5 @@
 """The MCAP layer of the recorder: crash-safe segment files, reading and recovering them,
-(the Foxglove message types are in cell.foxglove).
+(the Foxglove message types are in cell.record.foxglove).
 
 A segment (``<campaign>/log/NNNN.mcap``) is the durable record of one sequencer run; resume
 rebuilds progress from segments alone. So the writer is built for a SIGKILL at any instant:
@@ -37,7 +37,7 @@ from mcap.records import Channel, DataEnd, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
-from cell.foxglove import FOXGLOVE_SCHEMAS
+from cell.record.foxglove import FOXGLOVE_SCHEMAS
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 FOOTER_RECORD_SIZE = 1 + 8 + 20  # opcode, length, summary_start, summary_offset_start, crc
@@ -367,7 +367,7 @@ class SegmentWriter:
         """Append one message; returns its index in the segment (0-based).
 
         The topic's channel is registered on first use with ``schema_name`` and a JSON-Schema
-        ``schema`` (looked up in cell.foxglove.FOXGLOVE_SCHEMAS when omitted). With ``durable=True`` the
+        ``schema`` (looked up in cell.record.foxglove.FOXGLOVE_SCHEMAS when omitted). With ``durable=True`` the
         message and everything before it are fsynced when this returns.
         """
         if not isinstance(message, Mapping):

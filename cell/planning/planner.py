@@ -3,7 +3,7 @@
 1. Candidates. Random configurations within the joint limits less a margin (wide-range joints
    sampled in ±180°), kept if every SMR faces the tracker — the plan's layout guess — within
    its acceptance angle less a margin (the layout is only a guess), every beam from SMR to
-   tracker clears the arm, and the arm clears the floor and itself (``cell.clearance``: a capsule
+   tracker clears the arm, and the arm clears the floor and itself (``cell.planning.clearance``: a capsule
    model of the links and the SMR plate; a mesh URDF too where the robot file names one).
 2. Observability. The identification Jacobian of the nominal model registered to the layout
    guess, columns scaled as the solver scales them (1 mm ~ 1 mrad) and restricted to the
@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
-from cell.clearance import CapsuleModel, UrdfCollision, capsule_model, collision_spec
+from cell.planning.clearance import CapsuleModel, UrdfCollision, capsule_model, collision_spec
 from drivers.sim.motion import MotionModel, trapezoid_time
 from drivers.sim.robot import DEFAULT_ACCEL_DEG_S2, DEFAULT_SPEED_DEG_S
 from solver.calibrate import spread_indices
