@@ -8,8 +8,9 @@ from dataclasses import dataclass
 from cell.config import CellConfig
 from cell.plan import Plan
 from drivers.base import DriverSpec, RobotDriver, TrackerDriver
+from drivers.motion import Clock
 from drivers.registry import DriverContext, open_robot, open_tracker
-from drivers.sim.motion import SimClock
+from drivers.sim.clock import SimClock
 from drivers.sim.scene import SimScene
 from drivers.sim.world import drifted, make_world
 from solver.errors import InputError
@@ -19,7 +20,7 @@ from solver.errors import InputError
 class CellDevices:
     robot: RobotDriver
     tracker: TrackerDriver
-    clock: SimClock                 # simulated clock, or SimClock(1.0): real seconds
+    clock: Clock                    # simulated clock, or SimClock(1.0): real seconds
     scene: SimScene | None
     stack: ExitStack                # closes drivers and stand-ins in reverse order
 

@@ -33,7 +33,7 @@ from cell.record.foxglove import frame_transform, frame_transforms, log_message,
 from cell.plan import Plan
 from drivers.base import (LimitError, RobotDriver, RobotFault, TrackerDriver, TrackerFailure,
                           TrackerFailureKind, TrackerReading)
-from drivers.sim.motion import MotionModel, SimClock
+from drivers.motion import Clock, MotionModel
 from solver.calibrate import calibrate
 from solver.kinematics import flange_poses
 from solver.measurements import Measurements
@@ -112,7 +112,7 @@ class AckWaiter:
 
 class Sequencer:
     def __init__(self, plan: Plan, store: CampaignStore, robot: RobotDriver, tracker: TrackerDriver,
-                 bus, clock: SimClock, dwell_s: float | None = None,
+                 bus, clock: Clock, dwell_s: float | None = None,
                  on_progress: Callable[[msg.ProgressMessage], None] | None = None,
                  move_timeout_s: float = 120.0) -> None:
         self.plan, self.store, self.robot, self.tracker, self.bus = plan, store, robot, tracker, bus

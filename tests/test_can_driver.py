@@ -27,7 +27,8 @@ from drivers.base import DriverSpec, LimitError, RobotDriver, RobotFault, RobotS
 from drivers.can import cia402  # noqa: E402
 from drivers.registry import DriverContext, open_robot  # noqa: E402
 from drivers.sim.can_drives import SimulatedDrives  # noqa: E402
-from drivers.sim.motion import MotionModel, SimClock  # noqa: E402
+from drivers.motion import MotionModel
+from drivers.sim.clock import SimClock  # noqa: E402
 from drivers.sim.scene import SimScene  # noqa: E402
 from drivers.sim.world import SimWorld, make_world  # noqa: E402
 from solver.model import RobotModel, load_robot  # noqa: E402

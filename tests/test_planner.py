@@ -25,9 +25,10 @@ import yaml
 from cell.planning.clearance import (UrdfCollision, capsule_model, collision_spec, default_radii,
                             fixture_segment, segment_distance)
 from cell.plan import load_plan
-from cell.planning.planner import (Observability, PlannerSettings, d_optimal_exchange, default_motion,
-                          feasibility, feasible_configurations, order_campaign, plan_campaign,
-                          plan_document, sequence_motion_s, tracker_facing_robot)
+from cell.planning.feasibility import feasibility, feasible_configurations, tracker_facing_robot
+from cell.planning.planner import PlannerSettings, default_motion, plan_campaign, plan_document
+from cell.planning.tour import order_campaign, sequence_motion_s
+from solver.design import Observability, d_optimal_exchange
 from drivers.sim.world import make_world, sample_configurations
 from solver.calibrate import calibrate
 from solver.identifiability import analyse

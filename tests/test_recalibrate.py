@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from cell.cli import main
-from cell.recalibrate import register_base
+from solver.drift import register_base
 from solver.measurements import read_measurements
 from solver.metrics import evaluate
 from solver.result import load_calibrated_model

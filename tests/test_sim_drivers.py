@@ -16,7 +16,8 @@ from scipy.special import chdtri   # chi-square quantiles
 from drivers.base import (DriverError, DriverSpec, LimitError, RobotDriver, RobotFault, RobotState,
                           TrackerDriver, TrackerFailure, TrackerFailureKind, TrackerReading)
 from drivers.registry import DriverContext, open_robot, open_tracker
-from drivers.sim.motion import MotionModel, SimClock
+from drivers.motion import MotionModel
+from drivers.sim.clock import SimClock
 from drivers.sim.scene import SimScene
 from drivers.sim.world import SimWorld, make_world
 from solver.model import RobotModel, load_robot

@@ -46,7 +46,7 @@ from drivers.base import DriverError, JointLimits, RobotDriver, RobotFault, Robo
 from drivers.can import cia402
 from drivers.can.cia402 import CW, SW, DriveState, decode_state, describe_error, enable_step
 from drivers.registry import DriverContext
-from drivers.sim.motion import MotionModel
+from drivers.motion import MotionModel
 
 log = logging.getLogger(__name__)
 

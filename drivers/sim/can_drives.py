@@ -13,7 +13,7 @@ rising edge of controlword bit 7), a heartbeat producer (period from 0x1017) and
 (0x1016: a drive that loses its master faults with 0x8130), and TPDOs sent on change (inhibit
 time honoured for position-only changes).
 
-Motion follows ``drivers.sim.motion``, the same time model as the simulated robot: each drive
+Motion follows ``drivers.motion``, the same time model as the simulated robot: each drive
 runs a rest-to-rest trapezoid with the profile velocity and acceleration the driver wrote, which
 the driver chose so that all joints arrive together. One physics thread advances every drive on
 the scene's ``SimClock`` and writes the joint positions to the scene; a burst of set-points (one
@@ -47,7 +47,7 @@ from canopen.sdo import SdoAbortedError
 from drivers.base import DriverError
 from drivers.can import cia402
 from drivers.can.cia402 import CW, DriveState, decode_command, encode_statusword, next_state
-from drivers.sim.motion import trapezoid_position, trapezoid_time
+from drivers.motion import trapezoid_position, trapezoid_time
 from drivers.sim.scene import SimScene
 
 log = logging.getLogger(__name__)

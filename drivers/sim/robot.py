@@ -23,7 +23,7 @@ import numpy as np
 
 from drivers.base import DriverError, JointLimits, RobotDriver, RobotFault, RobotState, RobotStatus
 from drivers.registry import DriverContext
-from drivers.sim.motion import MotionModel
+from drivers.motion import MotionModel
 from drivers.sim.scene import SimScene
 
 # A calibration campaign moves at reduced speed: ~30 % of an IRB 2600's axis maxima

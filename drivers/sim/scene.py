@@ -11,7 +11,7 @@ import threading
 
 import numpy as np
 
-from drivers.sim.motion import SimClock
+from drivers.sim.clock import SimClock
 from drivers.sim.world import SimWorld
 
 

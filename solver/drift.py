@@ -1,0 +1,231 @@
+"""Has a robot drifted from its baseline calibration: the comparison behind ``cell recalibrate``.
+
+Judging the baseline: the tracker is set up anew for every campaign, so the baseline's
+tracker<-base frame is re-registered (a rigid fit of its SMR predictions to the readings, the
+kinematics and SMRs held) before its accuracy is taken. What is left is the robot's own change.
+The baseline holds when that RMSE is within the tolerance; the drift table then says which
+parameters moved by more than their uncertainties allow, whatever the verdict.
+
+Parameters that are not comparable are left out of the drift table, with the reason: base.*
+(the tracker's placement, reported as ``base_shift``), parameters identified in only one of the
+two, and parameters tied to the base or to a parameter held in only one of the fits by an exact
+dependence (j1.theta with base.rz, typically): their values carry the gauge, not the robot.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from solver.calibrate import METHODS, CalibrationResult, calibrate
+from solver.kinematics import identification_jacobian, point_positions
+from solver.measurements import Measurements
+from solver.metrics import Metrics, evaluate
+from solver.model import BASE_NAMES, RobotModel, _is_angle
+from solver.registration import kabsch
+from solver.result import load_calibrated_model
+from solver.yamlio import load_located
+
+SIGNIFICANCE_K = 3.0              # |delta| > k * sqrt(sigma_old^2 + sigma_new^2)
+NULL_TOL = 1e-7                   # singular value (relative) of an exact dependence, as identifiability
+COUPLED = 1e-3                    # null-space correlation above which two parameters share a gauge
+HELD_SAME = 1e-9                  # mm / deg: a held parameter at the same value in both fits
+PARTICIPATES = 1e-6               # a parameter's share of the null space above which it has a gauge
+
+
+@dataclass(frozen=True)
+class Baseline:
+    """What recalibration needs from a calibration.yaml (file units: mm, deg)."""
+
+    path: Path
+    model: RobotModel
+    method: str
+    loss: str
+    compliance: bool
+    identified: tuple[str, ...]
+    std: dict[str, float]
+
+
+@dataclass(frozen=True)
+class ParameterDrift:
+    name: str
+    unit: str
+    old: float
+    new: float
+    delta: float
+    sigma_old: float
+    sigma_new: float
+    threshold: float                # SIGNIFICANCE_K * sqrt(sigma_old^2 + sigma_new^2)
+    significant: bool
+
+
+@dataclass(frozen=True)
+class Accuracy:
+    """A model on a data set, in the figures a person compares."""
+
+    n_poses: int
+    rmse_mm: float
+    max_mm: float
+    rmse_phi_mm: float
+
+    @classmethod
+    def of(cls, m: Metrics) -> "Accuracy":
+        return cls(m.n_poses, m.rmse_mm, m.max_mm, m.rmse_phi_mm)
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Accuracy keys: ``baseline_as_found`` (its tracker frame from the file), ``baseline`` (tracker
+    re-registered; the verdict), ``baseline_validation`` (re-registered, held-out poses), ``new`` (all
+    new readings), ``new_fit`` (the poses it was fitted to), ``new_validation`` (held-out poses)."""
+
+    holds: bool
+    tolerance_mm: float
+    accuracy: dict[str, Accuracy]      # baseline_as_found, baseline, baseline_validation, new, ...
+    base_shift_mm: float               # tracker position in the robot base frame, old -> new
+    base_shift_deg: float
+    drift: tuple[ParameterDrift, ...]
+    not_compared: dict[str, str]       # name -> why
+    result: CalibrationResult
+
+    @property
+    def significant(self) -> list[ParameterDrift]:
+        return [d for d in self.drift if d.significant]
+
+
+# ---------------------------------------------------------------------------------- baseline
+
+def load_baseline(path: str | Path) -> Baseline:
+    """The baseline calibration: model, method, loss and per-parameter 1-sigma. Bad input raises
+    InputError naming the line."""
+    path = Path(path)
+    model = load_calibrated_model(path)
+    doc = load_located(path)
+    data = doc.data
+    method = data.get("method")
+    if method not in METHODS:
+        raise doc.error(f"unknown method {method!r}; expected one of {', '.join(METHODS)}", "method")
+    names = model.parameter_names()
+    identified = data.get("identified")
+    if not isinstance(identified, list) or not all(isinstance(n, str) for n in identified):
+        raise doc.error("must list the identified parameter names", "identified")
+    for i, name in enumerate(identified):
+        if name not in names:
+            raise doc.error(f"unknown parameter {name!r}", "identified", i)
+    std = data.get("std")
+    if not isinstance(std, dict):
+        raise doc.error("must map each identified parameter to its 1-sigma", "std")
+    for name in identified:
+        value = std.get(name)
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            where = ("std", name) if name in std else ("std",)
+            raise doc.error(f"needs a 1-sigma >= 0 for identified parameter {name}, got {value!r}", *where)
+    solver = data.get("solver") if isinstance(data.get("solver"), dict) else {}
+    loss = solver.get("loss", "linear")
+    return Baseline(path, model, method, str(loss), model.compliance is not None, tuple(identified),
+                    {n: float(std[n]) for n in identified})
+
+
+# -------------------------------------------------------------------------------- comparison
+
+def register_base(model: RobotModel, data: Measurements) -> RobotModel:
+    """``model`` with only its tracker<-base frame refitted to ``data`` (rigid, Kabsch): the
+    tracker is set up anew for each campaign; the robot's kinematics and SMRs are what is judged."""
+    in_base = point_positions(model.with_base(np.eye(4)), data.q, data.smr)
+    return model.with_base(kabsch(in_base, data.xyz))
+
+
+def _file_unit(name: str, value: float) -> float:
+    return math.degrees(value) if _is_angle(name) else value
+
+
+def _unit(name: str) -> str:
+    return "" if name.startswith("comp.") else "deg" if _is_angle(name) else "mm"
+
+
+def gauge_coupling(model: RobotModel, data: Measurements) -> np.ndarray:
+    """(P, P) bool: parameters i, j share an exact dependence of the identification Jacobian
+    (null-space correlation above COUPLED), so only a combination of them is identified."""
+    q_pose, rows = data.joints_by_pose()
+    _, J = identification_jacobian(model, q_pose, data.smr, rows)
+    Js = J.reshape(-1, J.shape[-1]) * model.parameter_scale()
+    _, s, vt = np.linalg.svd(Js, full_matrices=True)
+    s = np.concatenate([s, np.zeros(vt.shape[0] - s.size)])
+    null = vt[s <= NULL_TOL * s[0]].T                               # (P, k)
+    proj = null @ null.T                                            # basis-free
+    share = np.diag(proj)                                           # 0: fully identifiable
+    d = np.sqrt(np.maximum(share, 1e-300))
+    inside = share > PARTICIPATES
+    return (np.abs(proj / d[:, None] / d[None, :]) > COUPLED) & inside[:, None] & inside[None, :]
+
+
+def compare_with_baseline(baseline: Baseline, nominal: RobotModel, data: Measurements,
+                          holdout: list[int], tolerance_mm: float) -> Comparison:
+    """Judge ``baseline`` on ``data``, re-identify ``nominal`` with the baseline's method, and
+    compare parameter by parameter (see the module docstring for what is compared)."""
+    old = register_base(baseline.model, data)
+    kwargs: dict[str, Any] = {"loss": baseline.loss} if baseline.loss != "linear" else {}
+    if baseline.compliance:
+        kwargs["model"] = "compliance"
+    result = calibrate(nominal, data, baseline.method, holdout=holdout, **kwargs)
+    held = data.of_poses(np.asarray(holdout, dtype=int)) if holdout else None
+    accuracy = {"baseline_as_found": Accuracy.of(evaluate(baseline.model, data)),
+                "baseline": Accuracy.of(evaluate(old, data))}
+    if held is not None and len(held):
+        accuracy["baseline_validation"] = Accuracy.of(evaluate(old, held))
+    accuracy["new"] = Accuracy.of(evaluate(result.model, data))
+    accuracy["new_fit"] = Accuracy.of(result.metrics["calibrated"])
+    if held is not None and len(held):
+        accuracy["new_validation"] = Accuracy.of(result.metrics["validation"])
+    # the tracker's position and orientation in robot-base coordinates, old vs new set-up
+    B0, B1 = baseline.model.base, old.base
+    shift_mm = float(np.linalg.norm(B0[:3, :3].T @ B0[:3, 3] - B1[:3, :3].T @ B1[:3, 3]))
+    cos = (np.trace(B0[:3, :3].T @ B1[:3, :3]) - 1.0) / 2.0
+    shift_deg = math.degrees(math.acos(float(np.clip(cos, -1.0, 1.0))))
+    drift, skipped = _drift(baseline, result, data)
+    return Comparison(holds=accuracy["baseline"].rmse_mm <= tolerance_mm, tolerance_mm=tolerance_mm,
+                      accuracy=accuracy, base_shift_mm=shift_mm, base_shift_deg=shift_deg,
+                      drift=drift, not_compared=skipped, result=result)
+
+
+def _drift(baseline: Baseline, result: CalibrationResult, data: Measurements
+           ) -> tuple[tuple[ParameterDrift, ...], dict[str, str]]:
+    names = result.model.parameter_names()
+    old_names = baseline.model.parameter_names()
+    old_values = dict(zip(old_names, baseline.model.parameter_vector()))
+    new_values = dict(zip(names, result.model.parameter_vector()))
+    old_set, new_set = set(baseline.identified), set(result.identified)
+    coupled = gauge_coupling(result.model, data)
+    index = {n: i for i, n in enumerate(names)}
+    # A parameter's value is the robot's only if no exact dependence ties it to a parameter whose
+    # gauge differs between the fits: the base (each fit registers its own), one identified in
+    # only one fit, or one held in both at different values (held SMR coordinates stay where
+    # each fit's registration put them).
+    held_apart = {n for n in names if n not in old_set | new_set and not n.startswith("base.")
+                  and abs(_file_unit(n, old_values[n]) - _file_unit(n, new_values[n])) > HELD_SAME}
+    gauge_of = set(BASE_NAMES) | ((old_set ^ new_set) & set(names)) | held_apart
+    drift, skipped = [], {}
+    for name in names:
+        if name.startswith("base."):
+            skipped[name] = "tracker placement (see base_shift)"
+            continue
+        if name not in old_set or name not in new_set:
+            skipped[name] = ("held in both (not identifiable from these readings)" if name not in old_set | new_set
+                             else "identified in the baseline only" if name in old_set else "identified in the new fit only")
+            continue
+        ties = [g for g in gauge_of if g in index and g != name and coupled[index[name], index[g]]]
+        if ties:
+            skipped[name] = f"tied to {', '.join(sorted(ties))} by an exact dependence (a gauge, not the robot)"
+            continue
+        old_v, new_v = _file_unit(name, old_values[name]), _file_unit(name, new_values[name])
+        delta = new_v - old_v
+        if _is_angle(name):
+            delta = (delta + 180.0) % 360.0 - 180.0
+        s_old, s_new = baseline.std[name], _file_unit(name, result.std[name])
+        threshold = SIGNIFICANCE_K * math.hypot(s_old, s_new)
+        drift.append(ParameterDrift(name, _unit(name), old_v, new_v, delta, s_old, s_new, threshold,
+                                    abs(delta) > threshold))
+    return tuple(drift), skipped
