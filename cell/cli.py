@@ -16,7 +16,8 @@ from solver.calibrate import METHODS, MODELS, CalibrationResult, calibrate
 from solver.errors import InputError
 from solver.fileio import write_text_atomic
 from solver.measurements import Measurements, measurements_csv, read_measurements
-from solver.model import RobotModel, load_robot
+from solver.model import RobotModel
+from solver.robotfile import load_robot
 from solver.qp import QP_SOLVERS
 from solver.robust import LOSSES
 

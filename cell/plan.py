@@ -40,7 +40,8 @@ from pydantic import (BaseModel, ConfigDict, Field, StrictFloat, StrictInt, Stri
 
 from solver.errors import InputError
 from solver.kinematics import smr_view_angles
-from solver.model import RobotModel, load_robot, robot_to_dict
+from solver.model import RobotModel
+from solver.robotfile import load_robot, robot_to_dict
 from solver.yamlio import LocatedYaml, load_located
 
 PLAN_FORMAT = "kincell.plan/1"

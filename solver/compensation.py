@@ -27,7 +27,8 @@ from scipy.spatial.transform import Rotation
 from solver.errors import InputError
 from solver.fileio import parse_real, read_input_text, write_text_atomic
 from solver.kinematics import CHAINS, chain_frames
-from solver.model import RobotModel, load_robot
+from solver.model import RobotModel
+from solver.robotfile import load_robot
 from solver.result import load_calibrated_model
 
 ROTATION_WEIGHT_MM = 1000.0   # 1 mrad of flange rotation weighs as 1 mm (the solver's scaling)

@@ -19,13 +19,12 @@ horizontal at home, since only they carry large gravity torques; the robot file 
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Literal
+from typing import Literal
 
 import numpy as np
 
-if TYPE_CHECKING:
-    from solver.kinematics import ChainFrames
-    from solver.model import RobotModel
+from solver.kinematics import ChainFrames, chain_frames
+from solver.model import RobotModel
 
 GRAVITY_N_PER_KG = 9.81
 LUMPED_TERMS = ("wx", "wy", "wz", "m")
@@ -53,7 +52,7 @@ class Compliance:
         return replace(self, coefficients=np.asarray(values, dtype=float))
 
     # ------------------------------------------------------------------------ the model
-    def design(self, model: "RobotModel", frames: "ChainFrames") -> np.ndarray:
+    def design(self, model: RobotModel, frames: ChainFrames) -> np.ndarray:
         """Phi (N, n, C): dq_joint = Phi[:, joint, :] @ coefficients, from frames at the readings."""
         n_pose, n = frames.flange_t.shape[0], model.n_joints
         g = model.base[:3, :3] @ np.array([0.0, 0.0, -GRAVITY_N_PER_KG])   # tracker frame
@@ -81,20 +80,19 @@ class Compliance:
                 col += 4
         return phi
 
-    def deflection(self, model: "RobotModel", frames: "ChainFrames") -> np.ndarray:
+    def deflection(self, model: RobotModel, frames: ChainFrames) -> np.ndarray:
         """dq (N, n) rad at the readings whose (deflection-free) frames are ``frames``."""
         return self.design(model, frames) @ self.coefficients
 
 
-def default_compliant_joints(model: "RobotModel") -> tuple[int, ...]:
+def default_compliant_joints(model: RobotModel) -> tuple[int, ...]:
     """The arm's joints (the first n - 3 of a 6R) whose axes are horizontal at home."""
-    from solver.kinematics import chain_frames
     home = chain_frames(replace(model, base=np.eye(4), compliance=None), np.zeros((1, model.n_joints)))
     arm = range(max(model.n_joints - 3, 1))
     return tuple(i for i in arm if abs(home.joint_axes[0, i, 2]) < 0.5)
 
 
-def compliance_for(model: "RobotModel") -> Compliance:
+def compliance_for(model: RobotModel) -> Compliance:
     """A zero compliance of the kind the robot file allows: ``masses`` if it gives link masses,
     otherwise ``lumped``; joints from ``compliant_joints`` or the default."""
     declared = model.extra.get("compliant_joints")

@@ -27,7 +27,8 @@ from scipy.spatial.transform import Rotation
 
 from solver.errors import InputError
 from solver.fileio import write_text_atomic
-from solver.model import BASE_NAMES, RobotModel, _is_angle, robot_from_yaml
+from solver.model import BASE_NAMES, RobotModel, _is_angle
+from solver.robotfile import robot_from_yaml
 from solver.result import FORMAT as CALIBRATION_FORMAT
 from solver.yamlio import load_located
 

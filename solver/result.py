@@ -15,7 +15,8 @@ import yaml
 from solver.calibrate import CalibrationResult
 from solver.errors import InputError
 from solver.fileio import write_text_atomic
-from solver.model import RobotModel, _is_angle, robot_from_yaml, robot_to_dict
+from solver.model import RobotModel, _is_angle
+from solver.robotfile import robot_from_yaml, robot_to_dict
 from solver.yamlio import load_located
 
 FORMAT = "kincell.calibration/1"

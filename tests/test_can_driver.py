@@ -31,7 +31,8 @@ from drivers.motion import MotionModel
 from drivers.sim.clock import SimClock  # noqa: E402
 from drivers.sim.scene import SimScene  # noqa: E402
 from drivers.sim.world import SimWorld, make_world  # noqa: E402
-from solver.model import RobotModel, load_robot  # noqa: E402
+from solver.model import RobotModel  # noqa: E402
+from solver.robotfile import load_robot
 
 ROBOT_YAML = Path(__file__).resolve().parents[1] / "plans" / "robots" / "irb2600.yaml"
 ONE_COUNT_DEG = 1.0 / cia402.DEFAULT_COUNTS_PER_DEG

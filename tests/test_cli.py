@@ -26,7 +26,7 @@ from cell.cli import main
 from solver.calibrate import calibrate
 from solver.kinematics import point_positions
 from solver.measurements import read_measurements
-from solver.model import load_robot
+from solver.robotfile import load_robot
 from solver.result import FORMAT, load_calibrated_model, write_result
 
 REPO = Path(__file__).resolve().parents[1]

@@ -32,7 +32,7 @@ from solver.calibrate import calibrate
 from solver.compensation import (TOL_MM, TOL_RAD, compensate_joints, compensate_poses, flange_frames,
                                  base_frame, singularity_margin)
 from solver.kinematics import flange_poses, smr_positions
-from solver.model import load_robot
+from solver.robotfile import load_robot
 from solver.result import write_result
 
 REPO = Path(__file__).resolve().parents[1]

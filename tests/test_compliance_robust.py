@@ -13,7 +13,8 @@ from solver.calibrate import calibrate
 from solver.compliance import compliance_for
 from solver.kinematics import identification_jacobian, point_positions
 from solver.metrics import evaluate
-from solver.model import load_robot, robot_from_yaml, se3_exp
+from solver.model import se3_exp
+from solver.robotfile import load_robot, robot_from_yaml
 from solver.result import load_calibrated_model, write_result
 from solver.yamlio import load_located
 

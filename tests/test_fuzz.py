@@ -15,7 +15,7 @@ from cell.cli import main
 from cell.plan import load_plan
 from solver.errors import InputError
 from solver.measurements import read_measurements
-from solver.model import load_robot
+from solver.robotfile import load_robot
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = REPO / "plans" / "robots" / "irb2600.yaml"

@@ -15,7 +15,8 @@ import pinocchio as pin
 import pytest
 
 from solver import kinematics
-from solver.model import RobotModel, load_robot, se3_exp
+from solver.model import RobotModel, se3_exp
+from solver.robotfile import load_robot
 from solver.pinocchio_model import build_pinocchio, pinocchio_flange_poses, pinocchio_smr_positions
 from solver.urdf import robot_to_urdf, write_urdf
 

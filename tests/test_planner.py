@@ -34,7 +34,7 @@ from solver.calibrate import calibrate
 from solver.identifiability import analyse
 from solver.kinematics import identification_jacobian, point_positions
 from solver.measurements import Measurements, read_measurements
-from solver.model import load_robot
+from solver.robotfile import load_robot
 
 REPO = Path(__file__).resolve().parents[1]
 PLANS = REPO / "plans"

@@ -11,7 +11,7 @@ import pytest
 
 from drivers.base import DriverError, DriverSpec, RobotDriver
 from drivers.registry import ROBOT_GROUP, TRACKER_GROUP, DriverContext, available, open_robot
-from solver.model import load_robot
+from solver.robotfile import load_robot
 
 ROBOT = Path(__file__).resolve().parents[1] / "plans" / "robots" / "irb2600.yaml"
 

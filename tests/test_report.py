@@ -31,7 +31,7 @@ from solver.calibrate import calibrate
 from solver.exports import load_calibration
 from solver.kinematics import point_positions
 from solver.measurements import read_measurements
-from solver.model import load_robot
+from solver.robotfile import load_robot
 from solver.report import CampaignFacts, PredictionLog, write_outputs
 from solver.result import load_calibrated_model, write_result
 

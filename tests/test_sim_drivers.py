@@ -20,7 +20,8 @@ from drivers.motion import MotionModel
 from drivers.sim.clock import SimClock
 from drivers.sim.scene import SimScene
 from drivers.sim.world import SimWorld, make_world
-from solver.model import RobotModel, load_robot
+from solver.model import RobotModel
+from solver.robotfile import load_robot
 
 ROBOT = Path(__file__).resolve().parents[1] / "plans" / "robots" / "irb2600.yaml"
 HOME = np.zeros(6)

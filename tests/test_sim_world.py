@@ -15,7 +15,8 @@ from drivers.sim.world import (JointCompliance, SimWorld, TrackerNoise, clearanc
                                sampling_box, write_dataset)
 from solver.kinematics import smr_positions
 from solver.measurements import read_measurements
-from solver.model import RobotModel, load_robot
+from solver.model import RobotModel
+from solver.robotfile import load_robot
 
 ROBOT = Path(__file__).resolve().parents[1] / "plans" / "robots" / "irb2600.yaml"
 

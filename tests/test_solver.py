@@ -15,7 +15,8 @@ from solver.lm import levenberg_marquardt
 from solver.measurements import Measurements
 from solver.metrics import evaluate
 from solver.minimax import DistanceConstraints, MinimaxProblem, minimax_sqp
-from solver.model import RobotModel, load_robot, se3_exp
+from solver.model import RobotModel, se3_exp
+from solver.robotfile import load_robot
 from solver.objectives import point_residuals, pose_residuals
 from solver.qp import kkt_residual, solve_osqp, solve_primal_dual
 from solver.registration import register

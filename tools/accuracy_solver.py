@@ -23,7 +23,7 @@ from rich.table import Table
 from drivers.sim.world import make_world
 from solver.calibrate import calibrate
 from solver.kinematics import identification_jacobian, point_positions
-from solver.model import load_robot
+from solver.robotfile import load_robot
 from solver.uncertainty import covariance, predicted_rms_mm
 
 ROBOT = Path(__file__).resolve().parent.parent / "plans" / "robots" / "irb2600.yaml"

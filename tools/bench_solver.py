@@ -29,7 +29,7 @@ from solver.calibrate import calibrate
 from solver.identifiability import analyse
 from solver.lm import levenberg_marquardt
 from solver.minimax import DistanceConstraints, MinimaxProblem, minimax_sqp
-from solver.model import load_robot
+from solver.robotfile import load_robot
 from solver.objectives import point_residuals
 from solver.registration import register
 

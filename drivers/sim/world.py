@@ -27,7 +27,8 @@ import yaml
 from solver.kinematics import CHAINS, ChainFrames, chain_frames, point_positions, smr_positions
 from solver.fileio import write_text_atomic
 from solver.measurements import Measurements, measurements_csv
-from solver.model import RobotModel, _is_angle, robot_to_dict, se3_exp
+from solver.model import RobotModel, _is_angle, se3_exp
+from solver.robotfile import robot_to_dict
 
 GRAVITY_M_S2 = 9.81
 LIMIT_MARGIN_DEG = 5.0        # keep random configurations away from the hard stops
