@@ -10,7 +10,7 @@ What this proves (the issue's "Must show"):
    touches none of its segments.
 3. Every segment of a clean run opens with mcap's own ``make_reader`` and has a summary; the
    Foxglove topics carry the exact Foxglove schema names and validate against Foxglove's own
-   JSON schemas (``../shared/foxglove-schemas``); every kincell.* channel validates against the
+   JSON schemas (found by ``tests/conftest.py``); every kincell.* channel validates against the
    JSON schema stored in the channel.
 4. The recorder as its own process (``cell record``), SIGKILLed mid-campaign and restarted: the
    sequencer waits for it and loses nothing.
@@ -360,24 +360,10 @@ def test_resume_refuses_a_changed_plan(procs, tmp_path, when):
 
 # ------------------------------------------------------------------------------------ 3. MCAP + Foxglove
 
-def foxglove_schema_dir() -> Path | None:
-    shared = os.environ.get("KINCELL_SHARED")
-    candidates = [Path(shared), Path(shared) / "foxglove-schemas"] if shared else []
-    candidates.append(REPO.parent / "shared" / "foxglove-schemas")
-    for c in candidates:
-        if (c / "foxglove.SceneUpdate.json").is_file():
-            return c
-    return None
-
-
-def test_clean_run_segments_are_valid_mcap_with_foxglove_schemas(procs, tmp_path):
+def test_clean_run_segments_are_valid_mcap_with_foxglove_schemas(procs, tmp_path, foxglove_schemas):
     jsonschema = pytest.importorskip("jsonschema")
     from mcap.reader import make_reader
-    schema_dir = foxglove_schema_dir()
-    if schema_dir is None:
-        pytest.skip("Foxglove's JSON schemas not found (../shared/foxglove-schemas or KINCELL_SHARED)")
-    foxglove = {name: json.loads((schema_dir / f"{name}.json").read_text(encoding="utf-8"))
-                for name in FOXGLOVE_TOPICS.values()}
+    foxglove = {name: foxglove_schemas.load(name) for name in FOXGLOVE_TOPICS.values()}
     validators = {name: jsonschema.validators.validator_for(s)(s) for name, s in foxglove.items()}
 
     campaign = tmp_path / "clean"

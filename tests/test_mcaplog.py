@@ -54,13 +54,6 @@ posix_only = pytest.mark.skipif(not hasattr(signal, "SIGKILL") or sys.platform =
                                 reason="needs POSIX signals")
 
 
-def shared_schemas_dir() -> Path | None:
-    env = os.environ.get("KINCELL_SHARED")
-    base = Path(env) if env else Path(__file__).resolve().parents[2] / "shared"
-    d = base / "foxglove-schemas"
-    return d if d.is_dir() else None
-
-
 def payload(i: int, size: int) -> str:
     """Deterministic content, so a garbled message cannot pass for a good one."""
     return ("".join(chr(65 + (i + k) % 26) for k in range(26)) * (size // 26 + 1))[:size]
@@ -440,13 +433,10 @@ def builder_messages() -> dict[str, list[dict]]:
     }
 
 
-def test_builders_produce_valid_foxglove_messages() -> None:
+def test_builders_produce_valid_foxglove_messages(foxglove_schemas) -> None:
     jsonschema = pytest.importorskip("jsonschema", reason="jsonschema is a test dependency")
-    shared = shared_schemas_dir()
-    if shared is None:
-        pytest.skip("../shared/foxglove-schemas is absent (set KINCELL_SHARED to the shared dir)")
     for name, messages in builder_messages().items():
-        theirs = json.loads((shared / f"{name}.json").read_text())
+        theirs = foxglove_schemas.load(name)
         ours = FOXGLOVE_SCHEMAS[name]
         jsonschema.Draft202012Validator.check_schema(ours)
         for msg in messages:
@@ -456,10 +446,7 @@ def test_builders_produce_valid_foxglove_messages() -> None:
             assert json.loads(json.dumps(msg)) == msg
 
 
-def test_our_schemas_match_foxglove_structurally() -> None:
-    shared = shared_schemas_dir()
-    if shared is None:
-        pytest.skip("../shared/foxglove-schemas is absent (set KINCELL_SHARED to the shared dir)")
+def test_our_schemas_match_foxglove_structurally(foxglove_schemas) -> None:
 
     def shape(o: Any) -> Any:  # everything but the prose
         if isinstance(o, dict):
@@ -469,7 +456,7 @@ def test_our_schemas_match_foxglove_structurally() -> None:
         return o
 
     for name, ours in FOXGLOVE_SCHEMAS.items():
-        assert shape(ours) == shape(json.loads((shared / f"{name}.json").read_text())), name
+        assert shape(ours) == shape(foxglove_schemas.load(name)), name
 
 
 def test_our_schemas_reject_broken_messages() -> None:

@@ -1,0 +1,83 @@
+"""Shared test support.
+
+Foxglove's published JSON schemas are not part of the project (the cell writes its own copies,
+``cell.record.foxglove``); tests that check the cell's 3-D and log messages against Foxglove's
+originals find them here, skip where they are absent, and the run's summary says which happened,
+so a green run that validated nothing cannot pass for one that did.
+
+Where the schemas are: ``$KINCELL_SHARED`` (the directory of the ``foxglove.*.json`` files, or
+one holding it as ``foxglove-schemas/``); without the variable, ``shared/foxglove-schemas`` beside
+the checkout, where CI lays it.
+"""
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+# the Foxglove message types the cell publishes (cell.record.recorder.FOXGLOVE_TOPICS)
+FOXGLOVE_NAMES = ("foxglove.FrameTransforms", "foxglove.SceneUpdate", "foxglove.Log")
+
+
+def foxglove_schema_dir() -> Path | None:
+    """The directory holding Foxglove's schemas of every type the cell publishes, or None."""
+    shared = os.environ.get("KINCELL_SHARED")
+    if shared:
+        candidates = [Path(shared), Path(shared) / "foxglove-schemas"]
+    else:
+        candidates = [REPO.parent / "shared" / "foxglove-schemas"]
+    for directory in candidates:
+        if all((directory / f"{name}.json").is_file() for name in FOXGLOVE_NAMES):
+            return directory
+    return None
+
+
+@dataclass
+class FoxgloveSchemas:
+    """Foxglove's schemas for this run, and which of them the tests validated against."""
+
+    directory: Path | None
+    requested: bool = False                      # some test asked for them
+    used: set[str] = field(default_factory=set)
+
+    def load(self, name: str) -> dict[str, Any]:
+        """Foxglove's JSON schema of message type ``name`` (e.g. ``foxglove.SceneUpdate``)."""
+        assert self.directory is not None
+        schema = json.loads((self.directory / f"{name}.json").read_text(encoding="utf-8"))
+        self.used.add(name)
+        return schema
+
+
+_SCHEMAS = pytest.StashKey[FoxgloveSchemas]()
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    config.stash[_SCHEMAS] = FoxgloveSchemas(foxglove_schema_dir())
+
+
+@pytest.fixture
+def foxglove_schemas(request: pytest.FixtureRequest) -> FoxgloveSchemas:
+    """Foxglove's published schemas; the test is skipped where they are not found."""
+    schemas = request.config.stash[_SCHEMAS]
+    schemas.requested = True
+    if schemas.directory is None:
+        pytest.skip("Foxglove's JSON schemas not found (set KINCELL_SHARED)")
+    return schemas
+
+
+def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pytest.Config) -> None:
+    """One line on Foxglove schema validation, when a test of this run needed the schemas."""
+    schemas = config.stash.get(_SCHEMAS, None)
+    if schemas is None or not schemas.requested:
+        return
+    if schemas.directory is None:
+        line = "Foxglove schema validation: skipped, schemas not found (set KINCELL_SHARED)"
+    else:
+        line = (f"Foxglove schema validation: validated against {len(schemas.used)} schemas from "
+                f"{schemas.directory}")
+    terminalreporter.write_line(line)
