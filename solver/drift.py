@@ -24,7 +24,7 @@ from solver.calibrate import METHODS, CalibrationResult, calibrate
 from solver.kinematics import identification_jacobian, point_positions
 from solver.measurements import Measurements
 from solver.metrics import Metrics, evaluate
-from solver.model import BASE_NAMES, RobotModel, _is_angle
+from solver.model import BASE_NAMES, RobotModel
 from solver.registration import kabsch
 from solver.result import load_calibrated_model
 from solver.yamlio import load_located
@@ -138,14 +138,6 @@ def register_base(model: RobotModel, data: Measurements) -> RobotModel:
     return model.with_base(kabsch(in_base, data.xyz))
 
 
-def _file_unit(name: str, value: float) -> float:
-    return math.degrees(value) if _is_angle(name) else value
-
-
-def _unit(name: str) -> str:
-    return "" if name.startswith("comp.") else "deg" if _is_angle(name) else "mm"
-
-
 def gauge_coupling(model: RobotModel, data: Measurements) -> np.ndarray:
     """(P, P) bool: parameters i, j share an exact dependence of the identification Jacobian
     (null-space correlation above COUPLED), so only a combination of them is identified."""
@@ -193,19 +185,20 @@ def compare_with_baseline(baseline: Baseline, nominal: RobotModel, data: Measure
 
 def _drift(baseline: Baseline, result: CalibrationResult, data: Measurements
            ) -> tuple[tuple[ParameterDrift, ...], dict[str, str]]:
-    names = result.model.parameter_names()
+    layout = result.model.layout
+    names = list(layout.names)
     old_names = baseline.model.parameter_names()
     old_values = dict(zip(old_names, baseline.model.parameter_vector()))
     new_values = dict(zip(names, result.model.parameter_vector()))
     old_set, new_set = set(baseline.identified), set(result.identified)
     coupled = gauge_coupling(result.model, data)
-    index = {n: i for i, n in enumerate(names)}
+    index = layout.index
     # A parameter's value is the robot's only if no exact dependence ties it to a parameter whose
     # gauge differs between the fits: the base (each fit registers its own), one identified in
     # only one fit, or one held in both at different values (held SMR coordinates stay where
     # each fit's registration put them).
     held_apart = {n for n in names if n not in old_set | new_set and not n.startswith("base.")
-                  and abs(_file_unit(n, old_values[n]) - _file_unit(n, new_values[n])) > HELD_SAME}
+                  and abs(layout.file_value(n, old_values[n]) - layout.file_value(n, new_values[n])) > HELD_SAME}
     gauge_of = set(BASE_NAMES) | ((old_set ^ new_set) & set(names)) | held_apart
     drift, skipped = [], {}
     for name in names:
@@ -220,12 +213,12 @@ def _drift(baseline: Baseline, result: CalibrationResult, data: Measurements
         if ties:
             skipped[name] = f"tied to {', '.join(sorted(ties))} by an exact dependence (a gauge, not the robot)"
             continue
-        old_v, new_v = _file_unit(name, old_values[name]), _file_unit(name, new_values[name])
+        old_v, new_v = layout.file_value(name, old_values[name]), layout.file_value(name, new_values[name])
         delta = new_v - old_v
-        if _is_angle(name):
+        if layout.is_angle(name):
             delta = (delta + 180.0) % 360.0 - 180.0
-        s_old, s_new = baseline.std[name], _file_unit(name, result.std[name])
+        s_old, s_new = baseline.std[name], layout.file_value(name, result.std[name])
         threshold = SIGNIFICANCE_K * math.hypot(s_old, s_new)
-        drift.append(ParameterDrift(name, _unit(name), old_v, new_v, delta, s_old, s_new, threshold,
+        drift.append(ParameterDrift(name, layout.unit(name), old_v, new_v, delta, s_old, s_new, threshold,
                                     abs(delta) > threshold))
     return tuple(drift), skipped

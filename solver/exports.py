@@ -8,8 +8,8 @@
 Both are made from calibration.yaml as read back from disk (``load_calibration``), so a campaign's
 end and a later ``cell report`` write the same files.
 
-Units in the table are the file units (mm, degrees). Joint and SMR rows compare with the robot
-file. The base has no nominal value (the robot file's base is only a guess), so its rows give the
+Units in the table are the file units (``ParameterLayout.units``: mm, degrees, none for compliance
+coefficients). Joint and SMR rows compare with the robot file. The base has no nominal value (the robot file's base is only a guess), so its rows give the
 solver's own coordinates: the step from the registered start B0 to the calibrated B, B = B0·[Exp(r)|t]
 (t in mm, r in degrees about the robot's base axes) — the coordinates its ``std`` refers to.
 """
@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import io
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,7 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from solver.errors import InputError
 from solver.fileio import write_text_atomic
-from solver.model import BASE_NAMES, RobotModel, _is_angle
+from solver.model import RobotModel
 from solver.robotfile import robot_from_yaml
 from solver.result import FORMAT as CALIBRATION_FORMAT
 from solver.yamlio import load_located
@@ -53,7 +52,7 @@ class CalibrationFile:
 @dataclass(frozen=True)
 class ParameterRow:
     name: str
-    unit: str                          # mm or deg
+    unit: str                          # mm, deg, or "" (compliance coefficients)
     nominal: float
     calibrated: float
     change: float
@@ -122,25 +121,21 @@ def parameter_rows(nominal: RobotModel, start: RobotModel, calibration: Calibrat
     """The parameter table: ``nominal`` is the robot file, ``start`` the nominal kinematics with
     the base registered to the readings (the base's reference, see the module docstring)."""
     model = calibration.model
-    names = model.parameter_names()
-    if names != nominal.parameter_names():
+    layout = model.layout
+    if layout.names != nominal.layout.names:
         raise InputError(calibration.path, "the calibrated robot's parameters do not match the "
                                            f"campaign's robot model {nominal.name!r}", field="robot")
-    nominal_vec, calibrated_vec = nominal.parameter_vector(), model.parameter_vector()
-    base = dict(zip(BASE_NAMES, base_step(start.base, model.base)))
+    calibrated = model.parameter_vector()
+    calibrated[layout.base] = base_step(start.base, model.base)
+    nominal_file, calibrated_file = layout.file_values(nominal.parameter_vector()), layout.file_values(calibrated)
     identified = set(calibration.identified)
     rows = []
-    for i, name in enumerate(names):
-        angle = _is_angle(name)
-        to_file = math.degrees if angle else float
-        if name in base:
-            nom, cal = 0.0, to_file(base[name])
-        else:
-            nom, cal = to_file(nominal_vec[i]), to_file(calibrated_vec[i])
+    for i, name in enumerate(layout.names):
+        nom, cal = float(nominal_file[i]), float(calibrated_file[i])
         status = "identified" if name in identified else "fixed"
         reason = "" if status == "identified" else calibration.fixed.get(name, "held at its nominal value")
-        rows.append(ParameterRow(name=name, unit="deg" if angle else "mm", nominal=nom, calibrated=cal,
-                                 change=cal - nom, std=calibration.std.get(name) if status == "identified" else None,
+        rows.append(ParameterRow(name=name, unit=layout.units[i], nominal=nom, calibrated=cal, change=cal - nom,
+                                 std=calibration.std.get(name) if status == "identified" else None,
                                  status=status, reason=reason))
     return rows
 

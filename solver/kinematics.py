@@ -139,7 +139,7 @@ def point_positions(model: RobotModel, q: np.ndarray, smr: np.ndarray) -> np.nda
 
 def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
                             pose_of_row: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Points (M, 3) and their Jacobian (M, 3, P) over ``model.parameter_names()``.
+    """Points (M, 3) and their Jacobian (M, 3, P), columns in ``model.layout`` order.
 
     Row m is SMR ``smr[m]`` (0-based) at joint readings ``q[m]`` (radians), or at
     ``q[pose_of_row[m]]`` when given (the chain is then walked once per pose, not per reading).
@@ -152,40 +152,35 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     n_pose, n_smr = f.flange_t.shape[0], model.n_smrs
     # everything on the (pose, SMR) grid, parameter-major; the readings are picked at the end
     p = f.flange_t[:, None, :] + np.einsum("pij,kj->pki", f.flange_R, model.smrs)     # (P, K, 3)
-    names = model.parameter_names()
-    Jt = np.zeros((len(names), n_pose, n_smr, 3))
+    layout = model.layout
+    Jt = np.zeros((layout.size, n_pose, n_smr, 3))
     chain = CHAINS[model.convention]
-    motion_of = {key: m for m, (key, _, _) in enumerate(chain)}
     rot_cols, rot_motions, trans_cols, trans_motions = [], [], [], []
-    col = 0
-    for i in range(model.n_joints):
-        for key in ("a", "d", "theta", "alpha", "beta"):
-            if key == "beta" and not model.has_beta[i]:
-                continue
-            m = i * len(chain) + motion_of[key]
-            if chain[motion_of[key]][1] == "T":
-                trans_cols.append(col); trans_motions.append(m)
-            else:
-                rot_cols.append(col); rot_motions.append(m)
-            col += 1
+    for m, (key, kind, _) in enumerate(chain):
+        cols, motions = layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m
+        if kind == "T":
+            trans_cols.append(cols); trans_motions.append(motions)
+        else:
+            rot_cols.append(cols); rot_motions.append(motions)
+    trans_c, trans_m = np.concatenate(trans_cols), np.concatenate(trans_motions)
+    rot_c, rot_m = np.concatenate(rot_cols), np.concatenate(rot_motions)
     axes = f.motion_axes.reshape(-1, n_pose, 3)
     origins = f.motion_origins.reshape(-1, n_pose, 3)
-    Jt[trans_cols] = axes[trans_motions][:, :, None, :]
-    Jt[rot_cols] = _cross(axes[rot_motions][:, :, None, :], p[None] - origins[rot_motions][:, :, None, :])
+    Jt[trans_c] = axes[trans_m][:, :, None, :]
+    Jt[rot_c] = _cross(axes[rot_m][:, :, None, :], p[None] - origins[rot_m][:, :, None, :])
     base_R, base_t = model.base[:3, :3], model.base[:3, 3]
-    Jt[col:col + 3] = base_R.T[:, None, None, :]                                       # d p / d t
-    Jt[col + 3:col + 6] = _cross(base_R.T[:, None, None, :], (p - base_t)[None])        # d p / d r
-    col += 6
-    for k in range(n_smr):
-        Jt[col + 3 * k:col + 3 * k + 3, :, k, :] = f.flange_R.transpose(2, 0, 1)        # d p / d s_k
-    col += 3 * n_smr
+    Jt[layout.base_translation] = base_R.T[:, None, None, :]                           # d p / d t
+    Jt[layout.base_rotation] = _cross(base_R.T[:, None, None, :], (p - base_t)[None])   # d p / d r
+    for k, block in enumerate(layout.smr_blocks):
+        Jt[block, :, k, :] = f.flange_R.transpose(2, 0, 1)                             # d p / d s_k
     if model.compliance is not None:
         # dq_i = Phi_i(q) c: d p / d c = (d p / d q_i) Phi_i, and d p / d q_i is joint i's theta column
         phi = model.compliance.design(model, _walk(model, np.atleast_2d(np.asarray(q, dtype=float))))
-        theta_cols = [i for i, name in enumerate(names) if name.endswith(".theta")]
+        theta_cols = layout.joint_columns["theta"]
+        first = layout.compliance.start
         for c in range(phi.shape[2]):
             for i in np.nonzero(np.abs(phi[:, :, c]).max(axis=0) > 0)[0]:
-                Jt[col + c] += Jt[theta_cols[i]] * phi[:, i, c][:, None, None]
+                Jt[first + c] += Jt[theta_cols[i]] * phi[:, i, c][:, None, None]
     rows = (pose_of_row, smr)
     return p[rows], np.moveaxis(Jt, 0, -1)[rows]
 

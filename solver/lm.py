@@ -34,7 +34,7 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
                         cost_tol: float = 1e-14) -> LMResult:
     """Minimise |r(model)|^2 over the parameters at indices ``free``."""
     scale = model.parameter_scale()[free]
-    n_params = len(model.parameter_names())
+    n_params = model.layout.size
     r, J = residuals(model)
     cost = float(r @ r)
     mu, nu = None, 2.0

@@ -115,20 +115,17 @@ class MinimaxProblem:
     def constraint_rows(self, model: RobotModel) -> tuple[np.ndarray, np.ndarray]:
         """C s + d <= 0 for rt - tau <= 0 and -rt - tau <= 0, in scaled free coordinates."""
         cons, free, scale = self.constraints, self.free, self.scale(model)
-        position = {n: i for i, n in enumerate(model.parameter_names())}
-        where = {int(j): c for c, j in enumerate(free)}
+        blocks = model.layout.smr_blocks
         rt = cons.deviation(model)
         C = np.zeros((2 * len(cons.pairs), free.size))
         d = np.zeros(2 * len(cons.pairs))
         for l, (a, b) in enumerate(cons.pairs):
             diff = model.smrs[a] - model.smrs[b]
             unit = diff / np.linalg.norm(diff)
-            grad = np.zeros(free.size)
-            for smr, sign in ((a, 1.0), (b, -1.0)):
-                for c, axis in enumerate("xyz"):
-                    j = position[f"smr{smr + 1}.{axis}"]
-                    if j in where:
-                        grad[where[j]] += sign * unit[c] * scale[where[j]]
+            grad = np.zeros(model.layout.size)          # d rt_l / d x over the full vector
+            grad[blocks[a]] = unit
+            grad[blocks[b]] = -unit
+            grad = grad[free] * scale
             C[2 * l], d[2 * l] = grad, rt[l] - cons.tau_mm[l]
             C[2 * l + 1], d[2 * l + 1] = -grad, -rt[l] - cons.tau_mm[l]
         return C, d
@@ -154,7 +151,7 @@ def minimax_sqp(model: RobotModel, data: Measurements, free: np.ndarray,
     solve_qp = QP_SOLVERS[qp_solver]()
     problem = MinimaxProblem(data, free, constraints or DistanceConstraints.from_data(data, model.n_smrs))
     scale = problem.scale(model)
-    n_params = len(model.parameter_names())
+    n_params = model.layout.size
     k = model.n_smrs
     lam = np.full(k, 1.0 / k)
     mu = np.zeros(2 * len(problem.constraints.pairs))

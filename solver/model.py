@@ -3,18 +3,21 @@
 Units inside: millimetres and radians. Robot files are in millimetres and degrees;
 ``solver.robotfile`` converts at the boundary and nowhere else.
 
-The model's parameters, in the fixed order every solver vector uses (``parameter_names``):
+The model's parameters, in the fixed order every solver vector uses (``ParameterLayout``):
   ``j<i>.a, j<i>.d, j<i>.theta, j<i>.alpha`` for each joint, plus ``j<i>.beta`` for a joint whose
   file row declares a Hayati ``beta`` (nearly parallel consecutive axes);
   ``base.x, base.y, base.z, base.rx, base.ry, base.rz``: a perturbation of the tracker<-base frame,
   applied on the right, B <- B · [Exp(r) | t], so it rotates about the robot's own base axes;
-  ``smr<k>.x, smr<k>.y, smr<k>.z``: SMR k's position in the flange frame.
+  ``smr<k>.x, smr<k>.y, smr<k>.z``: SMR k's position in the flange frame;
+  ``comp.*``: the compliance coefficients, when the model has a compliance (``solver.compliance``).
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
-from typing import TYPE_CHECKING, Any, Literal
+from functools import cache, cached_property
+from types import MappingProxyType
+from typing import TYPE_CHECKING, Any, Literal, Mapping
 
 import numpy as np
 
@@ -27,6 +30,125 @@ JOINT_KEYS = ("a", "d", "theta", "alpha", "beta")
 ANGLE_KEYS = frozenset({"theta", "alpha", "beta"})
 BASE_NAMES = ("base.x", "base.y", "base.z", "base.rx", "base.ry", "base.rz")
 MAX_SMRS = 3
+ANGLE_SCALE = 1e-3           # rad: 1 mrad weighs as 1 mm in every scaled system
+LENGTH_SCALE = 1.0           # mm
+
+
+def _frozen(values: Any, dtype: Any) -> np.ndarray:
+    out = np.array(values, dtype=dtype)
+    out.setflags(write=False)          # shared by every model of one structure
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class ParameterLayout:
+    """Where each parameter sits in the solver's vector, and what it is: the one owner of names,
+    indices, blocks, the angle mask, the scaling and the file units.
+
+    Built once per model *structure* (``ParameterLayout.of``: convention, declared betas, SMR
+    count, compliance coefficients) and shared by every model of that structure, so the solver's
+    hot loops index arrays instead of walking names. Arrays are read-only.
+    """
+
+    structure: tuple[Any, ...]                 # what it was built from (the cache key)
+    convention: str
+    names: tuple[str, ...]
+    index: Mapping[str, int]                   # name -> position
+    joint_rows: Mapping[str, np.ndarray]       # joint key -> the joints (0-based) that have it
+    joint_columns: Mapping[str, np.ndarray]    # joint key -> their positions, in the same order
+    joint_blocks: tuple[slice, ...]            # joint i's a, d, theta, alpha[, beta]
+    base: slice                                # the six base.* entries
+    base_translation: slice                    # base.x, base.y, base.z (mm)
+    base_rotation: slice                       # base.rx, base.ry, base.rz (rad)
+    smr_blocks: tuple[slice, ...]              # SMR k's x, y, z
+    smrs: slice                                # every SMR coordinate, SMR-major
+    compliance: slice                          # comp.* (empty without a compliance)
+    angle_mask: np.ndarray                     # (P,) bool: radians inside, degrees in files
+    scale: np.ndarray                          # (P,) 1 mm ~ 1 mrad ~ one compliance unit
+    units: tuple[str, ...]                     # file unit per parameter: "mm", "deg" or ""
+
+    @staticmethod
+    def of(model: "RobotModel") -> "ParameterLayout":
+        """The layout of ``model``'s structure (cached: one object per structure)."""
+        comp = model.compliance
+        return _layout(model.convention, tuple(bool(b) for b in model.has_beta), model.n_smrs,
+                       () if comp is None else tuple(comp.names(model.n_joints)),
+                       1.0 if comp is None else float(comp.scale()))
+
+    def __reduce__(self) -> tuple[Any, ...]:
+        return _layout, self.structure            # unpickles to the cached object
+
+    @property
+    def size(self) -> int:
+        return len(self.names)
+
+    @property
+    def n_joints(self) -> int:
+        return len(self.joint_blocks)
+
+    def column(self, joint: int, key: str) -> int:
+        """Position of joint ``joint``'s (0-based) parameter ``key`` (KeyError if not a parameter)."""
+        return self.index[f"j{joint + 1}.{key}"]
+
+    def is_angle(self, name: str) -> bool:
+        return bool(self.angle_mask[self.index[name]])
+
+    def unit(self, name: str) -> str:
+        return self.units[self.index[name]]
+
+    def file_value(self, name: str, value: float) -> float:
+        """``value`` of parameter ``name`` in its file unit (rad -> deg; mm and compliance as they are)."""
+        return math.degrees(value) if self.angle_mask[self.index[name]] else float(value)
+
+    def internal_value(self, name: str, value: float) -> float:
+        """The inverse of ``file_value``: a file value (deg, mm) in the solver's units (rad, mm)."""
+        return math.radians(value) if self.angle_mask[self.index[name]] else float(value)
+
+    def file_values(self, values: np.ndarray) -> np.ndarray:
+        """A whole vector in layout order converted to file units."""
+        values = np.asarray(values, dtype=float)
+        return np.where(self.angle_mask, np.degrees(values), values)
+
+
+@cache
+def _layout(convention: str, has_beta: tuple[bool, ...], n_smrs: int, compliance_names: tuple[str, ...],
+            compliance_scale: float) -> ParameterLayout:
+    """The layout of one structure, walked once: joints (beta where declared), base, SMRs, compliance."""
+    names: list[str] = []
+    rows: dict[str, list[int]] = {k: [] for k in JOINT_KEYS}
+    columns: dict[str, list[int]] = {k: [] for k in JOINT_KEYS}
+    blocks = []
+    for i, beta in enumerate(has_beta):
+        start = len(names)
+        for key in JOINT_KEYS if beta else JOINT_KEYS[:4]:
+            rows[key].append(i)
+            columns[key].append(len(names))
+            names.append(f"j{i + 1}.{key}")
+        blocks.append(slice(start, len(names)))
+    base = len(names)
+    names += BASE_NAMES
+    first_smr = len(names)
+    smr_blocks = tuple(slice(first_smr + 3 * k, first_smr + 3 * k + 3) for k in range(n_smrs))
+    names += [f"smr{k + 1}.{c}" for k in range(n_smrs) for c in "xyz"]
+    first_comp = len(names)
+    names += compliance_names
+    angle = np.zeros(len(names), dtype=bool)
+    for key in ANGLE_KEYS:
+        angle[columns[key]] = True
+    angle[base + 3:base + 6] = True
+    scale = np.where(angle, ANGLE_SCALE, LENGTH_SCALE)
+    scale[first_comp:] = compliance_scale
+    units = tuple("" if i >= first_comp else "deg" if angle[i] else "mm" for i in range(len(names)))
+    return ParameterLayout(
+        structure=(convention, has_beta, n_smrs, compliance_names, compliance_scale),
+        convention=convention, names=tuple(names),
+        index=MappingProxyType({n: i for i, n in enumerate(names)}),
+        joint_rows=MappingProxyType({k: _frozen(v, int) for k, v in rows.items()}),
+        joint_columns=MappingProxyType({k: _frozen(v, int) for k, v in columns.items()}),
+        joint_blocks=tuple(blocks), base=slice(base, base + 6), base_translation=slice(base, base + 3),
+        base_rotation=slice(base + 3, base + 6), smr_blocks=smr_blocks,
+        smrs=slice(first_smr, first_comp), compliance=slice(first_comp, len(names)),
+        angle_mask=_frozen(angle, bool), scale=_frozen(scale, float), units=units)
 
 
 @dataclass(frozen=True)
@@ -56,57 +178,45 @@ class RobotModel:
     def n_smrs(self) -> int:
         return int(self.smrs.shape[0])
 
+    @cached_property
+    def layout(self) -> ParameterLayout:
+        """The parameter layout of this model's structure (shared, see ``ParameterLayout``)."""
+        return ParameterLayout.of(self)
+
     def parameter_names(self) -> list[str]:
-        names: list[str] = []
-        for i in range(self.n_joints):
-            keys = JOINT_KEYS if self.has_beta[i] else JOINT_KEYS[:4]
-            names += [f"j{i + 1}.{k}" for k in keys]
-        names += list(BASE_NAMES)
-        for k in range(self.n_smrs):
-            names += [f"smr{k + 1}.{c}" for c in "xyz"]
-        if self.compliance is not None:
-            names += self.compliance.names(self.n_joints)
-        return names
+        return list(self.layout.names)
 
     def parameter_scale(self) -> np.ndarray:
         """Unit of each parameter for scaling: 1 mm for lengths, 1 mrad for angles (1 mm ~ 1 mrad),
-        and for compliance coefficients what deflects a shoulder joint ~1 mrad."""
-        return np.array([self.compliance.scale() if n.startswith("comp.") else 1e-3 if _is_angle(n) else 1.0
-                         for n in self.parameter_names()])
+        and for compliance coefficients what deflects a shoulder joint ~1 mrad. Read-only."""
+        return self.layout.scale
 
     def parameter_vector(self) -> np.ndarray:
         """Current values in parameter order; base entries are 0 (they are perturbations)."""
-        values: list[float] = []
-        for i in range(self.n_joints):
-            values += [self.a[i], self.d[i], self.theta[i], self.alpha[i]]
-            if self.has_beta[i]:
-                values.append(self.beta[i])
-        values += [0.0] * 6
-        values += list(self.smrs.ravel())
+        layout = self.layout
+        out = np.zeros(layout.size)
+        for key in JOINT_KEYS:
+            out[layout.joint_columns[key]] = getattr(self, key)[layout.joint_rows[key]]
+        out[layout.smrs] = self.smrs.ravel()
         if self.compliance is not None:
-            values += list(self.compliance.coefficients)
-        return np.asarray(values, dtype=float)
+            out[layout.compliance] = self.compliance.coefficients
+        return out
 
     def retract(self, step: np.ndarray) -> "RobotModel":
         """The model moved by ``step`` (parameter order, mm / rad); base steps compose on the right."""
         step = np.asarray(step, dtype=float)
-        a, d, theta, alpha, beta = (v.copy() for v in (self.a, self.d, self.theta, self.alpha, self.beta))
-        at = 0
-        for i in range(self.n_joints):
-            a[i] += step[at]; d[i] += step[at + 1]; theta[i] += step[at + 2]; alpha[i] += step[at + 3]
-            at += 4
-            if self.has_beta[i]:
-                beta[i] += step[at]
-                at += 1
-        base = self.base @ se3_exp(step[at + 3:at + 6], step[at:at + 3])
-        at += 6
-        smrs = self.smrs + step[at:at + 3 * self.n_smrs].reshape(-1, 3)
-        at += 3 * self.n_smrs
+        layout = self.layout
+        joints = {}
+        for key in JOINT_KEYS:
+            values = getattr(self, key).copy()
+            values[layout.joint_rows[key]] += step[layout.joint_columns[key]]
+            joints[key] = values
+        base = self.base @ se3_exp(step[layout.base_rotation], step[layout.base_translation])
+        smrs = self.smrs + step[layout.smrs].reshape(-1, 3)
         compliance = self.compliance
         if compliance is not None:
-            compliance = compliance.with_coefficients(compliance.coefficients + step[at:at + compliance.coefficients.size])
-        return replace(self, a=a, d=d, theta=theta, alpha=alpha, beta=beta, base=base, smrs=smrs,
-                       compliance=compliance)
+            compliance = compliance.with_coefficients(compliance.coefficients + step[layout.compliance])
+        return replace(self, **joints, base=base, smrs=smrs, compliance=compliance)
 
     def with_base(self, base: np.ndarray) -> "RobotModel":
         return replace(self, base=np.asarray(base, dtype=float), base_given=True)
@@ -116,13 +226,6 @@ class RobotModel:
 
     def joint_value(self, i: int, key: str) -> float:
         return float(getattr(self, key)[i])
-
-
-def _is_angle(name: str) -> bool:
-    if name.startswith("comp."):
-        return False
-    leaf = name.rsplit(".", 1)[1]
-    return leaf in ANGLE_KEYS or leaf in ("rx", "ry", "rz")
 
 
 def so3_exp(w: np.ndarray) -> np.ndarray:

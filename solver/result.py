@@ -5,7 +5,6 @@ Units in the file: mm and degrees, as in robot files; ``std`` gives each identif
 """
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Any
 
@@ -15,7 +14,7 @@ import yaml
 from solver.calibrate import CalibrationResult
 from solver.errors import InputError
 from solver.fileio import write_text_atomic
-from solver.model import RobotModel, _is_angle
+from solver.model import RobotModel
 from solver.robotfile import robot_from_yaml, robot_to_dict
 from solver.yamlio import load_located
 
@@ -23,16 +22,14 @@ FORMAT = "kincell.calibration/1"
 
 
 def result_to_dict(result: CalibrationResult) -> dict[str, Any]:
-    def file_unit(name: str, value: float) -> float:
-        return math.degrees(value) if _is_angle(name) else value
-
+    layout = result.model.layout
     return _plain({
         "format": FORMAT,
         "method": result.method,
         "robot": robot_to_dict(result.model, include_base=True),
         "identified": list(result.identified),
         "fixed": {f.name: f.reason for f in result.fixed},
-        "std": {name: file_unit(name, v) for name, v in result.std.items()},
+        "std": {name: layout.file_value(name, v) for name, v in result.std.items()},
         "metrics": {name: m.to_dict() for name, m in result.metrics.items()},
         "solver": {"iterations": result.solver.iterations, "time_s": result.solver.time_s,
                    "converged": result.solver.converged, "condition_number": result.condition_number,

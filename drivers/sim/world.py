@@ -27,7 +27,7 @@ import yaml
 from solver.kinematics import CHAINS, ChainFrames, chain_frames, point_positions, smr_positions
 from solver.fileio import write_text_atomic
 from solver.measurements import Measurements, measurements_csv
-from solver.model import RobotModel, _is_angle, se3_exp
+from solver.model import RobotModel, se3_exp
 from solver.robotfile import robot_to_dict
 
 GRAVITY_M_S2 = 9.81
@@ -376,12 +376,12 @@ def drifted(world: SimWorld, drift: Mapping[str, float]) -> SimWorld:
     """``world`` after maintenance: its true robot moved by ``drift`` ({parameter name: mm, or deg
     for angles}; base.* moves the robot against the tracker). Everything else, the noise draws
     included, stays as it was, so a re-measured campaign differs only by the drift."""
-    names = world.true.parameter_names()
-    step = np.zeros(len(names))
+    layout = world.true.layout
+    step = np.zeros(layout.size)
     for name, value in drift.items():
-        if name not in names:
-            raise ValueError(f"unknown parameter {name!r}; {world.true.name} has {', '.join(names)}")
-        step[names.index(name)] = math.radians(value) if _is_angle(name) else value
+        if name not in layout.index:
+            raise ValueError(f"unknown parameter {name!r}; {world.true.name} has {', '.join(layout.names)}")
+        step[layout.index[name]] = layout.internal_value(name, value)
     return replace(world, true=world.true.retract(step))
 
 
