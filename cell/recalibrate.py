@@ -13,7 +13,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
 from cell.config import CellConfig
@@ -21,7 +20,7 @@ from cell.plan import load_plan
 from cell.runner import RunOptions, run_campaign, start_campaign
 from solver.drift import SIGNIFICANCE_K, Baseline, Comparison, compare_with_baseline, load_baseline
 from solver.errors import InputError
-from solver.fileio import write_text_atomic
+from solver.fileio import plain, write_text_atomic
 from solver.measurements import read_measurements
 from solver.model import RobotModel
 from solver.result import write_result
@@ -74,7 +73,7 @@ def check_compatible(baseline: Baseline, nominal: RobotModel, plan_path: Path) -
 
 def comparison_to_dict(rec: "Recalibration") -> dict[str, Any]:
     c = rec.comparison
-    return _plain({
+    return plain({
         "format": FORMAT,
         "verdict": "holds" if c.holds else "recalibrated",
         "baseline": str(rec.baseline.path),
@@ -88,16 +87,6 @@ def comparison_to_dict(rec: "Recalibration") -> dict[str, Any]:
         "parameters": [asdict(d) for d in c.drift],
         "not_compared": dict(c.not_compared),
     })
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 # ----------------------------------------------------------------------------------- command

@@ -4,6 +4,9 @@ from __future__ import annotations
 import math
 import os
 from pathlib import Path
+from typing import Any
+
+import numpy as np
 
 from solver.errors import InputError
 
@@ -26,6 +29,20 @@ def parse_real(path: str | Path, line: int, field: str, text: str) -> float:
         raise InputError(path, f"must be a number, got {text!r}", line=line, field=field) from None
     if not math.isfinite(value):
         raise InputError(path, f"must be finite, got {text.strip()!r}", line=line, field=field)
+    return value
+
+
+def plain(value: Any) -> Any:
+    """``value`` with numpy scalars and arrays (np.bool_ from a comparison, ...) and tuples made
+    plain Python lists and scalars, which is all yaml.safe_dump and json.dumps can write."""
+    if isinstance(value, dict):
+        return {k: plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [plain(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return plain(value.tolist())
+    if isinstance(value, np.generic):
+        return value.item()
     return value
 
 

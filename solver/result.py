@@ -8,12 +8,11 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
 from solver.calibrate import CalibrationResult
 from solver.errors import InputError
-from solver.fileio import write_text_atomic
+from solver.fileio import plain, write_text_atomic
 from solver.model import RobotModel
 from solver.robotfile import robot_from_yaml, robot_to_dict
 from solver.yamlio import load_located
@@ -23,7 +22,7 @@ FORMAT = "kincell.calibration/1"
 
 def result_to_dict(result: CalibrationResult) -> dict[str, Any]:
     layout = result.model.layout
-    return _plain({
+    return plain({
         "format": FORMAT,
         "method": result.method,
         "robot": robot_to_dict(result.model, include_base=True),
@@ -36,20 +35,6 @@ def result_to_dict(result: CalibrationResult) -> dict[str, Any]:
                    **result.solver.extra},
         "holdout_poses": list(result.holdout_poses),
     })
-
-
-def _plain(value: Any) -> Any:
-    """``value`` with numpy scalars and arrays (np.bool_ from a comparison, ...) made plain Python,
-    which is all yaml.safe_dump can write."""
-    if isinstance(value, dict):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
 
 
 def write_result(result: CalibrationResult, path: str | Path) -> None:
