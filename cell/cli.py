@@ -178,12 +178,13 @@ def _summary(result: CalibrationResult, out: Path, console: Console) -> None:
         orient = "–" if m.orient_rms_rad is None else f"{m.orient_rms_rad * 1e3:.3f}"
         table.add_row(name, str(m.n_poses), f"{m.rmse_mm:.4f}", f"{m.max_mm:.4f}", f"{m.rmse_phi_mm:.4f}", orient)
     console.print(table)
-    extra = result.solver.extra
-    if "downweighted" in extra:
-        console.print(f"{extra['loss']} loss: {len(extra['downweighted'])} reading(s) down-weighted "
-                      f"(robust sigma {extra['robust_sigma_mm'] * 1e3:.1f} um)", soft_wrap=True)
-    if "active_set" in extra:
-        console.print(f"minimax: active SMRs {extra['active_set']}, KKT residual {extra['kkt_residual']:.2e}")
+    robust, minimax = result.solver.robust, result.solver.minimax
+    if robust is not None:
+        console.print(f"{robust.loss} loss: {len(robust.downweighted)} reading(s) down-weighted "
+                      f"(robust sigma {robust.robust_sigma_mm * 1e3:.1f} um)", soft_wrap=True)
+    if minimax is not None:
+        console.print(f"minimax: active SMRs {minimax.active_set}, KKT residual {minimax.kkt_residual:.2e} "
+                      f"({minimax.sqp_iterations} SQP iterations, {minimax.qp_solver})", soft_wrap=True)
     console.print(f"{len(result.identified)} parameters identified, {len(result.fixed)} held "
                   f"(cond {result.condition_number:.3g}); solver {result.solver.time_s * 1e3:.0f} ms, "
                   f"{result.solver.iterations} iterations, converged={result.solver.converged}")

@@ -9,10 +9,12 @@ Methods are the paper's conditions: ``single-k`` (1-3), ``sum`` (4), ``minimax``
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
-from typing import Sequence
+from dataclasses import dataclass, replace
+from typing import Annotated, Any, Literal, Sequence
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr, model_serializer
+from pydantic.types import AllowInfNan
 from threadpoolctl import threadpool_limits
 
 from solver.compliance import compliance_for
@@ -21,7 +23,7 @@ from solver.robust import RobustFit, robust_fit
 from solver.measurements import Measurements
 from solver.metrics import Metrics, evaluate
 from solver.minimax import DistanceConstraints, minimax_sqp
-from solver.model import RobotModel
+from solver.model import MAX_SMRS, RobotModel
 from solver.objectives import point_residuals, pose_residuals
 from solver.registration import locate_smrs, register
 from solver.uncertainty import covariance
@@ -30,12 +32,71 @@ METHODS: tuple[str, ...] = ("sum", "single-1", "single-2", "single-3", "pose", "
 MODELS: tuple[str, ...] = ("geometric", "compliance")
 
 
-@dataclass(frozen=True)
-class SolverReport:
-    iterations: int
-    time_s: float
-    converged: bool
-    extra: dict = field(default_factory=dict)   # method-specific: active set, KKT residual, ...
+# Number types of the reports: they are read back from calibration.yaml (``solver.calibfile``),
+# so a boolean or a string is not taken for a number, nor a NaN for a measured value.
+Finite = Annotated[StrictFloat, AllowInfNan(False)]
+NonNegative = Annotated[Finite, Field(ge=0)]
+Count = Annotated[StrictInt, Field(ge=0)]
+
+
+class _Report(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid", populate_by_name=True)
+
+
+class DownweightedReading(_Report):
+    """A reading the robust fit weighted below one half (for the pose method: a whole pose)."""
+
+    pose: StrictInt
+    smr: Annotated[StrictInt, Field(ge=1, le=MAX_SMRS)] | None = None   # 1-based; None for a pose
+    weight: Annotated[Finite, Field(ge=0, le=1)]
+
+    @model_serializer(mode="wrap")
+    def _without_smr_of_a_pose(self, handler: Any) -> dict[str, Any]:
+        out = handler(self)
+        if out.get("smr") is None:
+            out.pop("smr", None)
+        return out
+
+
+class RobustReport(_Report):
+    """What a robust loss (``--loss huber|cauchy``) did."""
+
+    loss: Literal["huber", "cauchy"]
+    robust_sigma_mm: NonNegative       # the median-based per-axis sigma the weights are relative to
+    outer_iterations: Count            # reweighting rounds
+    downweighted: list[DownweightedReading]
+
+
+class DistanceConstraintReport(_Report):
+    """One distance-invariance constraint of the minimax fit at its solution."""
+
+    smrs: Annotated[list[StrictInt], Field(min_length=2, max_length=2)]   # the pair, 1-based
+    measured_mm: Finite                # mean measured distance
+    tolerance_mm: NonNegative          # allowed |model - measured|
+    deviation_mm: Finite               # model - measured at the solution
+
+
+class MinimaxReport(_Report):
+    """The minimax SQP (``solver.minimax``) at its solution."""
+
+    sqp_iterations: Count
+    qp_solver: StrictStr
+    qp_iterations: Count
+    active_set: list[Annotated[StrictInt, Field(ge=1, le=MAX_SMRS)]]   # 1-based SMRs with F_i = max F
+    lam: list[Finite] = Field(alias="lambda")                         # multipliers of the F_i rows
+    kkt_residual: NonNegative          # relative
+    distance_constraints: list[DistanceConstraintReport]
+
+
+class SolverReport(_Report):
+    """How the fit went: the pipeline's totals, the LM fit, and what the loss and method added."""
+
+    iterations: Count                  # LM plus SQP iterations
+    time_s: NonNegative
+    converged: StrictBool
+    lm_iterations: Count
+    robust: RobustReport | None = None     # with a robust loss
+    minimax: MinimaxReport | None = None   # with the minimax method
 
 
 @dataclass(frozen=True)
@@ -99,19 +160,19 @@ def _outlier_rows(fit: Measurements, used: Measurements, weights: np.ndarray) ->
     return np.array([i for i, (p, k) in enumerate(zip(fit.pose, fit.smr)) if (int(p), int(k)) in low], dtype=int)
 
 
-def _robust_report(method: str, fit: Measurements, fitted: RobustFit, loss: str) -> dict:
+def _robust_report(method: str, fit: Measurements, fitted: RobustFit, loss: str) -> RobustReport:
     """Which readings (or poses) the robust fit down-weighted, for the result file."""
     low = np.nonzero(fitted.weights < 0.5)[0]
     if method == "pose":
         ids, _, xyz = fit.pose_table(3)
         ids = ids[~np.isnan(xyz).any(axis=(1, 2))]          # the pose residuals' poses
-        listed = [{"pose": int(ids[i]), "weight": float(fitted.weights[i])} for i in low]
+        listed = [DownweightedReading(pose=int(ids[i]), weight=float(fitted.weights[i])) for i in low]
     else:
         used = fit.of_smrs([int(method[-1]) - 1]) if method.startswith("single-") else fit
-        listed = [{"pose": int(used.pose[i]), "smr": int(used.smr[i]) + 1, "weight": float(fitted.weights[i])}
-                  for i in low]
-    return {"loss": loss, "robust_sigma_mm": fitted.scale, "outer_iterations": fitted.outer_iterations,
-            "downweighted": listed}
+        listed = [DownweightedReading(pose=int(used.pose[i]), smr=int(used.smr[i]) + 1,
+                                      weight=float(fitted.weights[i])) for i in low]
+    return RobustReport(loss=loss, robust_sigma_mm=float(fitted.scale),
+                        outer_iterations=int(fitted.outer_iterations), downweighted=listed)
 
 
 def _std(jacobian: np.ndarray, residuals: np.ndarray, free: np.ndarray, names: list[str]) -> dict[str, float]:
@@ -165,11 +226,11 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
         # each point of the tool, as the paper's Table 3 compares them.
         unseen = [j for j in range(model.n_smrs) if method == "pose" or j != int(method[-1]) - 1]
         model = locate_smrs(model, fit, unseen)
-    extra: dict = {"lm_iterations": lm.iterations}
     iterations, converged = lm.iterations, lm.converged
     trusted = fit
+    robust = minimax = None
     if loss != "linear":
-        extra.update(_robust_report(method, fit, fitted, loss))
+        robust = _robust_report(method, fit, fitted, loss)
         if group == 3:
             rows = fit.of_smrs([int(method[-1]) - 1]) if method.startswith("single-") else fit
             trusted = fit.select(~np.isin(np.arange(len(fit)), _outlier_rows(fit, rows, fitted.weights)))
@@ -179,16 +240,15 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
         model, jac, res = mm.model, mm.jacobian, mm.residuals
         iterations += mm.iterations
         converged = converged and mm.converged
-        extra.update({
-            "sqp_iterations": mm.iterations, "qp_solver": qp, "qp_iterations": mm.qp_iterations,
-            "active_set": [i + 1 for i in mm.active], "lambda": [float(v) for v in mm.lam],
-            "kkt_residual": mm.kkt_residual,
-            "distance_constraints": [
-                {"smrs": [a + 1, b + 1], "measured_mm": float(dm), "tolerance_mm": float(t),
-                 "deviation_mm": float(dev)}
+        minimax = MinimaxReport(
+            sqp_iterations=int(mm.iterations), qp_solver=qp, qp_iterations=int(mm.qp_iterations),
+            active_set=[int(i) + 1 for i in mm.active], lam=[float(v) for v in mm.lam],
+            kkt_residual=float(mm.kkt_residual),
+            distance_constraints=[
+                DistanceConstraintReport(smrs=[int(a) + 1, int(b) + 1], measured_mm=float(dm),
+                                         tolerance_mm=float(t), deviation_mm=float(dev))
                 for (a, b), dm, t, dev in zip(cons.pairs, cons.measured_mm, cons.tau_mm,
-                                              mm.constraint_deviation_mm)],
-        })
+                                              mm.constraint_deviation_mm)])
     elapsed = time.perf_counter() - start
     metrics = {"nominal": evaluate(initial, fit), "calibrated": evaluate(model, fit)}
     if held.size:
@@ -196,6 +256,7 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
     return CalibrationResult(
         method=method, model=model, nominal=initial, identified=[names[j] for j in free],
         fixed=ident.fixed, std=_std(jac, res, free, names), metrics=metrics,
-        solver=SolverReport(iterations=iterations, time_s=elapsed, converged=converged, extra=extra),
+        solver=SolverReport(iterations=int(iterations), time_s=elapsed, converged=bool(converged),
+                            lm_iterations=int(lm.iterations), robust=robust, minimax=minimax),
         holdout_poses=[int(p) for p in held], condition_number=ident.condition_number,
     )

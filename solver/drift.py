@@ -20,14 +20,13 @@ from typing import Any
 
 import numpy as np
 
-from solver.calibrate import METHODS, CalibrationResult, calibrate
+from solver.calibfile import load_calibration
+from solver.calibrate import CalibrationResult, calibrate
 from solver.kinematics import identification_jacobian, point_positions
 from solver.measurements import Measurements
 from solver.metrics import Metrics, evaluate
 from solver.model import BASE_NAMES, RobotModel
 from solver.registration import kabsch
-from solver.result import load_calibrated_model
-from solver.yamlio import load_located
 
 SIGNIFICANCE_K = 3.0              # |delta| > k * sqrt(sigma_old^2 + sigma_new^2)
 NULL_TOL = 1e-7                   # singular value (relative) of an exact dependence, as identifiability
@@ -99,34 +98,13 @@ class Comparison:
 # ---------------------------------------------------------------------------------- baseline
 
 def load_baseline(path: str | Path) -> Baseline:
-    """The baseline calibration: model, method, loss and per-parameter 1-sigma. Bad input raises
-    InputError naming the line."""
-    path = Path(path)
-    model = load_calibrated_model(path)
-    doc = load_located(path)
-    data = doc.data
-    method = data.get("method")
-    if method not in METHODS:
-        raise doc.error(f"unknown method {method!r}; expected one of {', '.join(METHODS)}", "method")
-    names = model.parameter_names()
-    identified = data.get("identified")
-    if not isinstance(identified, list) or not all(isinstance(n, str) for n in identified):
-        raise doc.error("must list the identified parameter names", "identified")
-    for i, name in enumerate(identified):
-        if name not in names:
-            raise doc.error(f"unknown parameter {name!r}", "identified", i)
-    std = data.get("std")
-    if not isinstance(std, dict):
-        raise doc.error("must map each identified parameter to its 1-sigma", "std")
-    for name in identified:
-        value = std.get(name)
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
-            where = ("std", name) if name in std else ("std",)
-            raise doc.error(f"needs a 1-sigma >= 0 for identified parameter {name}, got {value!r}", *where)
-    solver = data.get("solver") if isinstance(data.get("solver"), dict) else {}
-    loss = solver.get("loss", "linear")
-    return Baseline(path, model, method, str(loss), model.compliance is not None, tuple(identified),
-                    {n: float(std[n]) for n in identified})
+    """The baseline calibration: model, method, loss and per-parameter 1-sigma
+    (``solver.calibfile.load_calibration``: bad input raises InputError naming the line)."""
+    calibration = load_calibration(path)
+    robust = calibration.solver.robust
+    return Baseline(Path(path), calibration.model, calibration.method,
+                    "linear" if robust is None else robust.loss, calibration.model.compliance is not None,
+                    tuple(calibration.identified), {n: calibration.std[n] for n in calibration.identified})
 
 
 # -------------------------------------------------------------------------------- comparison

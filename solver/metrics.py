@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
+from pydantic import StrictFloat, StrictInt
 
 from solver.kinematics import point_positions, smr_positions
 from solver.measurements import Measurements
@@ -13,18 +14,21 @@ from solver.orientation import euler_deviation, log_angle, triangle_frames
 
 @dataclass(frozen=True)
 class Metrics:
-    n_poses: int
-    n_readings: int
-    rmse_mm: float                 # over all SMR readings
-    max_mm: float
-    smr_rmse_mm: list[float]       # per SMR
-    smr_max_mm: list[float]
-    F_mm2: list[float]             # F_i = sum over poses of SMR i's squared error
-    rmse_phi_mm: float             # sqrt(max_i F_i / m)
-    orient_rms_rad: float | None   # log-map angle |log(R_m^T R_c)| (paper eq. 5)
-    orient_max_rad: float | None
-    euler_rms_rad: list[float] | None   # ISO 9283 deviations |a|, |b|, |c| (paper eq. 4)
-    euler_max_rad: list[float] | None
+    """One model on one data set. (StrictInt and StrictFloat are int and float; they only keep a
+    boolean or a string from being read back from calibration.yaml as a number.)"""
+
+    n_poses: StrictInt
+    n_readings: StrictInt
+    rmse_mm: StrictFloat                 # over all SMR readings
+    max_mm: StrictFloat
+    smr_rmse_mm: list[StrictFloat]       # per SMR (NaN for an SMR without readings)
+    smr_max_mm: list[StrictFloat]
+    F_mm2: list[StrictFloat]             # F_i = sum over poses of SMR i's squared error
+    rmse_phi_mm: StrictFloat             # sqrt(max_i F_i / m)
+    orient_rms_rad: StrictFloat | None   # log-map angle |log(R_m^T R_c)| (paper eq. 5)
+    orient_max_rad: StrictFloat | None
+    euler_rms_rad: list[StrictFloat] | None   # ISO 9283 deviations |a|, |b|, |c| (paper eq. 4)
+    euler_max_rad: list[StrictFloat] | None
 
     def to_dict(self) -> dict:
         return asdict(self)

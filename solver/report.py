@@ -542,24 +542,22 @@ def _prediction_html(p: PredictionLog, radius_mm: float | None) -> str:
 
 
 def _solver_html(c: CalibrationFile) -> str:
-    s = c.solver
-    rows = [["method", c.method], ["converged", str(s.get("converged", "–"))],
-            ["iterations", str(s.get("iterations", "–"))],
-            ["solver time", "–" if "time_s" not in s else f"{float(s['time_s']) * 1e3:.0f} ms"],
-            ["condition number of the identified set", _num(s.get("condition_number"))]]
-    if "active_set" in s:
-        rows.append(["minimax active set (SMRs)", ", ".join(map(str, s["active_set"]))])
-    if "kkt_residual" in s:
-        rows.append(["KKT residual (relative)", _num(s["kkt_residual"], 3)])
-    if "qp_solver" in s:
-        rows.append(["QP solver, SQP iterations", f"{s['qp_solver']}, {s.get('sqp_iterations', '–')}"])
+    s, mm = c.solver, c.solver.minimax
+    rows = [["method", c.method], ["converged", str(s.converged)],
+            ["iterations", str(s.iterations)],
+            ["solver time", f"{s.time_s * 1e3:.0f} ms"],
+            ["condition number of the identified set", _num(s.condition_number)]]
+    if mm is not None:
+        rows.append(["minimax active set (SMRs)", ", ".join(map(str, mm.active_set))])
+        rows.append(["KKT residual (relative)", _num(mm.kkt_residual, 3)])
+        rows.append(["QP solver, SQP iterations", f"{mm.qp_solver}, {mm.sqp_iterations}"])
     text = _table(["item", "value"], rows, align="ll")
-    cons = s.get("distance_constraints") or []
+    cons = [] if mm is None else mm.distance_constraints
     if cons:
         text += "<h3>Distance-invariance constraints (eqs. 8–9)</h3>" + _table(
             ["SMR pair", "measured distance / mm", "tolerance τ / mm", "model − measured / mm"],
-            [[f"{a}–{b}", f"{d['measured_mm']:.4f}", _num(d["tolerance_mm"], 3), _num(d["deviation_mm"], 3)]
-             for d in cons for a, b in [d["smrs"]]])
+            [[f"{a}–{b}", f"{d.measured_mm:.4f}", _num(d.tolerance_mm, 3), _num(d.deviation_mm, 3)]
+             for d in cons for a, b in [d.smrs]])
     return text
 
 

@@ -23,7 +23,7 @@ import pytest
 import yaml
 
 from cell.cli import main
-from solver.calibrate import calibrate
+from solver.calibrate import MinimaxReport, calibrate
 from solver.kinematics import point_positions
 from solver.measurements import read_measurements
 from solver.robotfile import load_robot
@@ -442,9 +442,11 @@ def test_solve_refuses_fewer_coordinates_than_parameters(campaign: Path, capsys)
 def test_calibration_yaml_takes_numpy_scalars(dataset: Path, tmp_path: Path) -> None:
     robot = load_robot(dataset / "robot.yaml")
     result = calibrate(robot, read_measurements(dataset / "measurements.csv", robot), "sum")
-    odd = replace(result, solver=replace(result.solver, iterations=np.int64(3), converged=np.bool_(False),
-                                         time_s=np.float64(0.5),
-                                         extra={"kkt_residual": np.float32(0.25), "active_set": np.array([1, 3])}))
+    minimax = MinimaxReport(sqp_iterations=1, qp_solver="osqp", qp_iterations=1, active_set=[1], lam=[1.0],
+                            kkt_residual=0.0, distance_constraints=[])
+    minimax = minimax.model_copy(update={"kkt_residual": np.float32(0.25), "active_set": np.array([1, 3])})
+    odd = replace(result, solver=result.solver.model_copy(update={
+        "iterations": np.int64(3), "converged": np.bool_(False), "time_s": np.float64(0.5), "minimax": minimax}))
     write_result(odd, tmp_path / "calibration.yaml")
     solver = yaml.safe_load((tmp_path / "calibration.yaml").read_text(encoding="utf-8"))["solver"]
     assert solver["iterations"] == 3 and solver["converged"] is False and solver["time_s"] == 0.5

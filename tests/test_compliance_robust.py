@@ -117,7 +117,7 @@ def test_robust_loss_keeps_the_noise_floor_under_mislocks(nominal, loss: str) ->
         assert plain >= 3 * floor, (plain, floor)
         assert evaluate(robust.model, held).rmse_mm <= 1.5 * floor
         gross = np.linalg.norm(fit.xyz - true_fit, axis=1) > 0.5
-        flagged = {(d["pose"], d["smr"] - 1) for d in robust.solver.extra["downweighted"]}
+        flagged = {(d.pose, d.smr - 1) for d in robust.solver.robust.downweighted}
         assert {(int(p), int(s)) for p, s in zip(fit.pose[gross], fit.smr[gross])} <= flagged
         assert len(flagged) <= 2 * gross.sum() + 2
 
@@ -128,6 +128,6 @@ def test_robust_minimax_runs_on_the_trusted_readings(nominal) -> None:
     held, _ = make_world(nominal, seed=5).dataset(300, 55, first_pose=10_001)
     result = calibrate(nominal, fit, "minimax", loss="cauchy")
     plain = calibrate(nominal, fit, "minimax")
-    assert result.solver.converged and len(result.solver.extra["active_set"]) >= 1
+    assert result.solver.converged and len(result.solver.minimax.active_set) >= 1
     # the fit metrics still count the mis-locked readings; on clean held-out poses it is good
     assert evaluate(result.model, held).rmse_mm < 0.05 < evaluate(plain.model, held).rmse_mm

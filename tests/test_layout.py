@@ -2,7 +2,7 @@
 the scaling and the file units. Checked against the parameter order as DESIGN.md and
 docs/solver.md define it, spelled out here independently, for DH and MDH arms with and without
 Hayati betas, one to three SMRs and both compliance models; and through its users (retract,
-the identification Jacobian, minimax's constraint rows)."""
+the identification Jacobian, minimax's constraint rows, the parameter table)."""
 from __future__ import annotations
 
 import math
@@ -14,10 +14,13 @@ import numpy as np
 import pytest
 
 from solver.compliance import compliance_for
+from solver.exports import parameter_rows
 from solver.kinematics import identification_jacobian, point_positions
 from solver.minimax import DistanceConstraints, MinimaxProblem
 from solver.model import ParameterLayout, RobotModel, se3_exp
 from solver.robotfile import load_robot
+from solver.calibfile import CalibrationFile, SolverBlock
+from solver.calibrate import SolverReport
 from solver.measurements import Measurements
 
 ROBOT = Path(__file__).resolve().parents[1] / "plans" / "robots" / "irb2600.yaml"
@@ -183,3 +186,23 @@ def test_constraint_rows_are_the_distance_gradient() -> None:
         assert np.allclose(C[0::2, c], fd, atol=1e-8), layout.names[j]
         assert np.allclose(C[1::2, c], -fd, atol=1e-8)
     assert np.allclose(d[0::2], cons.deviation(model) - 0.01) and np.allclose(d[1::2], -cons.deviation(model) - 0.01)
+
+
+def test_parameter_table_units_for_compliance() -> None:
+    """parameters.csv rows take their unit from the layout: compliance coefficients have none
+    (they were labelled mm before), angles deg, lengths mm."""
+    nominal = structure("dh", "file", 3, "lumped")
+    calibrated = perturbed(nominal, 7)
+    names = list(nominal.layout.names)
+    report = SolverReport(iterations=1, time_s=0.1, converged=True, lm_iterations=1)
+    calibration = CalibrationFile.of(calibrated, method="sum", identified=names, fixed={},
+                                     std={n: 0.1 for n in names}, metrics={},
+                                     solver=SolverBlock.of(report, 10.0), holdout_poses=[])
+    rows = parameter_rows(nominal, nominal.with_base(calibrated.base), calibration)
+    units = {r.name: r.unit for r in rows}
+    assert [r.name for r in rows] == names
+    assert {units[n] for n in names if n.startswith("comp.")} == {""}
+    assert units["j3.theta"] == units["base.rz"] == "deg" and units["j3.a"] == units["smr2.z"] == "mm"
+    by_name = {r.name: r for r in rows}
+    assert by_name["j3.theta"].calibrated == pytest.approx(math.degrees(calibrated.theta[2]), abs=1e-12)
+    assert by_name["base.rz"].calibrated == pytest.approx(0.0, abs=1e-9)       # same base: no step

@@ -211,14 +211,14 @@ def test_minimax_lowers_the_worst_F_with_several_active(nominal: RobotModel, cam
     F_mm = np.asarray(robust.metrics["calibrated"].F_mm2)
     assert F_mm.max() < F_sum.max() * (1 - 1e-3)
     assert F_mm.sum() >= F_sum.sum() * (1 - 1e-9)          # sum is the least-squares optimum
-    extra = robust.solver.extra
-    assert len(extra["active_set"]) >= 2
-    active = np.asarray(extra["active_set"]) - 1
+    report = robust.solver.minimax
+    assert len(report.active_set) >= 2
+    active = np.asarray(report.active_set) - 1
     assert np.ptp(F_mm[active]) < 1e-6 * F_mm.max()
-    assert abs(sum(extra["lambda"]) - 1) < 1e-6
-    assert extra["kkt_residual"] < 1e-5
-    for c in extra["distance_constraints"]:
-        assert abs(c["deviation_mm"]) <= c["tolerance_mm"] * (1 + 1e-6)
+    assert abs(sum(report.lam) - 1) < 1e-6
+    assert report.kkt_residual < 1e-5
+    for c in report.distance_constraints:
+        assert abs(c.deviation_mm) <= c.tolerance_mm * (1 + 1e-6)
     assert robust.solver.converged
 
 
@@ -316,7 +316,7 @@ def test_minimax_with_primal_dual_matches_osqp(nominal: RobotModel, campaign) ->
     b = calibrate(nominal, data, "minimax", qp="primal-dual")
     Fa, Fb = max(a.metrics["calibrated"].F_mm2), max(b.metrics["calibrated"].F_mm2)
     assert abs(Fa - Fb) < 1e-7 * Fa
-    assert a.solver.extra["active_set"] == b.solver.extra["active_set"]
+    assert a.solver.minimax.active_set == b.solver.minimax.active_set
 
 
 # ------------------------------------------------------------------------- metrics

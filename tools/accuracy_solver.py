@@ -61,7 +61,7 @@ def main() -> None:
         cr = predicted_rms_mm(model, free, crb, held)
         err = float(np.sqrt(np.mean(np.sum((point_positions(model, held.q, held.smr) - true_held) ** 2, axis=1))))
         F_sum, F_mm = max(total.metrics["calibrated"].F_mm2), max(robust.metrics["calibrated"].F_mm2)
-        active = robust.solver.extra["active_set"]
+        active = robust.solver.minimax.active_set
         floor_ratios.append(rmse / floor)
         err2.append(err ** 2)
         cr2.append(cr ** 2)

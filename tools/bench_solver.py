@@ -119,7 +119,7 @@ def main() -> None:
         table.add_column(col)
     table.add_row("minimax pipeline, 100 poses", f"{pipeline_s * 1e3:.1f} ms",
                   f"{pipeline_s / 0.2:.2f} of the 0.2 s budget",
-                  f"active {result.solver.extra['active_set']}, KKT {result.solver.extra['kkt_residual']:.1e}")
+                  f"active {result.solver.minimax.active_set}, KKT {result.solver.minimax.kkt_residual:.1e}")
     table.add_row("SQP alone (our OSQP SQP)", f"{sqp_s * 1e3:.1f} ms", "1.00 (baseline)",
                   f"max F = {ours_phi:.6f} mm², {sqp.iterations} iterations")
     table.add_row("scipy SLSQP, same problem", f"{slsqp_s * 1e3:.1f} ms", f"{slsqp_s / sqp_s:.1f}x slower",

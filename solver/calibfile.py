@@ -1,0 +1,195 @@
+"""calibration.yaml (DESIGN.md, format kincell.calibration/1): its one schema, writer and reader.
+
+Every tool that reads a calibration — ``cell predict``, the report and exports, ``cell
+recalibrate``'s baseline, ``cell compensate`` — goes through ``load_calibration`` (everything) or
+``load_calibrated_model`` (only the robot, so a hand-wrapped robot file can be scored too).
+
+Units in the file: mm and degrees, as in robot files; ``std`` gives each identified parameter's
+1-sigma in its own file unit (``ParameterLayout.units``: mm, degrees for angles including
+base.rx/ry/rz, none for compliance coefficients). The ``solver:`` block holds the pipeline's
+totals, the condition number and ``lm_iterations``, and, written flat into the same block as they
+always were, the robust loss's keys (``loss``, ``downweighted``, ...) and the minimax method's
+(``active_set``, ``kkt_residual``, ...); read back they are the typed ``RobustReport`` and
+``MinimaxReport``. Keys this version does not know are ignored, so a newer file still reads.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, StrictFloat, StrictInt, StrictStr,
+                      ValidationError, field_validator, model_serializer, model_validator)
+from pydantic_core import InitErrorDetails, PydanticCustomError
+
+from solver.calibrate import METHODS, MinimaxReport, NonNegative, RobustReport, SolverReport
+from solver.errors import InputError
+from solver.fileio import plain, write_text_atomic
+from solver.metrics import Metrics
+from solver.model import RobotModel
+from solver.robotfile import robot_from_yaml, robot_to_dict
+from solver.yamlio import LocatedYaml, load_located
+
+FORMAT = "kincell.calibration/1"
+_PARTS: dict[str, type[BaseModel]] = {"robust": RobustReport, "minimax": MinimaxReport}
+_FIRST = ("iterations", "time_s", "converged", "condition_number", "lm_iterations")   # key order on disk
+
+
+def _keys(model: type[BaseModel]) -> tuple[str, ...]:
+    return tuple(f.alias or name for name, f in model.model_fields.items())
+
+
+class SolverBlock(SolverReport):
+    """The file's ``solver:`` block: the ``SolverReport`` and the identified set's condition number,
+    with the keys of its robust and minimax parts flat in the block (see the module docstring)."""
+
+    model_config = ConfigDict(extra="ignore")
+    condition_number: Annotated[StrictFloat, Field(ge=0)]      # inf for a singular identified set
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _nest_parts(cls, data: Any, handler: Any) -> "SolverBlock":
+        """Gather each part's flat keys into it; errors keep the flat field names (and lines)."""
+        if isinstance(data, dict):
+            data = dict(data)
+            for part, model in _PARTS.items():
+                keys = [k for k in _keys(model) if k in data]
+                if keys:
+                    data[part] = {k: data.pop(k) for k in keys}
+        try:
+            return handler(data)
+        except ValidationError as exc:
+            errors = [InitErrorDetails(type=PydanticCustomError(e["type"], e["msg"]),
+                                       loc=e["loc"][1:] if e["loc"][0] in _PARTS and len(e["loc"]) > 1 else e["loc"],
+                                       input=e["input"]) for e in exc.errors()]
+            raise ValidationError.from_exception_data(exc.title, errors) from None
+
+    @model_serializer(mode="wrap")
+    def _flatten_parts(self, handler: Any) -> dict[str, Any]:
+        out = handler(self)
+        parts = [out.pop(part, None) for part in _PARTS]
+        flat = {k: out.pop(k) for k in _FIRST if k in out}
+        flat.update(out)
+        for part in parts:
+            flat.update(part or {})
+        return flat
+
+    @classmethod
+    def of(cls, report: SolverReport, condition_number: float) -> "SolverBlock":
+        """The block for ``report`` as the solver made it (not re-validated: see ``CalibrationFile.of``)."""
+        return cls.model_construct(**dict(report), condition_number=condition_number)
+
+
+class CalibrationFile(BaseModel):
+    """calibration.yaml, as written and as read back. ``model`` is the ``robot`` block parsed (the
+    calibrated arm, base filled in); ``path`` is where it was read from."""
+
+    model_config = ConfigDict(frozen=True, extra="ignore")
+
+    format: Literal["kincell.calibration/1"] = FORMAT
+    method: StrictStr
+    robot: dict[str, Any]                          # robot-file schema (solver.robotfile)
+    identified: list[StrictStr]                    # in parameter order; the rest held at nominal
+    fixed: dict[StrictStr, StrictStr] = {}         # held parameter -> why
+    std: dict[StrictStr, NonNegative]              # 1-sigma per identified parameter, file units
+    metrics: dict[StrictStr, Metrics]              # nominal, calibrated, validation (if held out)
+    solver: SolverBlock
+    holdout_poses: list[StrictInt] = []
+    _model: RobotModel = PrivateAttr()
+    _path: Path | None = PrivateAttr(default=None)
+
+    @property
+    def model(self) -> RobotModel:
+        return self._model
+
+    @property
+    def path(self) -> Path | None:
+        return self._path
+
+    @field_validator("method")
+    @classmethod
+    def _known_method(cls, method: str) -> str:
+        if method not in METHODS:
+            raise PydanticCustomError("method", "unknown method {method}; expected one of {known}",
+                                      {"method": repr(method), "known": ", ".join(METHODS)})
+        return method
+
+    @field_validator("metrics")
+    @classmethod
+    def _has_calibrated(cls, metrics: dict[str, Metrics]) -> dict[str, Metrics]:
+        if "calibrated" not in metrics:
+            raise PydanticCustomError("metrics", "missing the calibrated metrics")
+        return metrics
+
+    @classmethod
+    def of(cls, model: RobotModel, *, method: str, identified: list[str], fixed: dict[str, str],
+           std: dict[str, float], metrics: dict[str, Metrics], solver: SolverBlock,
+           holdout_poses: list[int]) -> "CalibrationFile":
+        """A file for a calibration the solver just made. Its parts are typed already and are not
+        validated again: they may hold numpy scalars, which writing turns into plain numbers."""
+        out = cls.model_construct(format=FORMAT, method=method, robot=robot_to_dict(model, include_base=True),
+                                  identified=list(identified), fixed=dict(fixed), std=dict(std),
+                                  metrics=dict(metrics), solver=solver, holdout_poses=list(holdout_poses))
+        out._model = model
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        """The file's content as plain Python (what yaml.safe_dump writes)."""
+        return plain(self.model_dump(by_alias=True, warnings=False))
+
+
+def write_calibration(calibration: CalibrationFile, path: str | Path) -> None:
+    """Write ``calibration`` to ``path`` atomically, with a comment header saying the units."""
+    header = (f"# kincell calibration: method {calibration.method}. Lengths mm, angles deg.\n"
+              "# robot: the calibrated model (robot-file schema); std: 1-sigma per identified parameter.\n")
+    text = yaml.safe_dump(calibration.to_dict(), sort_keys=False, allow_unicode=True, width=100)
+    write_text_atomic(path, header + text)
+
+
+def load_calibrated_model(path: str | Path) -> RobotModel:
+    """The calibrated robot model of a calibration.yaml; only ``format`` and ``robot`` are needed."""
+    return _open(path)[1]
+
+
+def load_calibration(path: str | Path) -> CalibrationFile:
+    """Read and check a whole calibration.yaml. Anything missing, malformed or inconsistent with
+    its robot (unknown parameter names, an identified parameter without its 1-sigma) is an
+    InputError naming the file, line and field."""
+    doc, model = _open(path)
+    calibration = doc.validate(CalibrationFile)
+    _check_parameters(doc, calibration, model)
+    calibration._model = model
+    calibration._path = Path(path)
+    return calibration
+
+
+def _open(path: str | Path) -> tuple[LocatedYaml, RobotModel]:
+    doc = load_located(path)
+    if not isinstance(doc.data, dict) or doc.data.get("format") != FORMAT:
+        raise InputError(path, f"not a calibration result (expected format: {FORMAT})",
+                         line=doc.line("format") or 1, field="format")
+    if not isinstance(doc.data.get("robot"), dict):
+        raise doc.error("missing the calibrated robot model", "robot")
+    return doc, robot_from_yaml(doc.sub("robot"))
+
+
+def _check_parameters(doc: LocatedYaml, calibration: CalibrationFile, model: RobotModel) -> None:
+    known = model.layout.index
+    identified = set()
+    for i, name in enumerate(calibration.identified):
+        if name not in known:
+            raise doc.error(f"unknown parameter {name!r} for this robot", "identified", i)
+        if name in identified:
+            raise doc.error(f"{name} is listed twice", "identified", i)
+        identified.add(name)
+    for name in calibration.fixed:
+        if name not in known:
+            raise doc.error(f"unknown parameter {name!r} for this robot", "fixed", name)
+        if name in identified:
+            raise doc.error(f"{name} is identified; a parameter is identified or fixed, not both", "fixed", name)
+    for name in calibration.identified:
+        if name not in calibration.std:
+            raise doc.error(f"needs a 1-sigma >= 0 for identified parameter {name}", "std")
+    for name in calibration.std:
+        if name not in identified:
+            raise doc.error(f"{name} is not an identified parameter", "std", name)
