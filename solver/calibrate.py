@@ -204,6 +204,9 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
                qp: str, distance_tol_mm: float | None, loss: str) -> CalibrationResult:
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    if not (np.isfinite(data.q).all() and np.isfinite(data.xyz).all()):
+        # NaN or inf would reach LAPACK (registration's SVD), which may never return on them
+        raise ValueError("the readings hold NaN or infinite values")
     if isinstance(holdout, (int, np.integer)):
         held = holdout_poses(data, int(holdout))
     else:

@@ -25,7 +25,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from solver.errors import InputError
-from solver.fileio import parse_real, read_input_text, write_text_atomic
+from solver.fileio import csv_rows, parse_real, write_text_atomic
 from solver.kinematics import CHAINS, chain_frames
 from solver.model import RobotModel
 from solver.robotfile import load_robot
@@ -206,8 +206,8 @@ def read_targets(path: str | Path, model: RobotModel, with_poses: bool) -> Targe
     joints); degrees and mm. Extra columns are ignored. Joints must lie within ``model``'s limits.
     Every problem raises InputError with file, line and column."""
     path = Path(path)
-    reader = csv.reader(io.StringIO(read_input_text(path)))
-    header = [h.strip() for h in (next(reader, None) or [])]
+    rows = csv_rows(path)
+    header = [h.strip() for h in next(rows, (1, []))[1]]
     joints = [f"q{i + 1}" for i in range(model.n_joints)]
     need = [*(POSE_COLUMNS if with_poses else ()), *joints]
     form = "id,x,y,z,rx,ry,rz,q1..qN" if with_poses else "id,q1..qN"
@@ -225,8 +225,7 @@ def read_targets(path: str | Path, model: RobotModel, with_poses: bool) -> Targe
     id_col = header.index("id") if "id" in header else None
     lo, hi = np.degrees(model.limits[:, 0]), np.degrees(model.limits[:, 1])
     ids, values, lines = [], [], []
-    for row in reader:
-        line = reader.line_num
+    for line, row in rows:
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) < len(header):

@@ -1,34 +1,124 @@
-"""Writing files so that a crash or an error never leaves a half-written one."""
+"""Reading a user's input files within bounds, and writing files so that a crash or an error never
+leaves a half-written one.
+
+Input files are read whole, but only after they are known to be regular files of a sane size: a
+FIFO or a device (``/dev/zero``) would otherwise be read forever, and a huge file would be held in
+memory before a single line is checked.
+"""
 from __future__ import annotations
 
+import csv
+import io
 import math
 import os
+import stat
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import numpy as np
 
 from solver.errors import InputError
 
+# 16 MiB: a measurements row is ~150 characters, so this is ~100,000 readings — 30 times the
+# largest campaign a plan holds (1,000 poses x 3 SMRs) — while the solver's Jacobian of that many
+# readings (~100 MB) still fits beside it in memory.
+MAX_INPUT_BYTES = 16 * 2**20
+# A row is a few numbers (~250 characters for 6 joints); 4,096 leaves room for wide arms and
+# extra columns, and bounds every field before the csv module or a number parser sees it.
+MAX_LINE_CHARS = 4096
 
-def read_input_text(path: str | Path) -> str:
-    """A user's input file as text; a missing or unreadable file is an InputError naming it."""
+
+def read_input_bytes(path: str | Path, limit: int = MAX_INPUT_BYTES) -> bytes:
+    """The bytes of a user's input file. Anything that is not a regular file (FIFO, device,
+    directory) or is larger than ``limit`` bytes is an InputError, raised before reading: the file
+    is opened without blocking and checked on the open descriptor, so it cannot be swapped between
+    the check and the read."""
     try:
-        return Path(path).read_text(encoding="utf-8")
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
     except FileNotFoundError:
         raise InputError(path, "no such file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise InputError(path, f"cannot read: {exc}") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
+    try:
+        info = os.fstat(fd)
+        if not stat.S_ISREG(info.st_mode):
+            raise InputError(path, f"is {_kind(info.st_mode)}, not a regular file")
+        if info.st_size > limit:
+            raise InputError(path, f"is {info.st_size:,} bytes; input files are limited to {limit:,} bytes")
+        with os.fdopen(fd, "rb", closefd=False) as fh:      # buffered: reads until EOF or the limit
+            data = fh.read(limit + 1)
+    except OSError as exc:
+        raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
+    if len(data) > limit:                    # grew while we looked
+        raise InputError(path, f"is over {limit:,} bytes; input files are limited to {limit:,} bytes")
+    return data
 
 
-def parse_real(path: str | Path, line: int, field: str, text: str) -> float:
-    """A finite number from a CSV cell, or an InputError at ``path:line: field``."""
+def _kind(mode: int) -> str:
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISCHR(mode):
+        return "a character device"
+    if stat.S_ISBLK(mode):
+        return "a block device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
+
+
+def read_input_text(path: str | Path, limit: int = MAX_INPUT_BYTES) -> str:
+    """A user's input file as UTF-8 text (``read_input_bytes``); a leading byte-order mark, which
+    spreadsheet programs write, is dropped. Bytes that are not UTF-8 are an InputError at their line."""
+    data = read_input_bytes(path, limit)
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[:exc.start].count(b"\n") + 1
+        raise InputError(path, f"not UTF-8 text (byte 0x{data[exc.start]:02x})", line=line) from None
+
+
+def csv_rows(path: str | Path) -> Iterator[tuple[int, list[str]]]:
+    """(line, fields) of each row of a CSV input file, the header included; ``line`` is the row's
+    last line in the file. Lines longer than MAX_LINE_CHARS and malformed CSV (a NUL byte, a stray
+    quote) are InputErrors at their line."""
+    text = read_input_text(path)
+
+    def lines() -> Iterator[str]:
+        for number, line in enumerate(io.StringIO(text, newline=""), 1):
+            if len(line) > MAX_LINE_CHARS:
+                raise InputError(path, f"line is {len(line):,} characters long; a row may hold at most "
+                                       f"{MAX_LINE_CHARS:,}", line=number)
+            yield line
+
+    reader = csv.reader(lines())
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            raise InputError(path, f"not valid CSV: {exc}", line=reader.line_num) from None
+        yield reader.line_num, row
+
+
+def parse_real(path: str | Path, line: int, field: str, text: str, limit: float | None = None,
+               unit: str = "") -> float:
+    """A finite number from a CSV cell, or an InputError at ``path:line: field``. With ``limit``,
+    a magnitude above it is refused too (``unit`` names the cell's unit in the message)."""
     try:
         value = float(text.strip())
     except ValueError:
         raise InputError(path, f"must be a number, got {text!r}", line=line, field=field) from None
     if not math.isfinite(value):
         raise InputError(path, f"must be finite, got {text.strip()!r}", line=line, field=field)
+    if limit is not None and abs(value) > limit:
+        unit = f" {unit}" if unit else ""
+        raise InputError(path, f"{value:g}{unit} is beyond any real reading (|value| <= {limit:g}{unit})",
+                         line=line, field=field)
     return value
 
 

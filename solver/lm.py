@@ -5,6 +5,11 @@ frame is stepped by composition (``RobotModel.retract``), which keeps the Jacobi
 iterate with no re-parameterisation. Damping follows Nielsen's rule on a Marquardt-scaled system;
 steps are taken in scaled units (1 mm ~ 1 mrad) so the stopping test means the same for every
 parameter.
+
+Every loop is bounded: ``max_iterations`` steps, and at most MAX_REJECTIONS damping increases per
+step (the damping grows by 2, 4, 8, ... per rejection, so 1e30 is reached within about a dozen;
+the bound holds even when a trial's cost is NaN). Non-finite residuals or Jacobians at the start
+are an error rather than a fit, and a trial whose residuals or Jacobian are not finite is rejected.
 """
 from __future__ import annotations
 
@@ -14,6 +19,8 @@ from typing import Callable
 import numpy as np
 
 from solver.model import RobotModel
+
+MAX_REJECTIONS = 64
 
 # residuals (m,) and their Jacobian (m, P) over the model's full parameter vector
 ResidualFn = Callable[[RobotModel], tuple[np.ndarray, np.ndarray]]
@@ -36,6 +43,8 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
     scale = model.parameter_scale()[free]
     n_params = model.layout.size
     r, J = residuals(model)
+    if not (np.isfinite(r).all() and np.isfinite(J).all()):
+        raise ValueError("the residuals or their Jacobian are not finite at the start; nothing to fit")
     cost = float(r @ r)
     mu, nu = None, 2.0
     converged = False
@@ -47,7 +56,7 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
         diag = np.maximum(np.diag(A), 1e-12 * np.diag(A).max())
         if mu is None:
             mu = 1e-6 * diag.max()
-        while True:
+        for _ in range(MAX_REJECTIONS):
             step_s = -np.linalg.solve(A + mu * np.diag(diag), g)
             full = np.zeros(n_params)
             full[free] = step_s * scale
@@ -56,7 +65,7 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
             cost_new = float(r_new @ r_new)
             predicted = -(step_s @ g) - 0.5 * step_s @ A @ step_s   # > 0 for a descent step
             rho = (cost - cost_new) / max(2.0 * predicted, 1e-300)  # cost = |r|^2, model 2x
-            if cost_new < cost:
+            if cost_new < cost and np.isfinite(J_new).all():
                 mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
                 break
@@ -64,6 +73,8 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
             nu *= 2.0
             if np.linalg.norm(step_s) < step_tol or mu > 1e30:
                 return LMResult(model, r, J, cost, it, True)
+        else:
+            return LMResult(model, r, J, cost, it, False)
         small_step = np.linalg.norm(step_s) < step_tol * (1.0 + np.linalg.norm(model.parameter_vector()[free] / scale))
         small_gain = cost - cost_new <= cost_tol * max(cost, 1e-300)
         model, r, J, cost = trial, r_new, J_new, cost_new

@@ -3,6 +3,12 @@
 CSV: one row per SMR reading, ``pose,smr,q1..qN,x,y,z``; smr is 1-based, joints in degrees,
 x y z in mm in the tracker frame. Extra columns are allowed and ignored. In memory joints are
 radians and smr is 0-based, as everywhere inside the solver.
+
+The reader is bounded (``solver.fileio``: regular files only, size and line length limited, a
+UTF-8 byte-order mark accepted) and refuses values no instrument can produce, so that nothing it
+accepts can make the solver overflow or divide by zero: pose ids must fit int64, coordinates lie
+within MAX_COORDINATE_MM, joints within MAX_JOINT_DEG, and two SMRs of one pose at least
+MIN_SMR_SEPARATION_MM apart.
 """
 from __future__ import annotations
 
@@ -14,8 +20,19 @@ from pathlib import Path
 import numpy as np
 
 from solver.errors import InputError
-from solver.fileio import parse_real, read_input_text
-from solver.model import RobotModel
+from solver.fileio import csv_rows, parse_real
+from solver.model import MAX_SMRS, RobotModel
+
+# 1 km: laser trackers measure out to ~80 m, so a coordinate beyond this is a unit or typing error
+# (1.7e308 overflows every square the solver takes).
+MAX_COORDINATE_MM = 1e6
+# 10,000 degrees (~28 turns): more than any arm joint turns; beyond it a reading is in other units
+# (encoder counts, say). A robot's own limits are checked as well when the model is given.
+MAX_JOINT_DEG = 1e4
+POSE_ID_RANGE = (-2**63, 2**63 - 1)     # the pose column is held as int64
+# SMRs are balls about 10 mm across or more, so two centres this close are one SMR read twice
+# (or made-up data); the triangle of such a pose has no orientation.
+MIN_SMR_SEPARATION_MM = 5.0
 
 
 @dataclass(frozen=True)
@@ -71,8 +88,8 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
     """Read and check a measurements CSV. With ``model``, joints must lie within its limits and
     SMR indices within its SMR count. Every problem raises InputError naming file and line."""
     path = Path(path)
-    reader = csv.reader(io.StringIO(read_input_text(path)))
-    header = next(reader, None)
+    rows = csv_rows(path)
+    _, header = next(rows, (1, []))
     if not header:
         raise InputError(path, "empty file; expected a header pose,smr,q1..qN,x,y,z", line=1)
     header = [h.strip() for h in header]
@@ -92,13 +109,14 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
     poses, smrs, qs, xyzs, lines = [], [], [], [], []
     seen: dict[tuple[int, int], int] = {}
     first_q: dict[int, tuple[list[float], int]] = {}
-    for row in reader:
-        line = reader.line_num
+    for line, row in rows:
         if not row or all(not c.strip() for c in row):
             continue
         if len(row) < len(header):
             raise InputError(path, f"{len(row)} values but the header has {len(header)} columns", line=line)
         pose = _integer(path, line, "pose", row[col["pose"]])
+        if not POSE_ID_RANGE[0] <= pose <= POSE_ID_RANGE[1]:
+            raise InputError(path, f"pose id {pose} does not fit a 64-bit integer", line=line, field="pose")
         smr = _integer(path, line, "smr", row[col["smr"]])
         n_smrs = 3 if model is None else model.n_smrs
         if not 1 <= smr <= n_smrs:
@@ -107,7 +125,7 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
             raise InputError(path, f"pose {pose} SMR {smr} is already on line {seen[pose, smr]}",
                              line=line, field="smr")
         seen[pose, smr] = line
-        q = [parse_real(path, line, c, row[col[c]]) for c in joint_cols]
+        q = [parse_real(path, line, c, row[col[c]], MAX_JOINT_DEG, "deg") for c in joint_cols]
         if model is not None:
             for i, value in enumerate(q):
                 lo, hi = np.degrees(model.limits[i])
@@ -118,12 +136,43 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
             raise InputError(path, f"pose {pose} has other joint values than on line {first_q[pose][1]}",
                              line=line, field="q")
         first_q.setdefault(pose, (q, line))
-        xyz = [parse_real(path, line, c, row[col[c]]) for c in "xyz"]
+        xyz = [parse_real(path, line, c, row[col[c]], MAX_COORDINATE_MM, "mm") for c in "xyz"]
         poses.append(pose); smrs.append(smr - 1); qs.append(q); xyzs.append(xyz); lines.append(line)
     if not poses:
         raise InputError(path, "no readings after the header", line=2)
-    return Measurements(np.asarray(poses, dtype=int), np.asarray(smrs, dtype=int),
+    _check_geometry(path, np.asarray(poses), np.asarray(smrs), np.asarray(xyzs, dtype=float),
+                      np.asarray(lines))
+    return Measurements(np.asarray(poses, dtype=np.int64), np.asarray(smrs, dtype=int),
                         np.radians(np.asarray(qs, dtype=float)), np.asarray(xyzs, dtype=float))
+
+
+def _check_geometry(path: Path, pose: np.ndarray, smr: np.ndarray, xyz: np.ndarray, lines: np.ndarray) -> None:
+    """The SMRs of each pose must be MIN_SMR_SEPARATION_MM apart, and three of them must span a
+    triangle (not lie on one line), or the pose has no orientation: InputError at the first line
+    where a pose breaks this."""
+    _, where, row = np.unique(pose, return_index=True, return_inverse=True)
+    table = np.full((where.size, MAX_SMRS, 3), np.nan)
+    table[row, smr] = xyz
+    line_of = np.zeros((where.size, MAX_SMRS), dtype=int)
+    line_of[row, smr] = lines
+    problems = []                                   # (line, message)
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+        gap = np.linalg.norm(table[:, a] - table[:, b], axis=1)
+        for p in np.flatnonzero(gap < MIN_SMR_SEPARATION_MM):       # NaN (a missing SMR) is not below
+            first, second = sorted((a, b), key=lambda k: line_of[p, k])
+            problems.append((line_of[p, second], f"pose {pose[where[p]]}: SMR {second + 1} is {gap[p]:.3g} mm "
+                             f"from SMR {first + 1} (line {line_of[p, first]}); two SMRs are at least "
+                             f"{MIN_SMR_SEPARATION_MM:g} mm apart"))
+    u, v = table[:, 1] - table[:, 0], table[:, 2] - table[:, 0]
+    with np.errstate(invalid="ignore", divide="ignore"):      # missing or coincident SMRs: NaN, not flat
+        sine = np.linalg.norm(np.cross(u, v), axis=1) / (np.linalg.norm(u, axis=1) * np.linalg.norm(v, axis=1))
+        flat = sine < 1e-9
+    for p in np.flatnonzero(flat):
+        problems.append((line_of[p].max(), f"pose {pose[where[p]]}: its three SMRs lie on one line, "
+                                           "so they span no orientation"))
+    if problems:
+        line, message = min(problems)
+        raise InputError(path, message, line=int(line), field="x")
 
 
 def _integer(path: Path, line: int, field: str, text: str) -> int:

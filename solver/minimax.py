@@ -191,7 +191,7 @@ def minimax_sqp(model: RobotModel, data: Measurements, free: np.ndarray,
     C, d = problem.constraint_rows(lin.model)
     stationarity = lam @ lin.grads + mu @ C
     kkt = max(np.abs(stationarity).max() / max(np.abs(lin.grads).max(), 1e-300),
-              abs(1.0 - lam.sum()), float(np.abs(lam * (F - phi)).max() / phi),
+              abs(1.0 - lam.sum()), float(np.abs(lam * (F - phi)).max() / max(phi, 1e-300)),
               float(np.maximum(d, 0).max(initial=0) / max(problem.constraints.tau_mm.max(initial=1.0), 1e-12)))
     active = [i for i in range(k) if F[i] >= phi * (1.0 - 1e-6)]
     return MinimaxResult(model=lin.model, F=F, lam=lam, mu=mu, active=active, kkt_residual=float(kkt),
