@@ -60,7 +60,7 @@ class SolverBlock(SolverReport):
             return handler(data)
         except ValidationError as exc:
             errors = [InitErrorDetails(type=PydanticCustomError(e["type"], e["msg"]),
-                                       loc=e["loc"][1:] if e["loc"][0] in _PARTS and len(e["loc"]) > 1 else e["loc"],
+                                       loc=e["loc"][1:] if len(e["loc"]) > 1 and e["loc"][0] in _PARTS else e["loc"],
                                        input=e["input"]) for e in exc.errors()]
             raise ValidationError.from_exception_data(exc.title, errors) from None
 

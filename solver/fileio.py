@@ -19,8 +19,8 @@ import numpy as np
 
 from solver.errors import InputError
 
-# 16 MiB: a measurements row is ~150 characters, so this is ~100,000 readings — 30 times the
-# largest campaign a plan holds (1,000 poses x 3 SMRs) — while the solver's Jacobian of that many
+# 16 MiB: a measurements row is ~150 characters, so this is ~100,000 readings (33,000 poses of 3
+# SMRs, three times the largest run benchmarked), while the solver's Jacobian of that many
 # readings (~100 MB) still fits beside it in memory.
 MAX_INPUT_BYTES = 16 * 2**20
 # A row is a few numbers (~250 characters for 6 joints); 4,096 leaves room for wide arms and

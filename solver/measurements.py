@@ -140,8 +140,7 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
         poses.append(pose); smrs.append(smr - 1); qs.append(q); xyzs.append(xyz); lines.append(line)
     if not poses:
         raise InputError(path, "no readings after the header", line=2)
-    _check_geometry(path, np.asarray(poses), np.asarray(smrs), np.asarray(xyzs, dtype=float),
-                      np.asarray(lines))
+    _check_geometry(path, np.asarray(poses), np.asarray(smrs), np.asarray(xyzs, dtype=float), np.asarray(lines))
     return Measurements(np.asarray(poses, dtype=np.int64), np.asarray(smrs, dtype=int),
                         np.radians(np.asarray(qs, dtype=float)), np.asarray(xyzs, dtype=float))
 

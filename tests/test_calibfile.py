@@ -154,6 +154,8 @@ BAD = {
     "loss unknown": (lambda t: spoil(t, "loss: huber", "loss: l2"), "loss: l2", "solver.loss", "huber"),
     "weight above one": (lambda t: re.sub(r"weight: .*", "weight: 2.5", t, count=1), "weight: 2.5",
                          "solver.downweighted.1.weight", "1"),
+    "solver not a mapping": (lambda t: spoil(t, "solver:\n", "solver: 3\nsolver_was:\n"), "solver: 3", "solver",
+                             "dictionary"),
     "holdout text": (lambda t: re.sub(r"holdout_poses:\n- (\d+)", r"holdout_poses:\n- first", t), "- first",
                      "holdout_poses.1", "integer"),
 }
