@@ -23,7 +23,7 @@ from solver.errors import InputError
 # SMRs, three times the largest run benchmarked), while the solver's Jacobian of that many
 # readings (~100 MB) still fits beside it in memory.
 MAX_INPUT_BYTES = 16 * 2**20
-# A row is a few numbers (~250 characters for 6 joints); 4,096 leaves room for wide arms and
+# A row is a few numbers (~150 characters for 6 joints); 4,096 leaves room for wide arms and
 # extra columns, and bounds every field before the csv module or a number parser sees it.
 MAX_LINE_CHARS = 4096
 
