@@ -1,159 +1,200 @@
-"""The robot file (DESIGN.md): reading and validating it into a ``RobotModel``, and writing one back.
+"""The robot file (DESIGN.md): its schema, reading and validating it into a ``RobotModel``, and
+writing one back.
 
 Robot files are in millimetres and degrees; the model is in millimetres and radians. This module
 converts at the boundary and nowhere else.
+
+The schema (``RobotFile``, pydantic, strict types of ``solver.schema``) declares every key a robot
+file may carry; anything else is refused, so a typo never silently drops a block:
+
+- ``name``, ``convention`` (dh | mdh), ``joints`` ({a, d, theta, alpha, [beta], limits}), ``smrs``
+  (1 to 3 [x, y, z] in the flange frame), ``base`` ({matrix}: a rigid tracker <- base guess);
+- ``compliance``: the identified compliance of a calibrated model (calibration.yaml's robot);
+- ``compliant_joints`` and ``links`` ({mass, com} per body): the gravity-compliance inputs
+  (``solver.compliance``);
+- ``collision``: the planner's clearance model (``cell.planning.clearance``);
+- ``smr_normals``: the direction each SMR faces, flange frame (default +z);
+- ``sim``: what the simulated world was (truth.yaml of ``cell simulate``), informational.
+
+The optional blocks are kept, as written and validated, in ``RobotModel.extra`` (and written back
+by ``robot_to_dict``); their users read them from there.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from annotated_types import Ge, Len
+from pydantic import field_validator, model_validator
 
 from solver.compliance import Compliance, compliance_for
-from solver.model import ANGLE_KEYS, CONVENTIONS, JOINT_KEYS, MAX_SMRS, RobotModel
+from solver.model import CONVENTIONS, MAX_SMRS, RobotModel
+from solver.schema import (Direction, Finite, Int, NonNegative, Shape, StrictModel, Text, Transform, Vec3, located,
+                           per_joint_type)
 from solver.yamlio import LocatedYaml, load_located
+
+# the clearance model's defaults (cell.planning.clearance); mm
+SMR_RADIUS_MM = 19.05            # a 1.5" SMR
+FLOOR_CLEARANCE_MM = 50.0
+SELF_CLEARANCE_MM = 20.0
+BEAM_CLEARANCE_MM = 10.0
+
+JointNumber = Annotated[Int, Ge(1)]     # joints counted from 1, as people count them
+
+
+class Joint(StrictModel):
+    """One row of the kinematic table: mm and degrees."""
+
+    a: Finite
+    d: Finite
+    theta: Finite
+    alpha: Finite
+    beta: Finite | None = None       # Hayati rotation about y: declares beta a candidate parameter
+    limits: Annotated[tuple[Finite, Finite], Shape("must be [min, max] in degrees")]
+
+    @model_validator(mode="after")
+    def _ordered_limits(self) -> "Joint":
+        lo, hi = self.limits
+        if not lo < hi:
+            raise located(f"min {lo:g} must be below max {hi:g}", "limits")
+        return self
+
+
+class Link(StrictModel):
+    """The body a joint moves, for the gravity-compliance model."""
+
+    mass: NonNegative                # kg
+    com: Vec3 = (0.0, 0.0, 0.0)      # centre of mass, mm, in that link's frame
+
+
+class CalibratedCompliance(StrictModel):
+    """The identified gravity compliance of a calibrated model (``solver.compliance``)."""
+
+    model: Literal["lumped", "masses"]
+    joints: tuple[JointNumber, ...]
+    coefficients: dict[str, Finite] | None = None    # by name (comp.j2, comp.j2.l3.wx, ...); missing: 0
+
+
+class Collision(StrictModel):
+    """The planner's capsule model of the arm (``cell.planning.clearance``); mm."""
+
+    radii_mm: per_joint_type(NonNegative) | None = None    # per body; default: scaled to the arm
+    smr_radius_mm: NonNegative = SMR_RADIUS_MM
+    fixture_radius_mm: NonNegative | None = None           # SMR plate capsule; default: fits the SMRs
+    floor_clearance_mm: NonNegative = FLOOR_CLEARANCE_MM
+    self_clearance_mm: NonNegative = SELF_CLEARANCE_MM
+    beam_clearance_mm: NonNegative = BEAM_CLEARANCE_MM
+    urdf: Text | None = None                               # mesh model, relative to the robot file
+    package_dirs: tuple[Text, ...] = ()                    # where its package:// meshes are
+    srdf: Text | None = None                               # disabled pairs for the mesh model
+
+    def radii(self, n_joints: int) -> np.ndarray | None:
+        """``radii_mm`` as one radius per body (a single value serves all), or None if not given;
+        ValueError if it has neither one value nor one per joint."""
+        if self.radii_mm is None:
+            return None
+        if len(self.radii_mm) not in (1, n_joints):
+            raise ValueError(f"need one radius >= 0 per joint ({n_joints}), or one for all; got {len(self.radii_mm)}")
+        return np.broadcast_to(np.asarray(self.radii_mm, dtype=float), (n_joints,)).copy()
+
+
+class RobotFile(StrictModel):
+    """A robot file as written (mm / deg); ``robot_from_yaml`` turns it into a ``RobotModel``."""
+
+    name: Text | None = None         # default: the file's name
+    convention: Text
+    joints: Annotated[tuple[Joint, ...], Len(1), Shape("must be a non-empty list of joints {a, d, theta, alpha, "
+                                                         "[beta], limits}")]
+    smrs: Annotated[tuple[Vec3, ...], Len(1, MAX_SMRS),
+                    Shape(f"must list 1 to {MAX_SMRS} SMR positions [x, y, z] in mm", item="must be [x, y, z] in mm")]
+    base: Transform | None = None    # tracker <- base, only a guess: nothing needs it
+    compliance: CalibratedCompliance | None = None
+    compliant_joints: tuple[JointNumber, ...] | None = None
+    links: tuple[Link, ...] | None = None
+    collision: Collision | None = None
+    smr_normals: Annotated[tuple[Direction, ...] | None,
+                           Shape("must be a list of [x, y, z] directions, one per SMR (flange frame)",
+                                 item="must be a direction [x, y, z] (flange frame)")] = None
+    sim: dict[str, Any] | None = None    # informational: the simulated world (truth.yaml)
+
+    @field_validator("convention")
+    @classmethod
+    def _known_convention(cls, v: str) -> str:
+        if v not in CONVENTIONS:
+            raise ValueError(f"unknown convention {v!r}; expected one of {', '.join(CONVENTIONS)}")
+        return v
+
+    @model_validator(mode="after")
+    def _counts(self) -> "RobotFile":
+        """What depends on the number of joints and SMRs."""
+        n, k = len(self.joints), len(self.smrs)
+        numbered = [("compliant_joints", i, j) for i, j in enumerate(self.compliant_joints or ())]
+        if self.compliance is not None:
+            numbered += [("compliance", "joints", i, j) for i, j in enumerate(self.compliance.joints)]
+        for *where, j in numbered:
+            if j > n:
+                raise located(f"joint {j} does not exist; the robot has joints 1..{n}", *where)
+        if self.links is not None and len(self.links) != n:
+            raise located(f"must list one {{mass, com}} per joint's body ({n}), got {len(self.links)}", "links")
+        if self.collision is not None:
+            try:
+                self.collision.radii(n)
+            except ValueError as err:
+                raise located(str(err), "collision", "radii_mm") from None
+        if self.smr_normals is not None and len(self.smr_normals) != k:
+            raise located(f"{len(self.smr_normals)} normals for the {k} SMRs", "smr_normals")
+        return self
+
+
+EXTRA_BLOCKS = ("compliant_joints", "links", "collision", "smr_normals", "sim")   # kept in RobotModel.extra
 
 
 def load_robot(path: str | Path) -> RobotModel:
-    """Read and validate a robot file (DESIGN.md schema). Bad content raises InputError."""
+    """Read and validate a robot file. Bad content raises InputError at its line and field."""
     return robot_from_yaml(load_located(path))
 
 
 def robot_from_yaml(doc: LocatedYaml) -> RobotModel:
+    """The robot model of a robot file, or of the ``robot:`` block of a calibration.yaml
+    (``doc.sub("robot")``)."""
     data = doc.data
     if not isinstance(data, dict):
         raise doc.error("a robot file must be a mapping with name, convention, joints, smrs")
-    known = {"name", "convention", "joints", "smrs", "base", "compliance"}
-    name = data.get("name", Path(doc.path).stem)
-    if not isinstance(name, str):
-        raise doc.error("must be a string", "name")
-    convention = data.get("convention")
-    if convention not in CONVENTIONS:
-        raise doc.error(f"unknown convention {convention!r}; expected one of {', '.join(CONVENTIONS)}",
-                        "convention")
-    joints = data.get("joints")
-    if not isinstance(joints, list) or not joints:
-        raise doc.error("must be a non-empty list of joints", "joints")
-    rows: dict[str, list[float]] = {k: [] for k in JOINT_KEYS}
-    has_beta, limits = [], []
-    for i, row in enumerate(joints):
-        if not isinstance(row, dict):
-            raise doc.error("each joint must be a mapping {a, d, theta, alpha, [beta], limits}", "joints", i)
-        unknown = set(row) - set(JOINT_KEYS) - {"limits"}
-        if unknown:
-            key = sorted(map(str, unknown))[0]
-            raise doc.error("unknown key; expected a, d, theta, alpha, beta, limits", "joints", i, key)
-        for key in JOINT_KEYS:
-            if key not in row:
-                if key == "beta":
-                    rows[key].append(0.0)
-                    continue
-                raise doc.error("missing", "joints", i, key)
-            value = _number(doc, row[key], "joints", i, key)
-            rows[key].append(math.radians(value) if key in ANGLE_KEYS else value)
-        has_beta.append("beta" in row)
-        lim = row.get("limits")
-        if (not isinstance(lim, list) or len(lim) != 2):
-            raise doc.error("must be [min, max] in degrees", "joints", i, "limits")
-        lo, hi = (_number(doc, v, "joints", i, "limits", j) for j, v in enumerate(lim))
-        if not lo < hi:
-            raise doc.error(f"min {lo} must be below max {hi}", "joints", i, "limits")
-        limits.append((math.radians(lo), math.radians(hi)))
-    smrs = data.get("smrs")
-    if not isinstance(smrs, list) or not 1 <= len(smrs) <= MAX_SMRS:
-        raise doc.error(f"must list 1 to {MAX_SMRS} SMR positions [x, y, z] in mm", "smrs")
-    smr_xyz = []
-    for k, s in enumerate(smrs):
-        if not isinstance(s, list) or len(s) != 3:
-            raise doc.error("must be [x, y, z] in mm", "smrs", k)
-        smr_xyz.append([_number(doc, v, "smrs", k, j) for j, v in enumerate(s)])
-    base, base_given = np.eye(4), False
-    if data.get("base") is not None:
-        base, base_given = _base_matrix(doc, data["base"]), True
-    n = len(joints)
-    _check_mass_model(doc, data, n)
+    spec = doc.validate(RobotFile)
+    table = np.array([[j.a, j.d, j.theta, j.alpha, 0.0 if j.beta is None else j.beta] for j in spec.joints])
+    a, d, theta, alpha, beta = table.T
     model = RobotModel(
-        name=name, convention=convention,
-        **{k: np.asarray(v, dtype=float) for k, v in rows.items()},
-        has_beta=np.asarray(has_beta, dtype=bool), limits=np.asarray(limits, dtype=float),
-        smrs=np.asarray(smr_xyz, dtype=float), base=base, base_given=base_given,
-        extra={k: v for k, v in data.items() if k not in known},
+        name=spec.name if spec.name is not None else Path(doc.path).stem, convention=spec.convention,
+        a=a, d=d, theta=np.radians(theta), alpha=np.radians(alpha), beta=np.radians(beta),
+        has_beta=np.array([j.beta is not None for j in spec.joints]),
+        limits=np.radians(np.array([j.limits for j in spec.joints], dtype=float)),
+        smrs=np.array(spec.smrs, dtype=float),
+        base=np.eye(4) if spec.base is None else spec.base.array(), base_given=spec.base is not None,
+        extra={key: data[key] for key in EXTRA_BLOCKS if data.get(key) is not None},
     )
-    if data.get("compliance") is not None:
-        model = replace(model, compliance=_compliance_from(doc, data["compliance"], model))
+    if spec.compliance is not None:
+        model = replace(model, compliance=_compliance_from(doc, spec.compliance, model))
     return model
 
 
-def _check_mass_model(doc: LocatedYaml, data: dict, n: int) -> None:
-    """``compliant_joints: [2, 3]`` and ``links: [{mass: kg, com: [x, y, z] mm}]`` (one per body)."""
-    joints = data.get("compliant_joints")
-    if joints is not None:
-        if not isinstance(joints, list) or not all(isinstance(j, int) and 1 <= j <= n for j in joints):
-            raise doc.error(f"must list joint numbers 1..{n}", "compliant_joints")
-    links = data.get("links")
-    if links is None:
-        return
-    if not isinstance(links, list) or len(links) != n:
-        raise doc.error(f"must list one {{mass, com}} per joint's body ({n})", "links")
-    for i, link in enumerate(links):
-        if not isinstance(link, dict) or "mass" not in link:
-            raise doc.error("must be {mass: kg, com: [x, y, z] mm}", "links", i)
-        if _number(doc, link["mass"], "links", i, "mass") < 0:
-            raise doc.error("must be >= 0 kg", "links", i, "mass")
-        com = link.get("com", [0, 0, 0])
-        if not isinstance(com, list) or len(com) != 3:
-            raise doc.error("must be [x, y, z] in mm", "links", i, "com")
-        for j, v in enumerate(com):
-            _number(doc, v, "links", i, "com", j)
-
-
-def _compliance_from(doc: LocatedYaml, block: Any, model: RobotModel) -> Compliance:
-    """The identified compliance of a calibrated model (calibration.yaml's robot block)."""
-    if not isinstance(block, dict) or block.get("model") not in ("lumped", "masses"):
-        raise doc.error("must be {model: lumped|masses, joints: [...], coefficients: {...}}", "compliance")
-    declared = block.get("joints")
-    if not isinstance(declared, list) or not all(isinstance(j, int) and 1 <= j <= model.n_joints for j in declared):
-        raise doc.error(f"must list joint numbers 1..{model.n_joints}", "compliance", "joints")
+def _compliance_from(doc: LocatedYaml, block: CalibratedCompliance, model: RobotModel) -> Compliance:
+    """The identified compliance of a calibrated model: its kind must be the one the file's
+    mass model allows, its coefficients named as that kind names them."""
+    declared = list(block.joints)
     template = compliance_for(replace(model, extra={**model.extra, "compliant_joints": declared}))
-    if template.kind != block["model"]:
-        raise doc.error(f"model {block['model']} needs {'a links mass model' if block['model'] == 'masses' else 'no links'}",
+    if template.kind != block.model:
+        raise doc.error(f"model {block.model} needs {'a links mass model' if block.model == 'masses' else 'no links'}",
                         "compliance", "model")
-    coefficients = block.get("coefficients") or {}
-    if not isinstance(coefficients, dict):
-        raise doc.error("must map coefficient names to values", "compliance", "coefficients")
+    coefficients = block.coefficients or {}
     names = template.names(model.n_joints)
-    unknown = set(coefficients) - set(names)
+    unknown = sorted(set(coefficients) - set(names))
     if unknown:
-        raise doc.error(f"unknown coefficient {sorted(unknown)[0]}", "compliance", "coefficients")
-    values = [_number(doc, coefficients.get(name, 0.0), "compliance", "coefficients", name) for name in names]
-    return template.with_coefficients(np.asarray(values))
-
-
-def _number(doc: LocatedYaml, value: Any, *where: str | int) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise doc.error(f"must be a number, got {value!r}", *where)
-    if not math.isfinite(value):
-        raise doc.error(f"must be finite, got {value!r}", *where)
-    return float(value)
-
-
-def _base_matrix(doc: LocatedYaml, base: Any) -> np.ndarray:
-    if not isinstance(base, dict) or "matrix" not in base:
-        raise doc.error("must be {matrix: 4x4 list of rows, mm}", "base")
-    m = base["matrix"]
-    if not isinstance(m, list) or len(m) != 4 or any(not isinstance(r, list) or len(r) != 4 for r in m):
-        raise doc.error("must be a 4x4 list of rows", "base", "matrix")
-    out = np.array([[_number(doc, v, "base", "matrix", i, j) for j, v in enumerate(r)]
-                    for i, r in enumerate(m)])
-    rot = out[:3, :3]
-    if np.abs(rot.T @ rot - np.eye(3)).max() > 1e-6 or np.linalg.det(rot) < 0 or \
-            np.abs(out[3] - [0, 0, 0, 1]).max() > 1e-12:
-        raise doc.error("is not a rigid transform (rotation must be orthonormal, last row 0 0 0 1)",
-                        "base", "matrix")
-    return out
+        raise doc.error(f"unknown coefficient {unknown[0]!r} for the {block.model} compliance of joints "
+                        f"{', '.join(map(str, declared))}", "compliance", "coefficients", unknown[0])
+    return template.with_coefficients(np.array([coefficients.get(name, 0.0) for name in names], dtype=float))
 
 
 def robot_to_dict(model: RobotModel, include_base: bool | None = None) -> dict[str, Any]:

@@ -21,7 +21,8 @@ many configurations at once (numpy, closed-form segment distances).
 Where the robot file names a mesh model (``collision: {urdf: ...}``) it is checked as well, with
 Pinocchio and coal (``UrdfCollision``), on top of the capsules.
 
-Robot-file block (all keys optional; mm)::
+Robot-file block (all keys optional; mm; the schema and its defaults are
+``solver.robotfile.Collision``)::
 
     collision:
       radii_mm: [120, 110, 90, 80, 70, 60]   # capsule radius of the body each joint moves
@@ -44,11 +45,8 @@ import numpy as np
 
 from solver.kinematics import CHAINS, chain_frames
 from solver.model import RobotModel
+from solver.robotfile import FLOOR_CLEARANCE_MM, Collision
 
-SMR_RADIUS_MM = 19.05            # a 1.5" SMR
-FLOOR_CLEARANCE_MM = 50.0
-SELF_CLEARANCE_MM = 20.0
-BEAM_CLEARANCE_MM = 10.0
 ALWAYS_COLLIDING = 0.95          # pair in collision in this share of random configurations: structural
 STRUCTURE_SAMPLES = 2000         # configurations sampled to find structural pairs (fixed seed)
 STRUCTURE_SEED = 20240601
@@ -63,14 +61,15 @@ _EPS = 1e-12
 
 @dataclass(frozen=True)
 class CollisionSpec:
-    """The robot file's ``collision:`` block with defaults filled in."""
+    """The robot file's ``collision:`` block resolved for one robot: a radius per body, paths
+    made absolute (the defaults are the schema's, ``solver.robotfile.Collision``)."""
 
     radii_mm: np.ndarray              # (n,) capsule radius of body i (moved by joint i); body 0 uses [0]
-    smr_radius_mm: float = SMR_RADIUS_MM
-    fixture_radius_mm: float | None = None
-    floor_clearance_mm: float = FLOOR_CLEARANCE_MM
-    self_clearance_mm: float = SELF_CLEARANCE_MM
-    beam_clearance_mm: float = BEAM_CLEARANCE_MM
+    smr_radius_mm: float
+    fixture_radius_mm: float | None
+    floor_clearance_mm: float
+    self_clearance_mm: float
+    beam_clearance_mm: float
     urdf: Path | None = None
     package_dirs: tuple[str, ...] = ()
     srdf: Path | None = None
@@ -86,41 +85,30 @@ def default_radii(robot: RobotModel) -> np.ndarray:
 
 def collision_spec(robot: RobotModel, robot_dir: str | Path | None = None) -> CollisionSpec:
     """The collision spec of ``robot`` (its file's ``collision:`` block, kept in ``extra``).
-    Relative paths resolve against ``robot_dir`` (the robot file's folder)."""
-    block = robot.extra.get("collision") or {}
-    if not isinstance(block, dict):
-        raise ValueError("collision: must be a mapping (radii_mm, floor_clearance_mm, urdf, ...)")
-    known = {"radii_mm", "smr_radius_mm", "fixture_radius_mm", "floor_clearance_mm",
-             "self_clearance_mm", "beam_clearance_mm", "urdf", "package_dirs", "srdf"}
-    unknown = sorted(set(block) - known)
-    if unknown:
-        raise ValueError(f"collision.{unknown[0]}: unknown key; expected one of {', '.join(sorted(known))}")
-    radii = block.get("radii_mm")
-    if radii is None:
-        radii_arr = default_radii(robot)
-    else:
-        radii_arr = np.broadcast_to(np.asarray(radii, dtype=float), (robot.n_joints,)).copy()
-        if radii_arr.shape != (robot.n_joints,) or (radii_arr < 0).any():
-            raise ValueError(f"collision.radii_mm: need one radius >= 0 per joint ({robot.n_joints})")
+    Relative paths resolve against ``robot_dir`` (the robot file's folder).
+
+    A robot file's block was validated when the file loaded; a block set in code is validated
+    here by the same schema (pydantic's ValidationError is a ValueError)."""
+    block = Collision.model_validate(robot.extra.get("collision") or {})
+    radii = block.radii(robot.n_joints)
     base = Path(robot_dir) if robot_dir is not None else Path(".")
 
-    def path(key: str) -> Path | None:
-        value = block.get(key)
+    def resolve(value: str | None) -> Path | None:
         if value is None:
             return None
         p = Path(value)
         return p if p.is_absolute() else (base / p).resolve()
 
     return CollisionSpec(
-        radii_mm=radii_arr,
-        smr_radius_mm=float(block.get("smr_radius_mm", SMR_RADIUS_MM)),
-        fixture_radius_mm=None if block.get("fixture_radius_mm") is None else float(block["fixture_radius_mm"]),
-        floor_clearance_mm=float(block.get("floor_clearance_mm", FLOOR_CLEARANCE_MM)),
-        self_clearance_mm=float(block.get("self_clearance_mm", SELF_CLEARANCE_MM)),
-        beam_clearance_mm=float(block.get("beam_clearance_mm", BEAM_CLEARANCE_MM)),
-        urdf=path("urdf"),
-        package_dirs=tuple(str((base / d).resolve()) for d in block.get("package_dirs", ())),
-        srdf=path("srdf"),
+        radii_mm=default_radii(robot) if radii is None else radii,
+        smr_radius_mm=block.smr_radius_mm,
+        fixture_radius_mm=block.fixture_radius_mm,
+        floor_clearance_mm=block.floor_clearance_mm,
+        self_clearance_mm=block.self_clearance_mm,
+        beam_clearance_mm=block.beam_clearance_mm,
+        urdf=resolve(block.urdf),
+        package_dirs=tuple(str((base / d).resolve()) for d in block.package_dirs),
+        srdf=resolve(block.srdf),
     )
 
 
