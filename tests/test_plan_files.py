@@ -8,6 +8,7 @@ file that runs (``test_the_test_plan_runs``) and one that is refused is that one
 from __future__ import annotations
 
 import math
+import re
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -228,7 +229,9 @@ def snapshot(root: Path) -> dict[Path, bytes | None]:
 
 
 def expect_refused(capsys: pytest.CaptureFixture[str], argv: list[object], head: str, root: Path) -> str:
-    """``cell argv``: exit 2, one ``error: <head>`` line, nothing created or changed under ``root``."""
+    """``cell argv``: exit 2, one ``error: <head>`` line, nothing created or changed under ``root``.
+    ``head`` is ``file:line: field: ``; the error also names the column, ``file:line:column:``
+    (which column is tests/test_files.py's business)."""
     before = snapshot(root)
     capsys.readouterr()
     code = main([str(a) for a in argv])
@@ -236,7 +239,9 @@ def expect_refused(capsys: pytest.CaptureFixture[str], argv: list[object], head:
     assert code == 2, err
     errors = [row for row in err.splitlines() if row.startswith("error: ")]
     assert len(errors) == 1, err
-    assert errors[0].startswith("error: " + head), f"\n{errors[0]}\nexpected the head: {head}"
+    place, rest = head.split(": ", 1)
+    assert re.match(re.escape("error: " + place) + r":\d+: " + re.escape(rest), errors[0]), \
+        f"\n{errors[0]}\nexpected the head: {place}:<column>: {rest}"
     assert snapshot(root) == before, "a refused plan must not create anything"
     return errors[0][len("error: "):]
 

@@ -32,16 +32,15 @@ from typing import Any
 import numpy as np
 from threadpoolctl import threadpool_limits
 
+from cell.plan import PLAN_FORMAT, smr_normals
 from cell.planning.feasibility import (LIMIT_MARGIN_DEG, VISIBILITY_MARGIN_DEG, feasibility,
                                       feasible_configurations, tracker_facing_robot)
 from cell.planning.tour import order_campaign, sequence_motion_s
-from drivers.motion import MotionModel
-from drivers.sim.robot import DEFAULT_ACCEL_DEG_S2, DEFAULT_SPEED_DEG_S
+from drivers.motion import MotionModel, default_motion
 from solver.calibrate import spread_indices
 from solver.design import ExchangeResult, Observability, d_optimal_exchange, observability_model
 from solver.model import RobotModel
 
-PLAN_FORMAT = "kincell.plan/1"
 MEASURE_S = 1.0                  # tracker time per SMR reading (the simulated tracker's default)
 
 
@@ -67,13 +66,6 @@ class PlannerSettings:
             raise ValueError(f"n {self.n}, holdout {self.holdout}: need n >= 1 and 0 <= holdout < n")
         if self.candidates < self.n:
             raise ValueError(f"candidates {self.candidates} < n {self.n}")
-
-
-def default_motion(n_joints: int) -> MotionModel:
-    """The simulated robot's default speeds and accelerations (``drivers.sim.robot``)."""
-    speed = (DEFAULT_SPEED_DEG_S * n_joints)[:n_joints]
-    accel = (DEFAULT_ACCEL_DEG_S2 * n_joints)[:n_joints]
-    return MotionModel.of(speed, accel)
 
 
 # ------------------------------------------------------------------------------------ planning
@@ -121,7 +113,7 @@ def _plan(robot: RobotModel, tracker_in_base_mm: np.ndarray, settings: PlannerSe
     rng = np.random.default_rng(settings.seed)
     motion = motion or default_motion(robot.n_joints)
     base_guess = tracker_facing_robot(tracker_in_base_mm)
-    normals = default_normals(robot) if normals is None else np.asarray(normals, dtype=float)
+    normals = smr_normals(robot, normals)
     check = feasibility(robot, base_guess, normals, settings.acceptance_deg, settings.visibility_margin_deg,
                         settings.limit_margin_deg, robot_dir)
     # rounding to 0.001 deg must not leave the feasible set: plan with the rounded values
@@ -156,18 +148,6 @@ def _plan(robot: RobotModel, tracker_in_base_mm: np.ndarray, settings: PlannerSe
         estimated_campaign_s=motion_s + n_total * (settings.dwell_s + k * settings.measure_s),
         exchange=exchange, candidates=int(pool.shape[0]), time_s=time.perf_counter() - started,
         stages_s=stages)
-
-
-def default_normals(robot: RobotModel) -> np.ndarray:
-    """SMR normals (k, 3), flange frame: the robot file's ``smr_normals`` if it has them, else
-    flange +z (SMRs on posts pointing out of the flange)."""
-    given = robot.extra.get("smr_normals")
-    if given is None:
-        return np.tile([0.0, 0.0, 1.0], (robot.n_smrs, 1))
-    n = np.asarray(given, dtype=float)
-    if n.shape != (robot.n_smrs, 3):
-        raise ValueError(f"smr_normals: need one [x, y, z] per SMR ({robot.n_smrs})")
-    return n / np.linalg.norm(n, axis=1, keepdims=True)
 
 
 def plan_document(planned: PlannedCampaign, robot_ref: str, name: str | None = None) -> dict[str, Any]:
