@@ -17,6 +17,8 @@ from typing import ClassVar, Sequence
 
 import numpy as np
 
+from solver.schema import StrictModel
+
 
 # ------------------------------------------------------------------------------------ errors
 
@@ -191,6 +193,14 @@ class TrackerDriver(ABC):
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class DriverOptions(StrictModel):
+    """Base of a driver's ``Options``: the keys a cell config's driver section may hold besides
+    ``interface``, typed, with their defaults. The cell config validates its sections against
+    them when it loads (before any campaign exists), and the registry builds the driver as
+    ``cls(context, options)`` with the validated instance. What depends on the robot (one value
+    per joint, node ids per joint) is checked by the driver when it is built."""
 
 
 @dataclass(frozen=True)

@@ -4,14 +4,39 @@ Point-to-point moves are synchronous, as industrial controllers plan them: every
 trapezoidal velocity profile (accelerate, cruise, decelerate) and all joints arrive together, the
 slowest joint setting the duration and the others slowed to match. The simulated robot and the
 simulated CAN drives both use this model, so both take the same time for the same move.
+
+The default speeds and accelerations of the robot drivers (and of the planner's time estimates)
+are defined here, once, with the one rule for turning a config's value into one per joint.
 """
 from __future__ import annotations
 
 import threading
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Protocol, Sequence
 
 import numpy as np
+
+from drivers.base import DriverError
+
+# A calibration campaign moves at reduced speed: ~30 % of an IRB 2600's axis maxima
+# (175, 175, 175, 360, 360, 500 deg/s), accelerations three times that per second.
+DEFAULT_SPEED_DEG_S = (50.0, 50.0, 50.0, 100.0, 100.0, 150.0)
+DEFAULT_ACCEL_DEG_S2 = (150.0, 150.0, 150.0, 300.0, 300.0, 450.0)
+
+
+def per_joint(values: Sequence[float] | None, n: int, name: str, default: Sequence[float]) -> np.ndarray:
+    """One value per joint (n,). A config's values (validated numbers) are one value, broadcast
+    to every joint, or exactly ``n``; without them ``default`` applies, cut to the first ``n``
+    for a shorter arm and padded with its last (wrist) value for a longer one."""
+    if values is None:
+        vals = list(default)
+        return np.asarray((vals + [vals[-1]] * n)[:n], dtype=float)
+    out = np.asarray(values, dtype=float).reshape(-1)
+    if out.size == 1:
+        return np.full(n, out[0])
+    if out.size != n:
+        raise DriverError(f"{name} has {out.size} values, the robot has {n} joints")
+    return out.copy()
 
 
 def trapezoid_time(distance: np.ndarray, speed: np.ndarray, accel: np.ndarray) -> np.ndarray:
@@ -76,6 +101,12 @@ class MotionModel:
                 a = max(a, 4.0 * d / T ** 2)
                 out[i] = (a * T - np.sqrt(max(a * a * T * T - 4.0 * a * d, 0.0))) / 2.0
         return out
+
+
+def default_motion(n_joints: int) -> "MotionModel":
+    """The robot drivers' default speeds and accelerations for an arm of ``n_joints``."""
+    return MotionModel.of(per_joint(None, n_joints, "speed_deg_s", DEFAULT_SPEED_DEG_S),
+                          per_joint(None, n_joints, "accel_deg_s2", DEFAULT_ACCEL_DEG_S2))
 
 
 class Clock(Protocol):

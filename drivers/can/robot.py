@@ -33,25 +33,26 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
-from typing import Any, Callable, Iterator, Sequence
+from typing import Annotated, Any, Callable, Iterator, Sequence
 
 import can
 import canopen
 import numpy as np
+from annotated_types import Ge, Gt, Le
 from canopen.emcy import EmcyError
 from canopen.nmt import NMT_STATES
 from canopen.sdo import SdoAbortedError, SdoCommunicationError
+from pydantic import BeforeValidator, model_validator
 
-from drivers.base import DriverError, JointLimits, RobotDriver, RobotFault, RobotState, RobotStatus
+from drivers.base import DriverError, DriverOptions, JointLimits, RobotDriver, RobotFault, RobotState, RobotStatus
 from drivers.can import cia402
 from drivers.can.cia402 import CW, SW, DriveState, decode_state, describe_error, enable_step
+from drivers.motion import DEFAULT_ACCEL_DEG_S2, DEFAULT_SPEED_DEG_S, MotionModel, per_joint
 from drivers.registry import DriverContext
-from drivers.motion import MotionModel
+from solver.schema import Int, PerJoint, Positive, Text, located
 
 log = logging.getLogger(__name__)
 
-DEFAULT_SPEED_DEG_S = (50.0, 50.0, 50.0, 100.0, 100.0, 150.0)
-DEFAULT_ACCEL_DEG_S2 = (150.0, 150.0, 150.0, 300.0, 300.0, 450.0)
 MASTER_NODE_ID = 0x7F            # this controller's own heartbeat id (watched by the drives)
 NMT_OPERATIONAL = 5
 QUICK_STOP_FACTOR = 2.0          # quick-stop deceleration = this x the joint's acceleration
@@ -128,47 +129,65 @@ class _BusErrorListener(can.Listener):
             time.sleep(BUS_ERROR_THROTTLE_S)     # a dead interface fails every recv() at once
 
 
-def _per_joint(value: Sequence[float] | float | None, default: Sequence[float], n: int,
-               name: str) -> np.ndarray:
-    if value is None:
-        base = list(default)[:n]
-        value = base + [base[-1]] * (n - len(base))
-    out = np.broadcast_to(np.asarray(value, dtype=float), (n,)) if np.ndim(value) == 0 \
-        else np.asarray(value, dtype=float)
-    if out.shape != (n,) or not np.all(np.isfinite(out)) or np.any(out <= 0):
-        raise DriverError(f"{name} must be one positive number or {n} of them, got {value!r}")
-    return out.copy()
+NodeId = Annotated[Int, Ge(1), Le(127)]
+# python-can takes a channel by name (can0, PCAN_USBBUS1) or, for some interfaces, by number
+Channel = Annotated[Text, BeforeValidator(lambda v: str(v) if isinstance(v, int) and not isinstance(v, bool) else v)]
+
+
+class CanRobotOptions(DriverOptions):
+    """The CAN robot's cell-config options (the bus, the drives, the motion limits)."""
+
+    can_interface: Text = "virtual"           # python-can interface: socketcan, pcan, ... (virtual: tests)
+    channel: Channel = "kincell"
+    bitrate: Annotated[Int, Gt(0)] = 1_000_000
+    node_ids: tuple[NodeId, ...] | None = None            # one per joint; default 1..n
+    counts_per_deg: PerJoint | None = None                # default cia402.DEFAULT_COUNTS_PER_DEG
+    speed_deg_s: PerJoint | None = None                   # default drivers.motion.DEFAULT_SPEED_DEG_S
+    accel_deg_s2: PerJoint | None = None                  # default drivers.motion.DEFAULT_ACCEL_DEG_S2
+    heartbeat_timeout_s: Positive = 0.5
+    heartbeat_period_s: Positive | None = None            # default heartbeat_timeout_s / 5
+    eds: Text | None = None                               # default: the bundled cia402_drive.eds
+    sdo_timeout_s: Positive = 0.3
+    master_node_id: NodeId = MASTER_NODE_ID
+    enable_timeout_s: Positive = 2.0
+
+    @model_validator(mode="after")
+    def _consistent(self) -> "CanRobotOptions":
+        ids = self.node_ids or ()
+        for i, node in enumerate(ids):
+            if node in ids[:i]:
+                raise located(f"node id {node} is listed twice", "node_ids", i)
+        if self.master_node_id in ids:
+            raise located(f"{self.master_node_id} is a drive's node id", "master_node_id")
+        if not 0.001 <= self.heartbeat_period < self.heartbeat_timeout_s:
+            raise located(f"{self.heartbeat_period:g} must be in [0.001, heartbeat_timeout_s="
+                          f"{self.heartbeat_timeout_s:g})", "heartbeat_period_s")
+        return self
+
+    @property
+    def heartbeat_period(self) -> float:
+        return self.heartbeat_period_s if self.heartbeat_period_s is not None else self.heartbeat_timeout_s / 5
 
 
 class CanRobot(RobotDriver):
-    """A CiA 402 arm on CAN (profile-position mode, one drive per joint)."""
+    """A CiA 402 arm on CAN (profile-position mode, one drive per joint); options
+    ``CanRobotOptions``."""
 
     interface = "can"
+    Options = CanRobotOptions
 
-    def __init__(self, context: DriverContext, can_interface: str = "virtual",
-                 channel: str = "kincell", bitrate: int = 1_000_000,
-                 node_ids: list[int] | None = None,
-                 counts_per_deg: list[float] | float = cia402.DEFAULT_COUNTS_PER_DEG,
-                 speed_deg_s: list[float] | None = None, accel_deg_s2: list[float] | None = None,
-                 heartbeat_timeout_s: float = 0.5, heartbeat_period_s: float | None = None,
-                 eds: str | None = None, sdo_timeout_s: float = 0.3,
-                 master_node_id: int = MASTER_NODE_ID, enable_timeout_s: float = 2.0) -> None:
+    def __init__(self, context: DriverContext, options: CanRobotOptions | None = None) -> None:
+        options = options or CanRobotOptions()
         n = context.robot.n_joints
-        ids = list(node_ids) if node_ids is not None else list(range(1, n + 1))
-        if len(ids) != n or len(set(ids)) != n or not all(isinstance(i, int) and 1 <= i <= 127
-                                                          for i in ids):
-            raise DriverError(f"node_ids must be {n} distinct integers in 1..127, got {node_ids!r}")
-        if not 1 <= master_node_id <= 127 or master_node_id in ids:
-            raise DriverError(f"master_node_id {master_node_id} must be in 1..127 and not a drive's")
-        cpd = _per_joint(counts_per_deg, [cia402.DEFAULT_COUNTS_PER_DEG], n, "counts_per_deg")
-        speed = _per_joint(speed_deg_s, DEFAULT_SPEED_DEG_S, n, "speed_deg_s")
-        accel = _per_joint(accel_deg_s2, DEFAULT_ACCEL_DEG_S2, n, "accel_deg_s2")
-        if not heartbeat_timeout_s > 0 or not sdo_timeout_s > 0 or not enable_timeout_s > 0:
-            raise DriverError("heartbeat_timeout_s, sdo_timeout_s and enable_timeout_s must be > 0")
-        period = heartbeat_period_s if heartbeat_period_s is not None else heartbeat_timeout_s / 5
-        if not 0.001 <= period < heartbeat_timeout_s:
-            raise DriverError(f"heartbeat_period_s {period:g} must be in [0.001, "
-                              f"heartbeat_timeout_s={heartbeat_timeout_s:g})")
+        ids = list(options.node_ids) if options.node_ids is not None else list(range(1, n + 1))
+        if len(ids) != n:
+            raise DriverError(f"node_ids has {len(ids)} node ids, the robot has {n} joints")
+        if options.master_node_id in ids:
+            raise DriverError(f"master_node_id {options.master_node_id} is one of the drives' node ids {ids}")
+        cpd = per_joint(options.counts_per_deg, n, "counts_per_deg", [cia402.DEFAULT_COUNTS_PER_DEG])
+        speed = per_joint(options.speed_deg_s, n, "speed_deg_s", DEFAULT_SPEED_DEG_S)
+        accel = per_joint(options.accel_deg_s2, n, "accel_deg_s2", DEFAULT_ACCEL_DEG_S2)
+        period = options.heartbeat_period
         limits_deg = [(round(math.degrees(lo), 9), round(math.degrees(hi), 9))
                       for lo, hi in context.robot.limits]
         for i, (lo, hi) in enumerate(limits_deg):
@@ -179,15 +198,15 @@ class CanRobot(RobotDriver):
                                    tuple(hi for _, hi in limits_deg),
                                    tuple(float(v) for v in speed), tuple(float(a) for a in accel))
         self._motion = MotionModel.of(speed, accel, settle_s=0.0)
-        self._eds = Path(eds) if eds is not None else cia402.default_eds()
+        self._eds = Path(options.eds) if options.eds is not None else cia402.default_eds()
         if not self._eds.is_file():
             raise DriverError(f"EDS file {self._eds} not found")
-        self._bus = {"interface": can_interface, "channel": channel, "bitrate": bitrate}
-        self._heartbeat_timeout = float(heartbeat_timeout_s)
-        self._heartbeat_period = float(period)
-        self._sdo_timeout = float(sdo_timeout_s)
-        self._enable_timeout = float(enable_timeout_s)
-        self._master_id = master_node_id
+        self._bus = {"interface": options.can_interface, "channel": options.channel, "bitrate": options.bitrate}
+        self._heartbeat_timeout = options.heartbeat_timeout_s
+        self._heartbeat_period = period
+        self._sdo_timeout = options.sdo_timeout_s
+        self._enable_timeout = options.enable_timeout_s
+        self._master_id = options.master_node_id
         self._joints = [_Joint(i, node_id, float(cpd[i])) for i, node_id in enumerate(ids)]
 
         self._cv = threading.Condition()

@@ -551,12 +551,14 @@ class SimulatedDrives:
 
     @classmethod
     def matching(cls, options: Mapping[str, Any], scene: SimScene, **kwargs: Any) -> "SimulatedDrives":
-        """Drives for a CAN driver built with ``options`` (its DriverSpec options): same
-        channel, node ids, scaling and EDS, so the two cannot disagree."""
-        return cls(scene, node_ids=options.get("node_ids"),
-                   counts_per_deg=options.get("counts_per_deg", cia402.DEFAULT_COUNTS_PER_DEG),
-                   channel=options.get("channel", "kincell"), eds=options.get("eds"),
-                   interface=options.get("can_interface", "virtual"), **kwargs)
+        """Drives for a CAN driver built with ``options`` (its DriverSpec options, read with the
+        driver's own schema and defaults): same channel, node ids, scaling and EDS, so the two
+        cannot disagree."""
+        from drivers.can.robot import CanRobotOptions
+        opts = CanRobotOptions.model_validate(dict(options))
+        cpd = cia402.DEFAULT_COUNTS_PER_DEG if opts.counts_per_deg is None else opts.counts_per_deg
+        return cls(scene, node_ids=opts.node_ids, counts_per_deg=cpd, channel=opts.channel, eds=opts.eds,
+                   interface=opts.can_interface, **kwargs)
 
     # ---- lifecycle
 

@@ -17,54 +17,41 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import Sequence
+from typing import Annotated, Sequence
 
 import numpy as np
+from annotated_types import Ge
 
-from drivers.base import DriverError, JointLimits, RobotDriver, RobotFault, RobotState, RobotStatus
+from drivers.base import DriverError, DriverOptions, JointLimits, RobotDriver, RobotFault, RobotState, RobotStatus
+from drivers.motion import DEFAULT_ACCEL_DEG_S2, DEFAULT_SPEED_DEG_S, MotionModel, per_joint
 from drivers.registry import DriverContext
-from drivers.motion import MotionModel
 from drivers.sim.scene import SimScene
+from solver.schema import Int, NonNegative, PerJoint, Positive
 
-# A calibration campaign moves at reduced speed: ~30 % of an IRB 2600's axis maxima
-# (175, 175, 175, 360, 360, 500 deg/s), accelerations three times that per second.
-DEFAULT_SPEED_DEG_S = (50.0, 50.0, 50.0, 100.0, 100.0, 150.0)
-DEFAULT_ACCEL_DEG_S2 = (150.0, 150.0, 150.0, 300.0, 300.0, 450.0)
+class SimRobotOptions(DriverOptions):
+    """The simulated robot's cell-config options."""
 
-
-def _per_joint(values: Sequence[float], n: int, what: str, default: bool) -> tuple[float, ...]:
-    """``values`` as one positive number per joint.
-
-    A user's list must have one value, broadcast to every joint, or exactly ``n``. The six-axis
-    defaults are cut to the first ``n`` for a shorter arm, and padded with the last (wrist) value
-    for a longer one.
-    """
-    vals = [float(v) for v in values]
-    if default:
-        vals = (vals + [vals[-1]] * n)[:n]
-    elif len(vals) == 1:
-        vals = vals * n
-    elif len(vals) != n:
-        raise DriverError(f"{what} has {len(vals)} values, the robot has {n} joints")
-    if not all(math.isfinite(v) and v > 0 for v in vals):
-        raise DriverError(f"{what} must be positive numbers, got {vals}")
-    return tuple(vals)
+    speed_deg_s: PerJoint | None = None       # default drivers.motion.DEFAULT_SPEED_DEG_S
+    accel_deg_s2: PerJoint | None = None      # default drivers.motion.DEFAULT_ACCEL_DEG_S2
+    counts_per_deg: Positive = 10000.0        # encoder resolution
+    protective_stop_at_move: Annotated[Int, Ge(1)] | None = None   # fault injection, 1-based
+    settle_s: NonNegative = 0.05              # servo settling at the end of each move
 
 
 class SimRobot(RobotDriver):
     """A simulated arm on a ``SimScene``: moves take simulated time, readings are encoder counts.
 
-    Options (from the cell config): ``speed_deg_s`` / ``accel_deg_s2`` per joint,
-    ``counts_per_deg`` encoder resolution, ``protective_stop_at_move`` N to make the N-th move
-    (1-based, counted since construction, so it fires once) end in a protective stop halfway,
-    ``settle_s`` servo settling at the end of each move.
+    Options (``SimRobotOptions``, from the cell config): ``speed_deg_s`` / ``accel_deg_s2`` one
+    value or one per joint, ``counts_per_deg`` encoder resolution, ``protective_stop_at_move`` N
+    to make the N-th move (1-based, counted since construction, so it fires once) end in a
+    protective stop halfway, ``settle_s`` servo settling at the end of each move.
     """
 
     interface = "sim"
+    Options = SimRobotOptions
 
-    def __init__(self, context: DriverContext, speed_deg_s: list[float] | None = None,
-                 accel_deg_s2: list[float] | None = None, counts_per_deg: float = 10000.0,
-                 protective_stop_at_move: int | None = None, settle_s: float = 0.05) -> None:
+    def __init__(self, context: DriverContext, options: SimRobotOptions | None = None) -> None:
+        options = options or SimRobotOptions()
         if context.scene is None:
             raise DriverError("the simulated robot needs a simulated scene (DriverContext.scene)")
         if not isinstance(context.scene, SimScene):
@@ -74,24 +61,16 @@ class SimRobot(RobotDriver):
         if context.scene.world.true.n_joints != n:
             raise DriverError(f"the robot model has {n} joints, the simulated world "
                               f"{context.scene.world.true.n_joints}")
-        if not (math.isfinite(counts_per_deg) and counts_per_deg > 0):
-            raise DriverError(f"counts_per_deg must be > 0, got {counts_per_deg}")
-        if not (math.isfinite(settle_s) and settle_s >= 0):
-            raise DriverError(f"settle_s must be >= 0, got {settle_s}")
-        if protective_stop_at_move is not None and int(protective_stop_at_move) < 1:
-            raise DriverError(f"protective_stop_at_move counts from 1, got {protective_stop_at_move}")
-        speed = (_per_joint(DEFAULT_SPEED_DEG_S, n, "speed_deg_s", True) if speed_deg_s is None
-                 else _per_joint(speed_deg_s, n, "speed_deg_s", False))
-        accel = (_per_joint(DEFAULT_ACCEL_DEG_S2, n, "accel_deg_s2", True) if accel_deg_s2 is None
-                 else _per_joint(accel_deg_s2, n, "accel_deg_s2", False))
+        speed = tuple(per_joint(options.speed_deg_s, n, "speed_deg_s", DEFAULT_SPEED_DEG_S).tolist())
+        accel = tuple(per_joint(options.accel_deg_s2, n, "accel_deg_s2", DEFAULT_ACCEL_DEG_S2).tolist())
         # the file's limits are round degrees; undo the radian round trip (-119.99999999999999)
         lower = tuple(round(math.degrees(v), 9) for v in model.limits[:, 0])
         upper = tuple(round(math.degrees(v), 9) for v in model.limits[:, 1])
         self._limits = JointLimits(lower, upper, speed, accel)
-        self._motion = MotionModel.of(speed, accel, settle_s)
+        self._motion = MotionModel.of(speed, accel, options.settle_s)
         self._scene = context.scene
-        self._counts_per_deg = float(counts_per_deg)
-        self._protective_stop_at = None if protective_stop_at_move is None else int(protective_stop_at_move)
+        self._counts_per_deg = options.counts_per_deg
+        self._protective_stop_at = options.protective_stop_at_move
         self._moves = 0                               # moves started since construction
         self._lock = threading.Lock()                 # guards the state below against stop()
         self._stop = threading.Event()                # set by stop() to cut the current move short

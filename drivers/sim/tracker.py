@@ -22,14 +22,17 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Annotated, Sequence
 
 import numpy as np
+from annotated_types import Ge
 
-from drivers.base import DriverError, TrackerDriver, TrackerFailure, TrackerFailureKind, TrackerReading
+from drivers.base import (DriverError, DriverOptions, TrackerDriver, TrackerFailure, TrackerFailureKind,
+                          TrackerReading)
 from drivers.registry import DriverContext
 from drivers.sim.scene import SimScene
 from solver.kinematics import flange_poses
+from solver.schema import Direction, Fraction, Int, NonNegative, Positive
 
 # Last element of the SeedSequence key of the tracker's own random events, so they never share a
 # stream with the world's noise draws (keyed [seed, pose, smr, attempt]).
@@ -56,23 +59,36 @@ class _Sight:
     incidence_deg: float       # angle between the SMR's normal and the direction to the tracker
 
 
+class SimTrackerOptions(DriverOptions):
+    """The simulated tracker's cell-config options. A simulated cell fills the first three
+    from the plan (``cell.devices``) unless the config sets them."""
+
+    acceptance_deg: NonNegative = 30.0        # of the SMRs
+    smr_normals: tuple[Direction, ...] | None = None   # flange frame, one per SMR; default +z for all
+    max_search_radius_mm: Positive = 50.0     # the widest spiral search
+    measure_s: NonNegative = 1.0
+    search_s_at_max_radius: NonNegative = 4.0
+    beam_break_rate: Fraction = 0.0           # random failures per measurement
+    not_found_rate: Fraction = 0.0
+    disconnect_at_measurement: Annotated[Int, Ge(1)] | None = None   # fault injection, 1-based
+
+
 class SimTracker(TrackerDriver):
     """A simulated laser tracker at the origin of the tracker frame, on a ``SimScene``.
 
-    Options (from the cell config): ``acceptance_deg`` of the SMRs; ``smr_normals`` the flange-frame
-    direction each SMR faces (default +z for all); ``max_search_radius_mm`` the widest spiral
-    search; ``measure_s`` and ``search_s_at_max_radius`` its timing; ``beam_break_rate`` and
-    ``not_found_rate`` random failures per measurement; ``disconnect_at_measurement`` N makes the
-    N-th ``measure`` call (1-based, since construction, fires once) drop the link until ``reset``.
+    Options (``SimTrackerOptions``, from the cell config): ``acceptance_deg`` of the SMRs;
+    ``smr_normals`` the flange-frame direction each SMR faces (default +z for all);
+    ``max_search_radius_mm`` the widest spiral search; ``measure_s`` and
+    ``search_s_at_max_radius`` its timing; ``beam_break_rate`` and ``not_found_rate`` random
+    failures per measurement; ``disconnect_at_measurement`` N makes the N-th ``measure`` call
+    (1-based, since construction, fires once) drop the link until ``reset``.
     """
 
     interface = "sim"
+    Options = SimTrackerOptions
 
-    def __init__(self, context: DriverContext, acceptance_deg: float = 30.0,
-                 smr_normals: list[list[float]] | None = None, max_search_radius_mm: float = 50.0,
-                 measure_s: float = 1.0, search_s_at_max_radius: float = 4.0,
-                 beam_break_rate: float = 0.0, not_found_rate: float = 0.0,
-                 disconnect_at_measurement: int | None = None) -> None:
+    def __init__(self, context: DriverContext, options: SimTrackerOptions | None = None) -> None:
+        options = options or SimTrackerOptions()
         if context.scene is None:
             raise DriverError("the simulated tracker needs a simulated scene (DriverContext.scene)")
         if not isinstance(context.scene, SimScene):
@@ -80,34 +96,19 @@ class SimTracker(TrackerDriver):
         self._scene = context.scene
         self._world = context.scene.world
         n_smrs = self._world.true.n_smrs
-        for name, value in (("acceptance_deg", acceptance_deg),
-                            ("max_search_radius_mm", max_search_radius_mm), ("measure_s", measure_s),
-                            ("search_s_at_max_radius", search_s_at_max_radius)):
-            if not (math.isfinite(value) and value >= 0):
-                raise DriverError(f"{name} must be >= 0, got {value}")
-        if max_search_radius_mm <= 0:
-            raise DriverError("max_search_radius_mm must be > 0")
-        for name, rate in (("beam_break_rate", beam_break_rate), ("not_found_rate", not_found_rate)):
-            if not 0.0 <= rate <= 1.0:
-                raise DriverError(f"{name} must be in [0, 1], got {rate}")
-        if disconnect_at_measurement is not None and int(disconnect_at_measurement) < 1:
-            raise DriverError(f"disconnect_at_measurement counts from 1, got {disconnect_at_measurement}")
-        normals = (np.tile([0.0, 0.0, 1.0], (n_smrs, 1)) if smr_normals is None
-                   else np.asarray(smr_normals, dtype=float))
+        normals = (np.tile([0.0, 0.0, 1.0], (n_smrs, 1)) if options.smr_normals is None
+                   else np.asarray(options.smr_normals, dtype=float))
         if normals.shape != (n_smrs, 3):
-            raise DriverError(f"smr_normals needs one [x, y, z] per SMR ({n_smrs}), "
-                              f"got shape {normals.shape}")
+            raise DriverError(f"smr_normals needs one [x, y, z] per SMR ({n_smrs}), got {normals.shape[0]}")
         length = np.linalg.norm(normals, axis=1)
-        if not np.all(np.isfinite(length) & (length > 0)):
-            raise DriverError("smr_normals must be non-zero vectors")
         self._normals = normals / length[:, None]
-        self._acceptance_deg = float(acceptance_deg)
-        self._max_radius = float(max_search_radius_mm)
-        self._measure_s = float(measure_s)
-        self._search_s = float(search_s_at_max_radius)
-        self._beam_break_rate = float(beam_break_rate)
-        self._not_found_rate = float(not_found_rate)
-        self._disconnect_at = None if disconnect_at_measurement is None else int(disconnect_at_measurement)
+        self._acceptance_deg = options.acceptance_deg
+        self._max_radius = options.max_search_radius_mm
+        self._measure_s = options.measure_s
+        self._search_s = options.search_s_at_max_radius
+        self._beam_break_rate = options.beam_break_rate
+        self._not_found_rate = options.not_found_rate
+        self._disconnect_at = options.disconnect_at_measurement
         self._lock = threading.Lock()
         self._calls = 0                 # measure calls since construction
         self._connected = False
