@@ -3,65 +3,129 @@
 Without ``--config`` the cell runs on the embedded default (``default_config()``, the same as
 ``plans/cells/sim.yaml``): simulated robot and tracker on one simulated world.
 
-Validation uses pydantic: typed models with exact error locations, which ``LocatedYaml`` turns
-into ``file:line: field:`` messages. Driver sections are open: besides ``interface`` every key is
-passed to the driver as a keyword (as python-can passes ``can.Bus(interface=..., **kwargs)``), and
-the driver itself rejects what it does not know.
+Validated with pydantic when it loads, strict as every file schema (``solver.schema``), so a bad
+config is refused (``file:line:column: field: message``, exit 2) before a campaign directory
+exists. A driver section ``{interface: NAME, ...}`` names a driver known to the registry
+(``drivers.registry``: built-ins and entry points) and holds that driver's options, validated
+against the schema the driver declares (its ``Options``); a driver without one has its option
+names checked against its constructor (``drivers.registry.check_options``).
 """
 from __future__ import annotations
 
+import difflib
 from pathlib import Path
-from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
+from typing import Annotated, Any, ClassVar
+
+from annotated_types import Ge
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic.fields import FieldInfo
 
 from cell.record.bus import BusConfig
-from drivers.base import DriverSpec
+from drivers.base import DriverError, DriverSpec
+from drivers.registry import (ROBOT_GROUP, TRACKER_GROUP, UnknownOption, available, check_options, driver_class,
+                              kind, options_model)
+from solver.schema import Finite, Flag, Int, NonNegative, Positive, StrictModel, Text, located
 from solver.yamlio import LocatedYaml, load_located
 
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+NodeId = Annotated[Int, Ge(1)]
 
 
 class DriverConfig(BaseModel):
-    """``{interface: NAME, ...driver keyword options}``."""
+    """``{interface: NAME, ...options}``: a driver by name and its options, validated against the
+    driver's schema (unknown interface, unknown option, wrong type: a located error). Holds the
+    options given, normalised, as its extra fields (``spec()``); defaults stay the driver's."""
 
     model_config = ConfigDict(extra="allow", frozen=True)
-    interface: str
+    group: ClassVar[str]
+    interface: Text
+
+    @field_validator("interface")
+    @classmethod
+    def _known(cls, interface: str) -> str:
+        known = available(cls.group)
+        if interface not in known:
+            near = difflib.get_close_matches(interface, list(known), n=1)
+            hint = f" (did you mean {near[0]}?)" if near else ""
+            raise ValueError(f"unknown {kind(cls.group)} {interface!r}{hint}; available: {', '.join(sorted(known))}")
+        return interface
+
+    @model_validator(mode="before")
+    @classmethod
+    def _options(cls, data: Any) -> Any:
+        """The section with its options validated by the driver's schema and normalised; left
+        as it is when there is no known interface to check them against (reported as such)."""
+        if not isinstance(data, dict) or not isinstance(data.get("interface"), str) \
+                or data["interface"] not in available(cls.group):
+            return data
+        interface = data["interface"]
+        try:
+            driver = driver_class(cls.group, interface)
+        except (DriverError, ImportError, AttributeError) as exc:   # an installed driver that does not load
+            raise located(f"the {kind(cls.group)} {interface!r} cannot be loaded: {exc}", "interface") from None
+        options = {key: value for key, value in data.items() if key != "interface"}
+        try:
+            options = check_options(driver, options)   # a ValidationError is located by pydantic
+        except UnknownOption as exc:
+            raise located(str(exc), exc.key) from None
+        return {"interface": interface, **options}
+
+    @classmethod
+    def located_fields(cls, data: Any) -> dict[str, FieldInfo]:
+        """The keys a section may hold: ``interface`` and the options of the driver it names
+        (for the error messages of ``solver.schema``)."""
+        fields = dict(cls.model_fields)
+        interface = data.get("interface") if isinstance(data, dict) else None
+        if isinstance(interface, str) and interface in available(cls.group):
+            try:
+                model = options_model(driver_class(cls.group, interface))
+            except Exception:         # reported by _options
+                model = None
+            if model is not None:
+                fields.update(model.model_fields)
+        return fields
 
     def spec(self) -> DriverSpec:
         return DriverSpec(self.interface, dict(self.model_extra or {}))
 
 
-class CanDrivesConfig(_Strict):
+class RobotDriverConfig(DriverConfig):
+    group: ClassVar[str] = ROBOT_GROUP
+
+
+class TrackerDriverConfig(DriverConfig):
+    group: ClassVar[str] = TRACKER_GROUP
+
+
+class CanDrivesConfig(StrictModel):
     """Simulated CiA 402 drives behind the CAN robot driver (the stand-in for the real arm)."""
 
-    silent_node_at_move: tuple[int, int] | None = None    # (node id, move number): node drops off
+    silent_node_at_move: tuple[NodeId, Annotated[Int, Ge(1)]] | None = None   # (node id, move number): node drops off
 
 
-class SimulationConfig(_Strict):
+class SimulationConfig(StrictModel):
     """The simulated world the simulated devices share."""
 
-    compliance: bool = False                 # gravity-induced joint deflection (unmodelled)
-    length_sigma_mm: float = Field(0.5, ge=0)
-    angle_sigma_deg: float = Field(0.05, ge=0)
-    tracker_distance_mm: float = Field(3000.0, gt=0)
+    compliance: Flag = False                 # gravity-induced joint deflection (unmodelled)
+    length_sigma_mm: NonNegative = 0.5
+    angle_sigma_deg: NonNegative = 0.05
+    tracker_distance_mm: Positive = 3000.0
     can_drives: CanDrivesConfig | None = None
     # Maintenance, simulated: the true robot moved by {parameter name: mm, or deg for angles}
     # after the world is drawn (e.g. {j2.theta: 0.05} after a motor swap), so `cell recalibrate`
     # can be shown a robot that drifted from its baseline. Names as in docs/solver.md.
-    drift: dict[str, FiniteFloat] = Field(default_factory=dict)
+    drift: dict[str, Finite] = Field(default_factory=dict)
 
 
-class RecorderConfig(_Strict):
-    in_process: bool = True                  # False: a separate `cell record` process records
+class RecorderConfig(StrictModel):
+    in_process: Flag = True                  # False: a separate `cell record` process records
 
 
-class CellConfig(_Strict):
-    cell: str = Field("sim", pattern=r"^[A-Za-z0-9_-]+$")   # the <cell> of the Zenoh keys
-    seed: int = 0                            # the simulated world and its noise
-    time_scale: float = Field(0.0, ge=0)     # simulated devices' clock: 1 real time, 0 no waiting
-    robot: DriverConfig = DriverConfig(interface="sim")
-    tracker: DriverConfig = DriverConfig(interface="sim")
+class CellConfig(StrictModel):
+    cell: Annotated[Text, Field(pattern=r"^[A-Za-z0-9_-]+$")] = "sim"   # the <cell> of the Zenoh keys
+    seed: Annotated[Int, Ge(0)] = 0          # the simulated world and its noise
+    time_scale: NonNegative = 0.0            # simulated devices' clock: 1 real time, 0 no waiting
+    robot: RobotDriverConfig = RobotDriverConfig(interface="sim")
+    tracker: TrackerDriverConfig = TrackerDriverConfig(interface="sim")
     simulation: SimulationConfig = SimulationConfig()
     bus: BusConfig = BusConfig()
     recorder: RecorderConfig = RecorderConfig()
@@ -81,7 +145,7 @@ def config_from_yaml(doc: LocatedYaml) -> CellConfig:
     if doc.data is None:
         return default_config()
     if not isinstance(doc.data, dict):
-        raise doc.error("a cell config must be a mapping")
+        raise doc.error("a cell config must be a mapping (cell, seed, robot, tracker, simulation, ...)")
     return doc.validate(CellConfig)
 
 
