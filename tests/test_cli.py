@@ -79,10 +79,11 @@ def files_under(*roots: Path) -> dict[Path, bytes]:
 
 
 def where(path: Path, line: int | str | None = None, field: str | None = None) -> str:
-    """Regex for the ``file:line: field: `` head of an error (``line`` may be a regex)."""
+    """Regex for the ``file:line: field: `` head of an error (``line`` may be a regex); a YAML
+    file's errors also name the column (``file:line:column:``)."""
     head = re.escape(str(path))
     if line is not None:
-        head += f":{line}"
+        head += rf":(?:{line})(?::\d+)?"
     head += ": "
     if field is not None:
         head += re.escape(field) + ": "
