@@ -24,6 +24,8 @@ from cell.record.bus import BusConfig
 from drivers.base import DriverError, DriverSpec
 from drivers.registry import (ROBOT_GROUP, TRACKER_GROUP, UnknownOption, available, check_options, driver_class,
                               kind, options_model)
+from solver.errors import InputError
+from solver.model import RobotModel
 from solver.schema import Finite, Flag, Int, NonNegative, Positive, StrictModel, Text, located
 from solver.yamlio import LocatedYaml, load_located
 
@@ -154,3 +156,19 @@ def load_config(path: str | Path | None) -> CellConfig:
     if path is None:
         return default_config()
     return config_from_yaml(load_located(path))
+
+
+def check_for_robot(config: CellConfig, robot: RobotModel, path: str | Path | None = None) -> None:
+    """What the drivers' options say about the robot (one value per joint, one node id per joint,
+    one normal per SMR), checked against ``robot`` (the plan's) before any device is opened or
+    campaign created: InputError at the option's line in the config file ``path``."""
+    for section, driver in (("robot", config.robot), ("tracker", config.tracker)):
+        model = options_model(driver_class(driver.group, driver.interface))
+        problem = None if model is None else model.model_validate(driver.model_extra or {}).robot_problem(robot)
+        if problem is None:
+            continue
+        option, message = problem
+        message = f"{message} ({robot.name}, the plan's robot model)"
+        if path is None:
+            raise InputError(None, f"cell config {section}.{option}: {message}")
+        raise load_located(path).error(message, section, option)

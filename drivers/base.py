@@ -13,11 +13,14 @@ from __future__ import annotations
 import enum
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import ClassVar, Sequence
+from typing import TYPE_CHECKING, ClassVar, Sequence
 
 import numpy as np
 
 from solver.schema import StrictModel
+
+if TYPE_CHECKING:
+    from solver.model import RobotModel
 
 
 # ------------------------------------------------------------------------------------ errors
@@ -199,8 +202,16 @@ class DriverOptions(StrictModel):
     """Base of a driver's ``Options``: the keys a cell config's driver section may hold besides
     ``interface``, typed, with their defaults. The cell config validates its sections against
     them when it loads (before any campaign exists), and the registry builds the driver as
-    ``cls(context, options)`` with the validated instance. What depends on the robot (one value
-    per joint, node ids per joint) is checked by the driver when it is built."""
+    ``cls(context, options)`` with the validated instance.
+
+    What depends on the robot (one value per joint, one node id per joint) cannot be checked
+    when the config loads; ``robot_problem`` says it once the robot is known, for the driver's
+    constructor and for ``cell.config.check_for_robot`` (which can run before a campaign
+    exists)."""
+
+    def robot_problem(self, robot: "RobotModel") -> tuple[str, str] | None:
+        """(option, message) for the first option that does not fit ``robot``, or None."""
+        return None
 
 
 @dataclass(frozen=True)

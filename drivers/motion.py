@@ -24,19 +24,26 @@ DEFAULT_SPEED_DEG_S = (50.0, 50.0, 50.0, 100.0, 100.0, 150.0)
 DEFAULT_ACCEL_DEG_S2 = (150.0, 150.0, 150.0, 300.0, 300.0, 450.0)
 
 
+def per_joint_problem(values: Sequence[float] | None, n: int) -> str | None:
+    """Why ``values`` cannot give one value per joint of an ``n``-joint arm, or None: one value
+    serves every joint, otherwise there must be exactly ``n``."""
+    if values is None or len(values) in (1, n):
+        return None
+    return f"has {len(values)} values, the robot has {n} joints"
+
+
 def per_joint(values: Sequence[float] | None, n: int, name: str, default: Sequence[float]) -> np.ndarray:
     """One value per joint (n,). A config's values (validated numbers) are one value, broadcast
-    to every joint, or exactly ``n``; without them ``default`` applies, cut to the first ``n``
-    for a shorter arm and padded with its last (wrist) value for a longer one."""
+    to every joint, or exactly ``n`` (``per_joint_problem``); without them ``default`` applies,
+    cut to the first ``n`` for a shorter arm and padded with its last (wrist) value for a longer
+    one."""
     if values is None:
         vals = list(default)
         return np.asarray((vals + [vals[-1]] * n)[:n], dtype=float)
-    out = np.asarray(values, dtype=float).reshape(-1)
-    if out.size == 1:
-        return np.full(n, out[0])
-    if out.size != n:
-        raise DriverError(f"{name} has {out.size} values, the robot has {n} joints")
-    return out.copy()
+    problem = per_joint_problem(values, n)
+    if problem is not None:
+        raise DriverError(f"{name} {problem}")
+    return np.broadcast_to(np.asarray(values, dtype=float), (n,)).copy()
 
 
 def trapezoid_time(distance: np.ndarray, speed: np.ndarray, accel: np.ndarray) -> np.ndarray:

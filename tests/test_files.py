@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 
 from cell.cli import main
-from cell.config import load_config
+from cell.config import check_for_robot, load_config
 from cell.plan import load_plan
 from cell.planning.planner import default_motion
 from drivers.base import DriverError, DriverSpec
@@ -291,6 +291,29 @@ def test_driver_options_reach_the_driver_validated_and_normalised(tmp_path: Path
     assert robot.limits.speed_deg_s == (40.0,) * 6            # one value, every joint
     for shipped in sorted((REPO / "plans" / "cells").glob("*.yaml")):
         load_config(shipped)
+
+
+@pytest.mark.parametrize("section, field, says", [
+    ("robot: {interface: sim, speed_deg_s: [40, 50]}\n", "robot.speed_deg_s", "has 2 values, the robot has 6 joints"),
+    ("robot: {interface: can, node_ids: [1, 2, 3, 4, 5]}\n", "robot.node_ids", "has 5 node ids"),
+    ("robot: {interface: can, master_node_id: 3}\n", "robot.master_node_id", "default node ids 1..6"),
+    ("tracker: {interface: sim, smr_normals: [[0, 0, 1], [0, 0, 1]]}\n", "tracker.smr_normals",
+     "has 2 normals, the robot has 3 SMRs"),
+])
+def test_options_that_depend_on_the_robot_are_checked_before_anything_opens(section: str, field: str, says: str,
+                                                                            tmp_path: Path) -> None:
+    """The config cannot know the robot; ``check_for_robot`` can, once the plan is loaded, and
+    names the option's line (the driver's constructor says the same)."""
+    path = tmp_path / "cell.yaml"
+    path.write_text(section, encoding="utf-8")
+    config = load_config(path)
+    robot = load_robot(ROBOT)
+    with pytest.raises(InputError) as err:
+        check_for_robot(config, robot, path)
+    option = field.split(".")[1]
+    assert str(err.value).startswith(f"{path}:1:{section.index(option) + 1}: {field}: "), str(err.value)
+    assert says in str(err.value)
+    check_for_robot(load_config(CONFIG), robot, CONFIG)
 
 
 # ------------------------------------------------------------------------ the loader itself

@@ -47,8 +47,9 @@ from pydantic import BeforeValidator, model_validator
 from drivers.base import DriverError, DriverOptions, JointLimits, RobotDriver, RobotFault, RobotState, RobotStatus
 from drivers.can import cia402
 from drivers.can.cia402 import CW, SW, DriveState, decode_state, describe_error, enable_step
-from drivers.motion import DEFAULT_ACCEL_DEG_S2, DEFAULT_SPEED_DEG_S, MotionModel, per_joint
+from drivers.motion import DEFAULT_ACCEL_DEG_S2, DEFAULT_SPEED_DEG_S, MotionModel, per_joint, per_joint_problem
 from drivers.registry import DriverContext
+from solver.model import RobotModel
 from solver.schema import Int, PerJoint, Positive, Text, located
 
 log = logging.getLogger(__name__)
@@ -164,6 +165,24 @@ class CanRobotOptions(DriverOptions):
                           f"{self.heartbeat_timeout_s:g})", "heartbeat_period_s")
         return self
 
+    def robot_problem(self, robot: RobotModel) -> tuple[str, str] | None:
+        n = robot.n_joints
+        for name in ("counts_per_deg", "speed_deg_s", "accel_deg_s2"):
+            problem = per_joint_problem(getattr(self, name), n)
+            if problem is not None:
+                return name, problem
+        if self.node_ids is not None and len(self.node_ids) != n:
+            return "node_ids", f"has {len(self.node_ids)} node ids, the robot has {n} joints"
+        if self.node_ids is None and self.master_node_id <= n:
+            return "master_node_id", f"{self.master_node_id} is one of the drives' default node ids 1..{n}"
+        cpd = per_joint(self.counts_per_deg, n, "counts_per_deg", [cia402.DEFAULT_COUNTS_PER_DEG])
+        reach = np.abs(np.degrees(robot.limits)).max(axis=1) * cpd
+        if (reach > INT32_MAX).any():
+            i = int(np.argmax(reach > INT32_MAX))
+            return "counts_per_deg", (f"{cpd[i]:g} counts/deg overflow the 32-bit target position at joint "
+                                      f"{i + 1}'s limit of {np.abs(np.degrees(robot.limits[i])).max():g} deg")
+        return None
+
     @property
     def heartbeat_period(self) -> float:
         return self.heartbeat_period_s if self.heartbeat_period_s is not None else self.heartbeat_timeout_s / 5
@@ -179,21 +198,16 @@ class CanRobot(RobotDriver):
     def __init__(self, context: DriverContext, options: CanRobotOptions | None = None) -> None:
         options = options or CanRobotOptions()
         n = context.robot.n_joints
+        problem = options.robot_problem(context.robot)
+        if problem is not None:
+            raise DriverError(" ".join(problem))
         ids = list(options.node_ids) if options.node_ids is not None else list(range(1, n + 1))
-        if len(ids) != n:
-            raise DriverError(f"node_ids has {len(ids)} node ids, the robot has {n} joints")
-        if options.master_node_id in ids:
-            raise DriverError(f"master_node_id {options.master_node_id} is one of the drives' node ids {ids}")
         cpd = per_joint(options.counts_per_deg, n, "counts_per_deg", [cia402.DEFAULT_COUNTS_PER_DEG])
         speed = per_joint(options.speed_deg_s, n, "speed_deg_s", DEFAULT_SPEED_DEG_S)
         accel = per_joint(options.accel_deg_s2, n, "accel_deg_s2", DEFAULT_ACCEL_DEG_S2)
         period = options.heartbeat_period
         limits_deg = [(round(math.degrees(lo), 9), round(math.degrees(hi), 9))
                       for lo, hi in context.robot.limits]
-        for i, (lo, hi) in enumerate(limits_deg):
-            if max(abs(lo), abs(hi)) * cpd[i] > INT32_MAX:
-                raise DriverError(f"joint {i + 1}: limits {lo:g}..{hi:g} deg at {cpd[i]:g} "
-                                  "counts/deg overflow the 32-bit target position")
         self._limits = JointLimits(tuple(lo for lo, _ in limits_deg),
                                    tuple(hi for _, hi in limits_deg),
                                    tuple(float(v) for v in speed), tuple(float(a) for a in accel))

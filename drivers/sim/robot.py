@@ -23,9 +23,10 @@ import numpy as np
 from annotated_types import Ge
 
 from drivers.base import DriverError, DriverOptions, JointLimits, RobotDriver, RobotFault, RobotState, RobotStatus
-from drivers.motion import DEFAULT_ACCEL_DEG_S2, DEFAULT_SPEED_DEG_S, MotionModel, per_joint
+from drivers.motion import DEFAULT_ACCEL_DEG_S2, DEFAULT_SPEED_DEG_S, MotionModel, per_joint, per_joint_problem
 from drivers.registry import DriverContext
 from drivers.sim.scene import SimScene
+from solver.model import RobotModel
 from solver.schema import Int, NonNegative, PerJoint, Positive
 
 class SimRobotOptions(DriverOptions):
@@ -36,6 +37,13 @@ class SimRobotOptions(DriverOptions):
     counts_per_deg: Positive = 10000.0        # encoder resolution
     protective_stop_at_move: Annotated[Int, Ge(1)] | None = None   # fault injection, 1-based
     settle_s: NonNegative = 0.05              # servo settling at the end of each move
+
+    def robot_problem(self, robot: RobotModel) -> tuple[str, str] | None:
+        for name in ("speed_deg_s", "accel_deg_s2"):
+            problem = per_joint_problem(getattr(self, name), robot.n_joints)
+            if problem is not None:
+                return name, problem
+        return None
 
 
 class SimRobot(RobotDriver):

@@ -32,6 +32,7 @@ from drivers.base import (DriverError, DriverOptions, TrackerDriver, TrackerFail
 from drivers.registry import DriverContext
 from drivers.sim.scene import SimScene
 from solver.kinematics import flange_poses
+from solver.model import RobotModel
 from solver.schema import Direction, Fraction, Int, NonNegative, Positive
 
 # Last element of the SeedSequence key of the tracker's own random events, so they never share a
@@ -72,6 +73,11 @@ class SimTrackerOptions(DriverOptions):
     not_found_rate: Fraction = 0.0
     disconnect_at_measurement: Annotated[Int, Ge(1)] | None = None   # fault injection, 1-based
 
+    def robot_problem(self, robot: RobotModel) -> tuple[str, str] | None:
+        if self.smr_normals is not None and len(self.smr_normals) != robot.n_smrs:
+            return "smr_normals", f"has {len(self.smr_normals)} normals, the robot has {robot.n_smrs} SMRs"
+        return None
+
 
 class SimTracker(TrackerDriver):
     """A simulated laser tracker at the origin of the tracker frame, on a ``SimScene``.
@@ -95,11 +101,11 @@ class SimTracker(TrackerDriver):
             raise DriverError(f"DriverContext.scene must be a SimScene, got {type(context.scene).__name__}")
         self._scene = context.scene
         self._world = context.scene.world
-        n_smrs = self._world.true.n_smrs
-        normals = (np.tile([0.0, 0.0, 1.0], (n_smrs, 1)) if options.smr_normals is None
+        problem = options.robot_problem(self._world.true)
+        if problem is not None:
+            raise DriverError(" ".join(problem))
+        normals = (np.tile([0.0, 0.0, 1.0], (self._world.true.n_smrs, 1)) if options.smr_normals is None
                    else np.asarray(options.smr_normals, dtype=float))
-        if normals.shape != (n_smrs, 3):
-            raise DriverError(f"smr_normals needs one [x, y, z] per SMR ({n_smrs}), got {normals.shape[0]}")
         length = np.linalg.norm(normals, axis=1)
         self._normals = normals / length[:, None]
         self._acceptance_deg = options.acceptance_deg
