@@ -200,6 +200,8 @@ def _describe(doc: LocatedYaml, model: type[BaseModel], error: dict) -> tuple[st
         near = difflib.get_close_matches(str(loc[-1]), allowed, n=1)
         hint = f" (did you mean {near[0]}?)" if near else ""
         return f"unknown key{hint}; expected one of {', '.join(allowed)}" if allowed else "unknown key", loc
+    if kind == "missing" and len(trail) >= 2 and isinstance(loc[-1], int) and trail[-2].inner_length:
+        return f"must have {trail[-2].inner_length} items, got {_got(_at(doc.data, loc[:-1]))}", loc[:-1]
     if kind == "missing":
         hint = step.description if step is not None else None
         return "missing" + (f"; required: {hint}" if hint else ""), loc
@@ -281,6 +283,7 @@ class _Step:
     description: str | None               # the field's description (its hint)
     shape: Shape | None                   # the field's or list's Shape marker
     inner_fields: tuple[str, ...] | None  # the keys of the mapping the element itself holds
+    inner_length: int | None = None       # the length of the fixed-length list the element is
 
 
 def _trail(model: type[BaseModel], loc: Where, data: Any) -> list[_Step]:
@@ -306,8 +309,10 @@ def _trail(model: type[BaseModel], loc: Where, data: Any) -> list[_Step]:
         inner, inner_meta = _unwrap(nxt) if nxt is not None else (None, [])
         shape = next((m for m in metadata + inner_meta if isinstance(m, Shape)), None)
         inner_fields = _fields_of(inner, value)
+        args = typing.get_args(inner) if typing.get_origin(inner) is tuple else ()
         steps.append(_Step(tuple(fields) if fields is not None else None, description, shape,
-                           tuple(inner_fields) if inner_fields is not None else None))
+                           tuple(inner_fields) if inner_fields is not None else None,
+                           len(args) if args and Ellipsis not in args else None))
         current = nxt
         if current is None:
             steps += [_Step(None, None, None, None)] * (len(loc) - len(steps))
