@@ -118,6 +118,8 @@ def load_located(path: str | Path, text: str | bytes | None = None) -> LocatedYa
     """Read, check and parse the YAML file at ``path`` (or ``text`` said to come from it). An
     empty document loads as ``None``; everything in the module docstring is refused."""
     raw = _read(Path(path)) if text is None else text.encode("utf-8") if isinstance(text, str) else text
+    if len(raw) > MAX_BYTES:
+        raise _too_big(Path(path), len(raw))
     decoded = _decode(path, raw)
     node = _compose(path, decoded)
     if node is None:
