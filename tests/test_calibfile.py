@@ -145,19 +145,19 @@ BAD = {
     "metrics without calibrated": (lambda t: spoil(t, "  calibrated:\n", "  fitted:\n"), "metrics:", "metrics",
                                    "calibrated"),
     "metric a bool": (lambda t: spoil(t, "  calibrated:\n    n_poses: 36", "  calibrated:\n    n_poses: true"),
-                      "n_poses: true", "metrics.calibrated.n_poses", "integer"),
+                      "n_poses: true", "metrics.calibrated.n_poses", "whole number"),
     "kkt a word": (lambda t: re.sub(r"kkt_residual: .*", "kkt_residual: tiny", t), "kkt_residual: tiny",
                    "solver.kkt_residual", "number"),
-    "minimax key missing": (lambda t: re.sub(r"  qp_solver: .*\n", "", t), "solver:", "solver.qp_solver", "required"),
+    "minimax key missing": (lambda t: re.sub(r"  qp_solver: .*\n", "", t), "solver:", "solver.qp_solver", "missing"),
     "converged a word": (lambda t: spoil(t, "converged: ", "converged: 'yes' #"), "converged: 'yes'",
-                         "solver.converged", "boolean"),
+                         "solver.converged", "true or false"),
     "loss unknown": (lambda t: spoil(t, "loss: huber", "loss: l2"), "loss: l2", "solver.loss", "huber"),
     "weight above one": (lambda t: re.sub(r"weight: .*", "weight: 2.5", t, count=1), "weight: 2.5",
                          "solver.downweighted.1.weight", "1"),
     "solver not a mapping": (lambda t: spoil(t, "solver:\n", "solver: 3\nsolver_was:\n"), "solver: 3", "solver",
-                             "dictionary"),
+                             "mapping"),
     "holdout text": (lambda t: re.sub(r"holdout_poses:\n- (\d+)", r"holdout_poses:\n- first", t), "- first",
-                     "holdout_poses.1", "integer"),
+                     "holdout_poses.1", "whole number"),
 }
 
 
@@ -191,7 +191,7 @@ def test_predict_needs_only_format_and_robot(written, tmp_path: Path) -> None:
     path.write_text(yaml.safe_dump({"format": FORMAT, "method": "by hand", "robot": doc["robot"]}), encoding="utf-8")
     assert np.array_equal(load_calibrated_model(path).parameter_vector(),
                           load_calibrated_model(written["minimax"]).parameter_vector())
-    with pytest.raises(InputError, match="method"):
+    with pytest.raises(InputError, match="missing"):      # identified, std, metrics, solver, ...
         load_calibration(path)
 
 
@@ -202,7 +202,7 @@ def test_bad_baseline_exits_2_before_anything_exists(written, tmp_path: Path, ca
     campaign = tmp_path / "never"
     assert main(["recalibrate", "--plan", str(PLAN), "--baseline", str(bad), "--campaign", str(campaign)]) == 2
     err = capfd.readouterr().err
-    assert f"{bad}:{line_of(bad.read_text(), 'kkt_residual:')}: solver.kkt_residual: " in err, err
+    assert re.search(rf"{re.escape(str(bad))}:{line_of(bad.read_text(), 'kkt_residual:')}(:\d+)?: solver\.kkt_residual: ", err), err
     assert not campaign.exists()
 
 
