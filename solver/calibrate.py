@@ -19,15 +19,13 @@ from solver.compliance import compliance_for
 from solver.identifiability import FixedParameter, Identifiability, analyse
 from solver.robust import RobustFit, robust_fit
 from solver.measurements import Measurements
+from solver.methods import METHODS, MODELS
 from solver.metrics import Metrics, evaluate
 from solver.minimax import DistanceConstraints, minimax_sqp
 from solver.model import RobotModel
 from solver.objectives import point_residuals, pose_residuals
 from solver.registration import locate_smrs, register
 from solver.uncertainty import covariance
-
-METHODS: tuple[str, ...] = ("sum", "single-1", "single-2", "single-3", "pose", "minimax")
-MODELS: tuple[str, ...] = ("geometric", "compliance")
 
 
 @dataclass(frozen=True)

@@ -24,6 +24,8 @@ import osqp
 import scipy.linalg
 import scipy.sparse as sp
 
+from solver.methods import QP_SOLVER_NAMES
+
 
 @dataclass(frozen=True)
 class MinimaxQP:
@@ -157,6 +159,6 @@ def solve_primal_dual(qp: MinimaxQP, tol: float = 1e-13, max_iterations: int = 1
                       solved=kkt_residual(qp, sol) < 1e-6 * max(1.0, np.abs(qp.b).max(initial=0)))
 
 
-# name -> factory of a QP solver for one SQP run (a callable MinimaxQP -> QPSolution)
-QP_SOLVERS: dict[str, Callable[[], Callable[[MinimaxQP], QPSolution]]] = {
-    "osqp": OsqpSolver, "primal-dual": lambda: solve_primal_dual}
+# name (QP_SOLVER_NAMES, in order) -> factory of a QP solver for one SQP run (MinimaxQP -> QPSolution)
+QP_SOLVERS: dict[str, Callable[[], Callable[[MinimaxQP], QPSolution]]] = dict(
+    zip(QP_SOLVER_NAMES, (OsqpSolver, lambda: solve_primal_dual), strict=True))

@@ -16,9 +16,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from solver.lm import LMResult, ResidualFn, levenberg_marquardt
+from solver.methods import LOSSES
 from solver.model import RobotModel
 
-LOSSES: tuple[str, ...] = ("linear", "huber", "cauchy")
 HUBER_K = 3.0
 CAUCHY_C = 3.0
 CHI3_MEDIAN = 1.5382       # median of |x| for x ~ N(0, I_3): converts a median norm to a sigma

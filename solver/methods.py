@@ -1,0 +1,12 @@
+"""The names the command line offers as choices, with no dependency: ``cell --help`` and
+``cell ctl`` build their parsers from these without importing numpy, scipy or the solver.
+
+Each name is defined here once; the modules that implement them import the names from here
+(``solver.calibrate``: methods and models, ``solver.robust``: losses, ``solver.qp``: QP solvers).
+"""
+from __future__ import annotations
+
+METHODS: tuple[str, ...] = ("sum", "single-1", "single-2", "single-3", "pose", "minimax")
+MODELS: tuple[str, ...] = ("geometric", "compliance")
+LOSSES: tuple[str, ...] = ("linear", "huber", "cauchy")
+QP_SOLVER_NAMES: tuple[str, ...] = ("osqp", "primal-dual")
