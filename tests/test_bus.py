@@ -33,8 +33,11 @@ from cell.record.bus import (
     BusConfig,
     BusError,
     BusTimeout,
+    BusUnreachable,
+    RequestRefused,
     TlsConfig,
     acl_config,
+    in_callback,
     is_loopback_endpoint,
     zenoh_config,
 )
@@ -520,3 +523,92 @@ def test_acl_never_has_a_wildcard_subject() -> None:
     assert all(set(p["rules"]) <= rule_ids for p in acl["policies"])
     driver = next(r for r in acl["rules"] if r["id"] == "driver-robotd")
     assert driver["key_exprs"] == ["kincell/sim/robot/**"]
+
+
+# ---------------------------------------------------------------------------------------------
+# (e) the one JSON codec, callbacks, refusals, Zenoh's own log
+
+
+def test_bus_and_segments_share_one_json_encoding(router: tuple[Bus, str], tmp_path: Path) -> None:
+    """numpy values go out as plain JSON on the bus exactly as a segment stores them; NaN is
+    refused by both, before anything is sent or written."""
+    import numpy as np
+    from cell.record.codec import encode_json
+    from cell.record.segments import SegmentWriter, read_segment
+    _, endpoint = router
+    message = {"pose": np.int64(7), "xyz_mm": np.array([1.5, -2.0, 3.25]), "ok": np.bool_(True), "x": "é"}
+    assert encode_json(message) == b'{"pose":7,"xyz_mm":[1.5,-2.0,3.25],"ok":true,"x":"\\u00e9"}'
+    with client(endpoint) as a, client(endpoint) as b:
+        inbox = Inbox()
+        a.subscribe("robot/**", inbox)
+        assert publish_until(b, "robot/joints", message, lambda: bool(inbox.items))
+        with pytest.raises(ValueError, match="not valid JSON"):
+            b.publish("robot/joints", {"q": [float("nan")]})
+    writer = SegmentWriter(tmp_path / "0001.mcap", flush_interval_s=None)
+    writer.write("robot/joints", message, 1, schema_name="kincell.Any", schema={"type": "object"})
+    with pytest.raises(ValueError, match="not valid JSON"):
+        writer.write("robot/joints", {"q": [np.float64("inf")]}, 2)
+    writer.close()
+    stored = [m.message for m in read_segment(tmp_path / "0001.mcap").messages]
+    assert stored == [inbox.items[0][1]] == [{"pose": 7, "xyz_mm": [1.5, -2.0, 3.25], "ok": True, "x": "é"}]
+
+
+def test_callbacks_know_they_run_on_a_bus_thread(router: tuple[Bus, str]) -> None:
+    bus, _ = router
+    seen: list[bool] = []
+    bus.subscribe("robot/**", lambda key, message: seen.append(in_callback()))
+    bus.serve("cmd/status", lambda request: {"in_callback": in_callback()})
+    assert publish_until(bus, "robot/joints", {"q": 1}, lambda: bool(seen))
+    assert seen[0] is True and not in_callback()
+    assert bus.request("cmd/status") == {"in_callback": True}
+
+
+def test_a_refusal_is_one_log_line_and_a_fault_keeps_its_traceback(
+        router: tuple[Bus, str], caplog: pytest.LogCaptureFixture) -> None:
+    _, endpoint = router
+
+    def refuse(request: dict[str, Any] | None) -> dict[str, Any]:
+        raise RequestRefused("no campaign is running")
+
+    def fault(request: dict[str, Any] | None) -> dict[str, Any]:
+        raise KeyError("bug")
+
+    with client(endpoint) as daemon, client(endpoint) as ctl:
+        daemon.serve("cmd/pause", refuse)
+        daemon.serve("cmd/abort", fault)
+        assert wait_for(lambda: "no campaign" in _reply_error(ctl, "cmd/pause"))
+        assert "bug" in _reply_error(ctl, "cmd/abort")
+    refused = [r for r in caplog.records if "refused" in r.getMessage()]
+    assert refused and all(r.exc_info is None and "\n" not in r.getMessage() for r in refused)
+    assert refused[0].getMessage() == f"refused kincell/{CELL}/cmd/pause: no campaign is running"
+    faults = [r for r in caplog.records if "failed" in r.getMessage() and "cmd/abort" in r.getMessage()]
+    assert faults and faults[0].exc_info is not None
+
+
+def _reply_error(bus: Bus, suffix: str) -> str:
+    try:
+        bus.request(suffix, timeout_s=0.5)
+    except BusError as err:
+        return str(err)
+    return ""
+
+
+def test_unreachable_peer_is_named_without_zenoh_source_paths() -> None:
+    with pytest.raises(BusUnreachable) as err:
+        Bus(CELL, BusConfig(mode="client", connect=(f"tcp/127.0.0.1:{free_port()}",)))
+    assert "Unable to connect" in str(err.value) and ".rs" not in str(err.value)
+
+
+ZENOH_SESSION = "from cell.record.bus import Bus; Bus('t').close()"
+
+
+@pytest.mark.parametrize("rust_log", [None, "info"])
+def test_zenoh_logs_only_when_rust_log_asks(rust_log: str | None) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "RUST_LOG"} | ({"RUST_LOG": rust_log} if rust_log else {})
+    proc = subprocess.run([sys.executable, "-c", ZENOH_SESSION], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    if rust_log:                                   # Zenoh's tracing writes to standard output
+        assert "zenoh" in proc.stdout + proc.stderr and "INFO" in proc.stdout + proc.stderr
+    else:
+        assert proc.stdout == proc.stderr == ""

@@ -26,14 +26,18 @@ from __future__ import annotations
 import ipaddress
 import json
 import logging
+import os
 import re
 import threading
+from contextlib import contextmanager
+from functools import cache
 from pathlib import Path
-from typing import Any, Callable, Literal
+from typing import Any, Callable, Iterator, Literal
 
 import zenoh
 from pydantic import BaseModel, ConfigDict, field_validator, model_validator
 
+from cell.record.codec import decode_object, encode_json
 from solver.errors import InputError
 
 KEY_ROOT = "kincell"
@@ -49,12 +53,24 @@ READ_MESSAGES = ("declare_subscriber", "query", "declare_liveliness_subscriber",
                  "liveliness_query")
 WRITE_MESSAGES = ("put", "delete", "declare_queryable", "reply", "liveliness_token")
 EXPOSED = "exposed beyond loopback without authentication"
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"     # the daemon's, when its config names no endpoint
+_ZENOH_SOURCE = re.compile(r"\s+at \S+\.rs:\d+\.?\s*$")   # Zenoh's errors end with a Rust source path
 
 _log = logging.getLogger(__name__)
 
 
 class BusError(Exception):
     """The bus failed: session not opened, error reply, undeliverable message."""
+
+
+class RequestRefused(Exception):
+    """A ``Bus.serve`` handler's refusal (wrong state, bad request): the requester gets the
+    message as an error reply, the server's log one warning line without traceback."""
+
+
+class BusUnreachable(BusError):
+    """The session could not open: no peer to connect to, a listen address taken, refused
+    credentials."""
 
 
 class BusTimeout(BusError):
@@ -293,15 +309,58 @@ def zenoh_config(cfg: BusConfig, cell: str) -> zenoh.Config:
     return conf
 
 
-def _encode(message: Any) -> bytes:
-    return json.dumps(message, separators=(",", ":"), allow_nan=False).encode()
+def daemon_bus_config(cfg: BusConfig) -> BusConfig:
+    """The daemon's bus: the config's, or a loopback listener when it names no endpoint."""
+    if cfg.listen or cfg.connect:
+        return cfg
+    return cfg.model_copy(update={"listen": (DEFAULT_ENDPOINT,)})
+
+
+def ctl_bus_config(cfg: BusConfig) -> BusConfig:
+    """``cell ctl``'s bus: the config's credentials, connecting to the daemon's endpoint."""
+    if cfg.connect:
+        return cfg
+    listen = cfg.listen or (DEFAULT_ENDPOINT,)
+    return cfg.model_copy(update={"mode": "client", "connect": listen, "listen": (), "users_file": None,
+                                  "acl": None, "tls": None})
+
+
+@cache
+def init_zenoh_log() -> bool:
+    """Zenoh's own (Rust) log, when ``RUST_LOG`` asks for it (e.g. ``RUST_LOG=zenoh=debug``);
+    silent otherwise. Zenoh's tracing writes to standard output, so it is for debugging, not
+    for ``cell ctl`` piped into a JSON reader. Once per process, before the first session."""
+    if not os.environ.get("RUST_LOG"):
+        return False
+    zenoh.init_log_from_env_or("error")
+    return True
+
+
+def zenoh_reason(err: Exception) -> str:
+    """A Zenoh error's message without the Rust source location it ends with."""
+    return _ZENOH_SOURCE.sub("", str(err)).rstrip("! ") or type(err).__name__
 
 
 def _decode_object(payload: zenoh.ZBytes) -> dict[str, Any]:
-    message = json.loads(payload.to_bytes())
-    if not isinstance(message, dict):
-        raise ValueError(f"expected a JSON object, got {type(message).__name__}")
-    return message
+    return decode_object(payload.to_bytes())
+
+
+_callback = threading.local()        # depth of Bus callbacks running on this thread
+
+
+def in_callback() -> bool:
+    """Whether this thread is running one of a ``Bus``'s callbacks (a Zenoh thread): code that
+    could block there, or publish and wait on itself, hands its work to another thread."""
+    return getattr(_callback, "depth", 0) > 0
+
+
+@contextmanager
+def _running_callback() -> Iterator[None]:
+    _callback.depth = getattr(_callback, "depth", 0) + 1
+    try:
+        yield
+    finally:
+        _callback.depth -= 1
 
 
 def _error_text(payload: zenoh.ZBytes) -> str:
@@ -328,10 +387,11 @@ class Bus:
             raise ValueError(f"cell {cell!r}: letters, digits, '_' and '-' only")
         self.prefix = f"{KEY_ROOT}/{cell}"
         conf = zenoh_config(cfg or BusConfig(), cell)
+        init_zenoh_log()
         try:
             self._session = zenoh.open(conf)
         except zenoh.ZError as exc:
-            raise BusError(f"cannot join the Zenoh bus of cell {cell!r}: {exc}") from None
+            raise BusUnreachable(f"cannot join the Zenoh bus of cell {cell!r}: {zenoh_reason(exc)}") from None
         self._lock = threading.Lock()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list[Any] = []      # subscribers, queryables, tokens: alive until close
@@ -384,7 +444,7 @@ class Bus:
         what must not be lost is acknowledged by its consumer, not assumed.
         """
         key = self.key(suffix)
-        payload = _encode(message)
+        payload = encode_json(message)
         with self._lock:
             if self._closed:
                 raise BusError("the bus is closed")
@@ -397,7 +457,7 @@ class Bus:
         try:
             publisher.put(payload)
         except zenoh.ZError as exc:
-            raise BusError(f"publish on {key}: {exc}") from None
+            raise BusError(f"publish on {key}: {zenoh_reason(exc)}") from None
 
     def subscribe(self, pattern: str,
                   callback: Callable[[str, dict[str, Any]], None]) -> zenoh.Subscriber[None]:
@@ -411,15 +471,16 @@ class Bus:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             where = str(sample.key_expr)
-            try:
-                message = _decode_object(sample.payload)
-            except ValueError as exc:    # json.JSONDecodeError and UnicodeDecodeError are too
-                _log.warning("dropped a payload on %s that is not a JSON object: %s", where, exc)
-                return
-            try:
-                callback(where, message)
-            except Exception:
-                _log.exception("subscriber callback failed on %s", where)
+            with _running_callback():
+                try:
+                    message = _decode_object(sample.payload)
+                except ValueError as exc:    # json.JSONDecodeError and UnicodeDecodeError are too
+                    _log.warning("dropped a payload on %s that is not a JSON object: %s", where, exc)
+                    return
+                try:
+                    callback(where, message)
+                except Exception:
+                    _log.exception("subscriber callback failed on %s", where)
 
         return self._keep(self._session.declare_subscriber(key, on_sample))
 
@@ -428,28 +489,34 @@ class Bus:
         """Answer queries on exactly ``suffix`` with ``handler(request)`` as JSON.
 
         ``request`` is the query's JSON object, or None without payload. An exception becomes an
-        error reply carrying its message. Queries on a wildcard that merely matches the key are
-        answered with an error and never reach the handler: the ACL cannot stop those.
+        error reply carrying its message; a ``RequestRefused`` is logged as one warning line, any
+        other exception with its traceback (a fault of the handler). Queries on a wildcard that
+        merely matches the key are answered with an error and never reach the handler: the ACL
+        cannot stop those.
         """
         if any(c in suffix for c in "*$"):
             raise ValueError(f"{suffix!r}: serve a concrete key, not a pattern")
         key = self.key(suffix)
 
         def on_query(query: zenoh.Query) -> None:
-            with query:
+            with query, _running_callback():
                 if str(query.key_expr) != key:
-                    query.reply_err(_encode({"error": f"ask for {key} itself, not a pattern"}))
+                    query.reply_err(encode_json({"error": f"ask for {key} itself, not a pattern"}))
                     return
                 try:
                     request = None if query.payload is None else _decode_object(query.payload)
                 except ValueError as exc:
-                    query.reply_err(_encode({"error": f"request is not a JSON object: {exc}"}))
+                    query.reply_err(encode_json({"error": f"request is not a JSON object: {exc}"}))
                     return
                 try:
-                    response = _encode(handler(request))
+                    response = encode_json(handler(request))
+                except RequestRefused as exc:
+                    _log.warning("refused %s: %s", key, exc)
+                    query.reply_err(encode_json({"error": str(exc) or type(exc).__name__}))
+                    return
                 except Exception as exc:
                     _log.warning("handler for %s failed: %s", key, exc, exc_info=True)
-                    query.reply_err(_encode({"error": str(exc) or type(exc).__name__}))
+                    query.reply_err(encode_json({"error": str(exc) or type(exc).__name__}))
                     return
                 query.reply(key, response, encoding=JSON)
 
@@ -465,10 +532,10 @@ class Bus:
         key = self.key(suffix)
         try:
             replies = self._session.get(
-                key, payload=None if payload is None else _encode(payload),
+                key, payload=None if payload is None else encode_json(payload),
                 encoding=None if payload is None else JSON, timeout=timeout_s)
         except zenoh.ZError as exc:
-            raise BusError(f"request on {key}: {exc}") from None
+            raise BusError(f"request on {key}: {zenoh_reason(exc)}") from None
         errors: list[str] = []
         for reply in replies:
             if reply.ok is not None:
@@ -493,10 +560,11 @@ class Bus:
         key = self.key(suffix)
 
         def on_change(sample: zenoh.Sample) -> None:
-            try:
-                callback(sample.kind == zenoh.SampleKind.PUT)
-            except Exception:
-                _log.exception("liveliness callback failed on %s", key)
+            with _running_callback():
+                try:
+                    callback(sample.kind == zenoh.SampleKind.PUT)
+                except Exception:
+                    _log.exception("liveliness callback failed on %s", key)
 
         return self._keep(self._session.liveliness().declare_subscriber(key, on_change,
                                                                         history=True))
@@ -507,5 +575,5 @@ class Bus:
         try:
             replies = self._session.liveliness().get(key, timeout=timeout_s)
         except zenoh.ZError as exc:
-            raise BusError(f"liveliness query on {key}: {exc}") from None
+            raise BusError(f"liveliness query on {key}: {zenoh_reason(exc)}") from None
         return any(reply.ok is not None for reply in replies)

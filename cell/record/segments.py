@@ -37,6 +37,7 @@ from mcap.records import Channel, DataEnd, Header, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, IndexType, Writer
 
+from cell.record.codec import decode_object, encode_json
 from cell.record.foxglove import FOXGLOVE_SCHEMAS
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
@@ -218,23 +219,6 @@ def _fsync_dir(path: Path) -> None:
         pass
     finally:
         os.close(fd)
-
-
-def _json_default(obj: Any) -> Any:
-    """numpy scalars/arrays (and anything else with ``tolist``) become plain JSON values."""
-    tolist = getattr(obj, "tolist", None)
-    if callable(tolist):
-        return tolist()
-    raise TypeError(f"{type(obj).__name__} is not JSON serialisable")
-
-
-def encode_json(message: Mapping[str, Any]) -> bytes:
-    """Compact, ASCII-only, NaN-free JSON: valid for every JSON reader, Foxglove included."""
-    try:
-        return json.dumps(message, separators=(",", ":"), allow_nan=False,
-                          default=_json_default).encode("ascii")
-    except ValueError as e:  # NaN / inf
-        raise ValueError(f"message is not valid JSON: {e}") from None
 
 
 class SegmentWriter:
@@ -621,10 +605,7 @@ def _decode(channel: Channel, message: Message) -> Any:
     """Decoded JSON object, or raise ValueError for a garbled payload."""
     if channel.message_encoding != MESSAGE_ENCODING:
         return None
-    value = json.loads(message.data)
-    if not isinstance(value, dict):
-        raise ValueError("JSON message is not an object")
-    return value
+    return decode_object(message.data)
 
 
 def _has_footer(path: Path, size: int) -> bool:
@@ -853,6 +834,6 @@ def recover_segment(path: str | Path) -> RecoveryReport:
 
 __all__ = [
     "LogWriteError", "RecoveryReport", "SegmentContents", "SegmentFormatError", "SegmentInUseError",
-    "SegmentMessage", "SegmentWriter", "encode_json", "list_segments", "next_segment_path", "read_segment",
+    "SegmentMessage", "SegmentWriter", "list_segments", "next_segment_path", "read_segment",
     "recover_segment",
 ]
