@@ -17,6 +17,7 @@ import datetime as dt
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import yaml
@@ -64,11 +65,11 @@ def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
                 event = msg.from_dict(msg.EventMessage, m.message)
                 if event.plan_fingerprint:
                     record.fingerprints.add(event.plan_fingerprint)
-                if event.kind == "smr_skipped" and event.pose is not None and event.smr is not None:
+                if event.kind is msg.EventKind.SMR_SKIPPED and event.pose is not None and event.smr is not None:
                     record.skipped_smrs[(event.pose, event.smr)] = event.detail
-                if event.kind == "smr_failed":
+                if event.kind is msg.EventKind.SMR_FAILED:
                     record.retries += 1
-                if event.kind == "finished":
+                if event.kind is msg.EventKind.FINISHED:
                     record.finished = True
     # a configuration is done when each SMR was read or given up on; skipped if none was read
     poses = {p for p, _ in record.readings} | {p for p, _ in record.skipped_smrs}
@@ -79,6 +80,22 @@ def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
             if not any((pose, s) in record.readings for s in range(1, n_smrs + 1)):
                 record.skipped[pose] = "; ".join(record.skipped_smrs[(pose, s)] for s in range(1, n_smrs + 1))
     return record
+
+
+def measurements_of(readings: Sequence[msg.MeasurementMessage]) -> Measurements:
+    """The solver's ``Measurements`` of ``readings``, in their order (SMRs 0-based, joints in
+    radians): what the sequencer refits on and what measurements.csv is exported from."""
+    return Measurements(pose=np.array([r.pose for r in readings], dtype=int),
+                        smr=np.array([r.smr - 1 for r in readings], dtype=int),
+                        q=np.radians(np.array([r.joints_deg for r in readings], dtype=float)),
+                        xyz=np.array([r.xyz_mm for r in readings], dtype=float))
+
+
+def measured_holdout(plan: Plan, data: Measurements) -> list[int]:
+    """The plan's held-out configurations that gave readings, in plan order: the validation set
+    of a campaign's calibration (the others cannot validate anything)."""
+    measured = set(data.pose.tolist())
+    return [int(h) for h in plan.spec.holdout if int(h) in measured]
 
 
 class CampaignStore:
@@ -162,9 +179,7 @@ class CampaignStore:
         if not keys:
             raise InputError(self.log_dir, "no measurements recorded")
         rows = [record.readings[k] for k in keys]
-        data = Measurements(pose=np.array([r.pose for r in rows]), smr=np.array([r.smr - 1 for r in rows]),
-                            q=np.radians(np.array([r.joints_deg for r in rows])),
-                            xyz=np.array([r.xyz_mm for r in rows]))
+        data = measurements_of(rows)
         extra = {"sigma_mm": np.array([r.sigma_mm for r in rows]),
                  "attempt": np.array([r.attempt for r in rows]),
                  "prediction_error_mm": np.array([r.prediction_error_mm for r in rows])}

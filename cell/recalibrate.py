@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from cell.campaign import measured_holdout
 from cell.config import CellConfig
 from cell.plan import load_plan
 from cell.runner import RunOptions, run_campaign, start_campaign
@@ -131,9 +132,8 @@ def recalibrate(plan_path: Path, baseline_path: Path, config: CellConfig, campai
         raise CampaignIncomplete(f"campaign {store.directory} {run.state}: {run.detail or 'not finished'}; "
                                  f"`cell resume {store.directory} --no-solve`, then recalibrate again")
     data = read_measurements(store.directory / "measurements.csv", plan.robot)
-    measured = set(int(p) for p in data.pose)
-    holdout = [h for h in plan.spec.holdout if h in measured]
-    comparison = compare_with_baseline(baseline, plan.robot, data, holdout, options.tolerance_mm)
+    comparison = compare_with_baseline(baseline, plan.robot, data, measured_holdout(plan, data),
+                                       options.tolerance_mm)
     calibration = None
     if not comparison.holds:
         calibration = store.directory / "calibration.yaml"

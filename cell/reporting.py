@@ -22,7 +22,8 @@ from solver.measurements import read_measurements
 from solver.report import CampaignFacts, PredictionLog, ReportFiles, write_outputs
 
 # events a person wants to see on the page (failed attempts are counted instead: there are many)
-INCIDENTS = ("robot_fault", "paused", "resumed", "stopped", "aborted", "recorder_error", "pose_skipped")
+INCIDENTS = frozenset({msg.EventKind.ROBOT_FAULT, msg.EventKind.PAUSED, msg.EventKind.RESUMED, msg.EventKind.STOPPED,
+                       msg.EventKind.ABORTED, msg.EventKind.RECORDER_ERROR, msg.EventKind.POSE_SKIPPED})
 
 
 def campaign_facts(store: CampaignStore, plan: Plan) -> CampaignFacts:
@@ -43,8 +44,8 @@ def campaign_facts(store: CampaignStore, plan: Plan) -> CampaignFacts:
             durable = m.topic.endswith("/" + msg.MEASUREMENT)
             if m.topic.endswith("/" + msg.EVENT):
                 kind = m.message.get("kind")
-                durable = kind == "smr_skipped"
-                if kind == "smr_failed":
+                durable = kind in msg.DURABLE_EVENTS
+                if kind == msg.EventKind.SMR_FAILED:
                     reasons[str(m.message.get("reason") or "unknown")] += 1
                 elif kind in INCIDENTS:
                     incidents.append((m.log_time_ns, str(kind), str(m.message.get("detail", ""))))

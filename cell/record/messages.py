@@ -7,12 +7,11 @@ Foxglove's own schemas (``cell.record.segments.FOXGLOVE_SCHEMAS``).
 from __future__ import annotations
 
 import dataclasses
+import enum
 import json
 from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, TypeVar
-
-from pydantic import TypeAdapter
 
 # topic suffixes under kincell/<cell>/
 JOINTS = "robot/joints"
@@ -24,6 +23,7 @@ TF = "tf"
 SCENE = "scene"
 ACK = "recorder/ack"           # the recorder's durable acknowledgements
 CMD = "cmd"                    # cmd/start, cmd/pause, ... queryables of the daemon
+COMMANDS = ("start", "pause", "resume", "abort", "status")    # what cmd/<command> the daemon serves
 ALIVE = "alive"                # the daemon's liveliness token
 
 
@@ -69,17 +69,44 @@ class AckMessage:
     segment: str
 
 
+class EventKind(str, enum.Enum):
+    """What an ``EventMessage`` says happened; the value is the payload's ``kind`` string."""
+
+    STARTED = "started"                 # a campaign began (carries its directory)
+    RESUMED = "resumed"                 # a campaign went on from its record
+    ANNOUNCE = "announce"               # where to record, repeated while acks are missing
+    POSE_DONE = "pose_done"
+    POSE_DEFERRED = "pose_deferred"     # nothing found on the layout guess: back after a registration
+    SMR_FAILED = "smr_failed"           # one attempt
+    SMR_SKIPPED = "smr_skipped"         # retries ran out: part of the durable record
+    POSE_SKIPPED = "pose_skipped"       # no SMR of the configuration could be measured
+    ROBOT_FAULT = "robot_fault"
+    PAUSED = "paused"                   # needs a person (fault, recorder failure, pause command)
+    STOPPED = "stopped"                 # on request, after the reading in hand
+    ABORTED = "aborted"
+    SOLVED = "solved"
+    FINISHED = "finished"
+    RECORDER_ERROR = "recorder_error"   # the recorder cannot write: the campaign pauses
+
+    def __str__(self) -> str:
+        return self.value
+
+
+# which kinds are what, for the sequencer (durable, warning), the recorder (opening, closing)
+DURABLE_EVENTS = frozenset({EventKind.SMR_SKIPPED})          # written and fsynced before the ack
+WARNING_EVENTS = frozenset({EventKind.SMR_FAILED, EventKind.SMR_SKIPPED, EventKind.POSE_SKIPPED,
+                            EventKind.ROBOT_FAULT, EventKind.PAUSED})     # logged as warnings
+OPENING_EVENTS = frozenset({EventKind.STARTED, EventKind.RESUMED, EventKind.ANNOUNCE})  # say where
+CLOSING_EVENTS = frozenset({EventKind.FINISHED, EventKind.ABORTED, EventKind.STOPPED,
+                            EventKind.PAUSED})                   # the recorder closes its segment
+
+
 @dataclass(frozen=True)
 class EventMessage:
-    """Something that happened to the campaign, for people and for resume.
-
-    kinds: started, resumed, announce (where to record, repeated while acks are missing),
-    pose_done, smr_failed (one attempt), smr_skipped (retries ran out), pose_skipped, robot_fault,
-    paused, finished, aborted, solved, stopped, recorder_error.
-    """
+    """Something that happened to the campaign, for people and for resume (``EventKind``)."""
 
     campaign: str
-    kind: str
+    kind: EventKind
     detail: str
     timestamp_ns: int
     pose: int | None = None
@@ -89,9 +116,12 @@ class EventMessage:
     directory: str | None = None    # the campaign directory (started / resumed / announce)
     plan_fingerprint: str | None = None
 
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "kind", EventKind(self.kind))   # from a payload: its string
+
     @property
     def key(self) -> str:
-        return f"e/{self.kind}/{self.pose}/{self.smr}/{self.attempt}"
+        return f"e/{self.kind.value}/{self.pose}/{self.smr}/{self.attempt}"
 
 
 @dataclass(frozen=True)
@@ -130,6 +160,7 @@ def schema_name(cls: type) -> str:
 
 @lru_cache(maxsize=None)
 def _schema_text(cls: type) -> str:
+    from pydantic import TypeAdapter     # here: importing the messages must stay cheap (cell ctl)
     schema = TypeAdapter(cls).json_schema()
     schema["title"] = schema_name(cls)
     return json.dumps(schema, sort_keys=True)

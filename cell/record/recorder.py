@@ -27,8 +27,6 @@ log = logging.getLogger(__name__)
 FOXGLOVE_TOPICS = {msg.TF: "foxglove.FrameTransforms", msg.SCENE: "foxglove.SceneUpdate",
                    msg.LOG: "foxglove.Log"}
 DURABLE_TOPICS = (msg.MEASUREMENT, msg.EVENT)
-OPENING_EVENTS = ("started", "resumed", "announce")
-CLOSING_EVENTS = ("finished", "aborted", "stopped", "paused")
 
 
 class Recorder:
@@ -61,8 +59,10 @@ class Recorder:
         topic = key[len(self._prefix):] if key.startswith(self._prefix) else key
         if topic == msg.ACK or topic.startswith(msg.CMD + "/"):
             return                                    # our own acks; commands are not data
+        kind = message.get("kind") if topic == msg.EVENT else None
+        kind = kind if isinstance(kind, str) else None   # a stray payload's list is no kind
         with self._lock:
-            if topic == msg.EVENT and message.get("kind") in OPENING_EVENTS:
+            if kind in msg.OPENING_EVENTS:
                 self._open_for(message)
             if self._writer is None:
                 return                                # nothing announced yet: not a campaign's data
@@ -70,7 +70,7 @@ class Recorder:
                 self._write_durable(key, topic, message)
             else:
                 self._write(key, topic, message, durable=False)
-            if topic == msg.EVENT and message.get("kind") in CLOSING_EVENTS:
+            if kind in msg.CLOSING_EVENTS:
                 self._close_segment()
 
     def _open_for(self, event: dict) -> None:
@@ -119,7 +119,7 @@ class Recorder:
             self._error = err
             log.error("recording failed: %s", err)
             self._bus.publish(msg.EVENT, msg.to_dict(msg.EventMessage(
-                campaign=str(message.get("campaign", "")), kind="recorder_error",
+                campaign=str(message.get("campaign", "")), kind=msg.EventKind.RECORDER_ERROR,
                 detail=f"cannot write {self._writer.path}: {err}", timestamp_ns=time.time_ns(),
                 reason="disk_full" if err.errno in (28, 27) else "write_failed")))
             return False

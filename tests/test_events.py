@@ -1,0 +1,86 @@
+"""Campaign events as one enum, and readings as the solver's measurements, each made in one place.
+
+What must hold: every event kind the cell publishes is an ``EventKind`` whose value is the
+payload's string (records written before the enum read the same); the kind sets the sequencer
+and the recorder act on are made of those kinds; an unknown kind is refused; ``measurements_of``
+is what measurements.csv is exported from; the validation set is the plan's held-out
+configurations that were measured.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from cell.campaign import CampaignStore, measured_holdout, measurements_of
+from cell.config import default_config
+from cell.plan import load_plan
+from cell.record import messages as msg
+from cell.runner import RunOptions, run_campaign, start_campaign
+from cell.record.segments import list_segments, read_segment
+from solver.measurements import read_measurements
+
+REPO = Path(__file__).resolve().parents[1]
+QUICK = REPO / "plans" / "irb2600-quick.yaml"
+KINDS = ("started", "resumed", "announce", "pose_done", "pose_deferred", "smr_failed", "smr_skipped",
+         "pose_skipped", "robot_fault", "paused", "stopped", "aborted", "solved", "finished", "recorder_error")
+
+
+def test_every_kind_keeps_its_payload_string() -> None:
+    assert sorted(k.value for k in msg.EventKind) == sorted(KINDS)
+    event = msg.EventMessage(campaign="c", kind=msg.EventKind.SMR_SKIPPED, detail="d", timestamp_ns=1, pose=3,
+                             smr=2)
+    payload = json.loads(json.dumps(msg.to_dict(event)))
+    assert payload["kind"] == "smr_skipped" and event.key == "e/smr_skipped/3/2/None"
+    read = msg.from_dict(msg.EventMessage, payload)          # as resume reads a segment
+    assert read.kind is msg.EventKind.SMR_SKIPPED and read == event
+    assert str(msg.EventKind.PAUSED) == "paused" and f"{msg.EventKind.PAUSED}" == "paused"
+    schema = msg.schema_of(msg.EventMessage)
+    assert sorted(schema["$defs"]["EventKind"]["enum"]) == sorted(KINDS)
+
+
+def test_an_unknown_kind_is_refused() -> None:
+    with pytest.raises(ValueError, match="not_a_kind"):
+        msg.EventMessage(campaign="c", kind="not_a_kind", detail="", timestamp_ns=0)    # type: ignore[arg-type]
+
+
+def test_the_kind_sets_live_with_the_enum() -> None:
+    for kinds in (msg.DURABLE_EVENTS, msg.WARNING_EVENTS, msg.OPENING_EVENTS, msg.CLOSING_EVENTS):
+        assert kinds and all(isinstance(k, msg.EventKind) for k in kinds)
+    assert "announce" in msg.OPENING_EVENTS and "paused" in msg.CLOSING_EVENTS    # raw payload strings match
+    assert not msg.OPENING_EVENTS & msg.CLOSING_EVENTS
+
+
+def test_a_campaign_exports_the_readings_it_recorded(tmp_path: Path) -> None:
+    """measurements.csv is ``measurements_of`` the recorded readings in plan order; events in the
+    segments are EventKind values; the held-out configurations all gave readings here."""
+    config = default_config()
+    store = start_campaign(QUICK, tmp_path / "campaign", config)
+    result = run_campaign(store, config, RunOptions(solve=False), resumed=False)
+    assert result.state == "finished"
+    plan = load_plan(QUICK)
+    record = CampaignStore(store.directory).record(plan)
+    order = {p: i for i, p in enumerate(plan.ids)}
+    rows = sorted(record.readings.values(), key=lambda r: (order[r.pose], r.smr))
+    data = measurements_of(rows)
+    exported = read_measurements(store.directory / "measurements.csv", plan.robot)
+    assert np.array_equal(exported.pose, data.pose) and np.array_equal(exported.smr, data.smr)
+    assert np.allclose(exported.q, data.q, atol=1e-9) and np.allclose(exported.xyz, data.xyz, atol=1e-9)
+    assert data.smr.min() == 0 and np.allclose(np.degrees(data.q[0]), rows[0].joints_deg)
+    kinds = {m.message["kind"] for p in list_segments(store.log_dir) for m in read_segment(p).messages
+             if m.topic.endswith("/" + msg.EVENT)}
+    assert kinds and kinds <= set(KINDS)
+    assert measured_holdout(plan, data) == list(plan.spec.holdout)
+
+
+def test_holdout_is_what_was_measured_in_plan_order() -> None:
+    plan = load_plan(QUICK)                                   # holdout: [1, 12, 16, 29]
+    messages = [msg.MeasurementMessage(campaign="c", pose=p, smr=1, attempt=0, joints_deg=[0.0] * 6,
+                                       xyz_mm=[0.0, 0.0, 0.0], sigma_mm=0.01, predicted_mm=[0.0, 0.0, 0.0],
+                                       prediction_error_mm=0.0, search_radius_mm=5.0, duration_s=1.0, timestamp_ns=0)
+                for p in (29, 3, 1, 16)]                       # 12 gave nothing
+    data = measurements_of(messages)
+    assert data.pose.tolist() == [29, 3, 1, 16] and data.smr.tolist() == [0] * 4
+    assert measured_holdout(plan, data) == [1, 16, 29]
