@@ -1,25 +1,32 @@
-"""The ``cell`` command line (DESIGN.md, CLI). Exit codes: 0 success, 2 bad input, 1 anything else."""
+"""The ``cell`` command line (DESIGN.md, CLI). Exit codes: 0 success, 2 bad input, 1 anything else.
+
+Module level imports only what every command needs (argparse, rich, the choice names of
+``solver.methods``): ``cell --help`` and ``cell ctl`` must answer without loading numpy, scipy or
+the solver, so each command imports its own machinery.
+"""
 from __future__ import annotations
 
 import argparse
+import logging
 import os
 import sys
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Iterator, Sequence
 
 from rich.console import Console
 from rich.markup import escape
-from rich.progress import Progress
 from rich.table import Table
 
-from solver.calibrate import METHODS, MODELS, CalibrationResult, calibrate
+from cell.record.messages import COMMANDS as CTL_ACTIONS
 from solver.errors import InputError
-from solver.fileio import write_text_atomic
-from solver.measurements import Measurements, measurements_csv, read_measurements
-from solver.model import RobotModel
-from solver.robotfile import load_robot
-from solver.qp import QP_SOLVERS
-from solver.robust import LOSSES
+from solver.methods import LOSSES, METHODS, MODELS, QP_SOLVER_NAMES
+
+if TYPE_CHECKING:
+    from solver.calibrate import CalibrationResult
+    from solver.measurements import Measurements
+    from solver.model import RobotModel
+
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="cell", description="kincell: robot calibration measurement cell")
@@ -36,7 +43,7 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("solve", help="calibrate a robot from SMR measurements")
     data_source(s)
     s.add_argument("--method", choices=METHODS, default="minimax")
-    s.add_argument("--qp", choices=sorted(QP_SOLVERS), default="osqp",
+    s.add_argument("--qp", choices=sorted(QP_SOLVER_NAMES), default="osqp",
                    help="QP solver of the minimax SQP (default osqp)")
     s.add_argument("--model", choices=MODELS, default="geometric",
                    help="geometric (kinematic parameters) or compliance (plus gravity joint deflection)")
@@ -92,7 +99,7 @@ def _parser() -> argparse.ArgumentParser:
     dm.add_argument("--config", type=Path)
 
     ctl = sub.add_parser("ctl", help="command a running daemon")
-    ctl.add_argument("action", choices=("start", "pause", "resume", "abort", "status"))
+    ctl.add_argument("action", choices=CTL_ACTIONS)
     ctl.add_argument("plan", nargs="?", type=Path, help="the plan, for start")
     ctl.add_argument("--cell", help="cell id (default: the config's)")
     ctl.add_argument("--config", type=Path, help="cell config with the bus endpoint and credentials")
@@ -144,6 +151,8 @@ def _run_options(p: argparse.ArgumentParser, with_config: bool = True) -> None:
 
 def _load_data(args: argparse.Namespace) -> tuple[RobotModel, Measurements, Path]:
     """Robot and readings from DIR or --measurements/--robot; returns the folder outputs go to."""
+    from solver.measurements import read_measurements
+    from solver.robotfile import load_robot
     if args.dir is not None:
         if args.measurements or args.robot:
             raise InputError(None, "give either a directory or --measurements with --robot, not both")
@@ -191,6 +200,7 @@ def _summary(result: CalibrationResult, out: Path, console: Console) -> None:
 
 
 def cmd_solve(args: argparse.Namespace, console: Console) -> int:
+    from solver.calibrate import calibrate
     from solver.result import write_result
     robot, data, out_dir = _load_data(args)
     result = calibrate(robot, data, args.method, holdout=args.holdout, qp=args.qp, loss=args.loss, model=args.model)
@@ -205,7 +215,9 @@ def cmd_solve(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_compare(args: argparse.Namespace, console: Console) -> int:
+    from rich.progress import Progress
     from solver.compare import compare, plot_comparison
+    from solver.fileio import write_text_atomic
     robot, data, out_dir = _load_data(args)
     out_dir = args.out or out_dir
     n_methods = 6 if robot.n_smrs == 3 else 1 + robot.n_smrs
@@ -237,7 +249,9 @@ def cmd_report(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_predict(args: argparse.Namespace, console: Console) -> int:
+    from solver.fileio import write_text_atomic
     from solver.kinematics import point_positions
+    from solver.measurements import measurements_csv, read_measurements
     from solver.result import load_calibrated_model
     model = load_calibrated_model(args.calibration)
     data = read_measurements(args.measurements, model)
@@ -252,6 +266,7 @@ def cmd_predict(args: argparse.Namespace, console: Console) -> int:
 
 def cmd_simulate(args: argparse.Namespace, console: Console) -> int:
     from drivers.sim.world import TrackerNoise, make_world, write_dataset
+    from solver.robotfile import load_robot
     if args.poses < 1:
         raise InputError(None, f"--poses {args.poses}: must be at least 1")
     robot = load_robot(args.robot)
@@ -268,7 +283,7 @@ def cmd_simulate(args: argparse.Namespace, console: Console) -> int:
 
 def _campaign(args: argparse.Namespace, console: Console, resumed: bool) -> int:
     import signal
-    from rich.progress import BarColumn, MofNCompleteColumn, TextColumn, TimeRemainingColumn
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
     from cell.config import load_config
     from cell.runner import RunHooks, RunOptions, resume_store, run_campaign, start_campaign
     config = load_config(args.config)
@@ -326,14 +341,15 @@ def cmd_resume(args: argparse.Namespace, console: Console) -> int:
 def cmd_record(args: argparse.Namespace, console: Console) -> int:
     import signal
     import threading
-    from cell.record.bus import Bus
     from cell.config import load_config
+    from cell.record.bus import Bus
+    from cell.record.logbridge import publish_logs
     from cell.record.recorder import Recorder
     config = load_config(args.config)
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
-    with Bus(config.cell, config.bus) as bus:
+    with Bus(config.cell, config.bus) as bus, publish_logs(bus):
         recorder = Recorder(bus)
         console.print(f"recording kincell/{config.cell}/** (SIGTERM or Ctrl-C ends cleanly)", soft_wrap=True)
         done.wait()
@@ -362,6 +378,8 @@ def cmd_plan(args: argparse.Namespace, console: Console) -> int:
     import numpy as np
     import yaml
     from cell.planning.planner import PlannerSettings, plan_campaign, plan_document
+    from solver.fileio import write_text_atomic
+    from solver.robotfile import load_robot
     robot = load_robot(args.robot)
     if args.n < 1 or not 0 <= args.holdout < args.n:
         raise InputError(None, f"--n {args.n} --holdout {args.holdout}: need n >= 1 and 0 <= holdout < n")
@@ -392,10 +410,8 @@ def cmd_plan(args: argparse.Namespace, console: Console) -> int:
 
 
 def cmd_daemon(args: argparse.Namespace, console: Console) -> int:
-    import logging
     from cell.config import load_config
     from cell.daemon import Daemon
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     config = load_config(args.config)
     daemon = Daemon(config)
     console.print(f"kincell daemon for cell {config.cell!r} ready", soft_wrap=True)
@@ -404,9 +420,8 @@ def cmd_daemon(args: argparse.Namespace, console: Console) -> int:
 
 def cmd_ctl(args: argparse.Namespace, console: Console) -> int:
     import json
-    from cell.record.bus import Bus, BusError, BusTimeout
     from cell.config import load_config
-    from cell.daemon import ctl_bus_config
+    from cell.record.bus import Bus, BusError, BusTimeout, BusUnreachable, ctl_bus_config
     config = load_config(args.config)
     payload: dict = {}
     if args.action == "start":
@@ -421,15 +436,23 @@ def cmd_ctl(args: argparse.Namespace, console: Console) -> int:
             payload[key] = value
     if args.no_solve:
         payload["no_solve"] = True
+    cell, bus_config = args.cell or config.cell, ctl_bus_config(config.bus)
+    where = ", ".join(bus_config.connect)
+    start = "cell daemon" + (f" --config {args.config}" if args.config else "")
     try:
-        with Bus(args.cell or config.cell, ctl_bus_config(config.bus)) as bus:
+        with Bus(cell, bus_config) as bus:
             reply = bus.request(f"cmd/{args.action}", payload or None, timeout_s=args.timeout)
+    except BusUnreachable:
+        console.print(f"[red]failed:[/red] no daemon of cell {escape(repr(cell))} is reachable at {escape(where)}; "
+                      f"start one with `{escape(start)}`", highlight=False, soft_wrap=True)
+        return 1
     except BusTimeout:
-        console.print(f"[red]failed:[/red] no daemon answered for cell {args.cell or config.cell!r} "
-                      f"(is it running, and may you command it?)", soft_wrap=True)
+        console.print(f"[red]failed:[/red] no daemon of cell {escape(repr(cell))} answered at {escape(where)} "
+                      f"(is it running, and may you command it?); start one with `{escape(start)}`",
+                      highlight=False, soft_wrap=True)
         return 1
     except BusError as err:
-        console.print(f"[red]failed:[/red] {escape(str(err))}", soft_wrap=True)
+        console.print(f"[red]failed:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)
         return 1
     print(json.dumps(reply, indent=2))
     return 0
@@ -488,11 +511,38 @@ COMMANDS = {"daemon": cmd_daemon, "ctl": cmd_ctl, "run": cmd_run, "resume": cmd_
             "report": cmd_report, "compensate": cmd_compensate, "recalibrate": cmd_recalibrate}
 
 
+@contextmanager
+def _terminal_logging(console: Console, level: int) -> Iterator[None]:
+    """The process's log on standard error while a command runs: rich's handler on a terminal
+    (it shares the console, so records appear above a progress bar), plain timestamped lines
+    otherwise (journald, files). Either way a message is printed as it is: no markup, no emoji
+    (``file.yaml:100:`` stays literal)."""
+    handler: logging.Handler
+    if console.is_terminal:
+        from rich.logging import RichHandler
+        handler = RichHandler(console=console, markup=False, show_path=False, rich_tracebacks=False)
+    else:
+        handler = logging.StreamHandler(console.file)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    handler.setLevel(level)
+    root = logging.getLogger()
+    previous = root.level
+    root.addHandler(handler)
+    root.setLevel(min(previous, level) if previous else level)
+    try:
+        yield
+    finally:
+        root.removeHandler(handler)
+        root.setLevel(previous)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    console = Console(stderr=True)     # made per run: rich fixes colour and width when built
+    # made per run: rich fixes colour and width when built; no emoji, so "plan.yaml:100:" is not 💯
+    console = Console(stderr=True, emoji=False)
     args = _parser().parse_args(argv)
     try:
-        return COMMANDS[args.command](args, console)
+        with _terminal_logging(console, logging.INFO if args.command == "daemon" else logging.WARNING):
+            return COMMANDS[args.command](args, console)
     except InputError as err:
         # soft_wrap: never break "file:line: field:" across lines (rich wraps at 80 columns off a tty)
         console.print(f"[red]error:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)

@@ -11,11 +11,15 @@ the driver itself rejects what it does not know.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
+
 from pydantic import BaseModel, ConfigDict, Field, FiniteFloat
 
 from cell.record.bus import BusConfig
-from drivers.base import DriverSpec
 from solver.yamlio import LocatedYaml, load_located
+
+if TYPE_CHECKING:
+    from drivers.base import DriverSpec
 
 
 class _Strict(BaseModel):
@@ -29,6 +33,7 @@ class DriverConfig(BaseModel):
     interface: str
 
     def spec(self) -> DriverSpec:
+        from drivers.base import DriverSpec    # numpy: not loaded for `cell ctl`, which reads the bus only
         return DriverSpec(self.interface, dict(self.model_extra or {}))
 
 

@@ -6,46 +6,36 @@ at a time, on a worker thread. SIGTERM finishes the reading in hand, lets the re
 segment and exits 0; under systemd it reports READY, STOPPING and pets the watchdog while the
 worker is healthy.
 
-Without listen/connect endpoints in the config the daemon listens on ``DEFAULT_ENDPOINT``
-(loopback) so that ``cell ctl`` on the same machine finds it; exposing it beyond loopback needs
-authentication and an ACL (``cell.record.bus``).
+Without listen/connect endpoints in the config the daemon listens on
+``cell.record.bus.DEFAULT_ENDPOINT`` (loopback) so that ``cell ctl`` on the same machine finds
+it; exposing it beyond loopback needs authentication and an ACL (``cell.record.bus``). Its
+logging (the campaigns' events included) goes to the cell's ``log`` topic as well as its own
+log; a refused command (wrong state, bad plan) is one warning line there, not a traceback.
 """
 from __future__ import annotations
 
 import logging
 import signal
 import threading
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from cell.record import messages as msg
-from cell.record.bus import Bus, BusConfig
+from cell.record.bus import Bus, RequestRefused, daemon_bus_config
+from cell.record.logbridge import publish_logs
 from cell.config import CellConfig
 from cell.runner import RunHooks, RunOptions, RunResult, resume_store, run_campaign, start_campaign
 from cell.sequencer import Sequencer
 from cell.systemd import Watchdog, notify
+from solver.errors import InputError
 
 log = logging.getLogger(__name__)
 
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-COMMANDS = ("start", "pause", "resume", "abort", "status")
-
-
-def daemon_bus_config(cfg: BusConfig) -> BusConfig:
-    """The daemon's bus: the config's, or a loopback listener when it names no endpoint."""
-    if cfg.listen or cfg.connect:
-        return cfg
-    return cfg.model_copy(update={"listen": (DEFAULT_ENDPOINT,)})
-
-
-def ctl_bus_config(cfg: BusConfig) -> BusConfig:
-    """``cell ctl``'s bus: the config's credentials, connecting to the daemon's endpoint."""
-    if cfg.connect:
-        return cfg
-    listen = cfg.listen or (DEFAULT_ENDPOINT,)
-    return cfg.model_copy(update={"mode": "client", "connect": listen, "listen": (), "users_file": None,
-                                  "acl": None, "tls": None})
+COMMANDS = msg.COMMANDS
+# what a command's refusal looks like: the operator's mistake or the campaign's state, not a fault
+REFUSALS = (InputError, ValueError, TypeError, RuntimeError, OSError)
 
 
 @dataclass
@@ -62,14 +52,21 @@ class _Job:
 class Daemon:
     def __init__(self, config: CellConfig) -> None:
         self.config = config
-        self.bus = Bus(config.cell, daemon_bus_config(config.bus))
         self._lock = threading.Lock()
         self._job: _Job | None = None
         self._last_campaign: Path | None = None
         self._terminate = threading.Event()
-        for name in COMMANDS:
-            self.bus.serve(f"{msg.CMD}/{name}", getattr(self, f"_cmd_{name}"))
-        self._token = self.bus.alive_token(msg.ALIVE)
+        self.bus = Bus(config.cell, daemon_bus_config(config.bus))
+        self._logs = ExitStack()
+        try:
+            self._logs.enter_context(publish_logs(self.bus))
+            for name in COMMANDS:
+                self.bus.serve(f"{msg.CMD}/{name}", _refusing(getattr(self, f"_cmd_{name}")))
+            self._token = self.bus.alive_token(msg.ALIVE)
+        except BaseException:
+            self._logs.close()
+            self.bus.close()
+            raise
 
     # ------------------------------------------------------------------------ commands
     def _cmd_start(self, payload: dict | None) -> dict:
@@ -180,4 +177,16 @@ class Daemon:
                 job.sequencer.request_stop()
         if job is not None:
             job.thread.join()
+        self._logs.close()
         self.bus.close()
+
+
+def _refusing(command: Callable[[dict | None], dict]) -> Callable[[dict | None], dict]:
+    """``command`` with its refusals raised as ``RequestRefused``: the operator gets the reason,
+    the log one line. Anything else stays what it is, a fault, and is logged with its trace."""
+    def handler(payload: dict | None) -> dict:
+        try:
+            return command(payload)
+        except REFUSALS as err:
+            raise RequestRefused(str(err) or type(err).__name__) from None
+    return handler

@@ -8,13 +8,15 @@ from __future__ import annotations
 
 import logging
 import time
+from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
 from cell.record import messages as msg
 from cell.record.bus import Bus
-from cell.campaign import CampaignStore
+from cell.record.logbridge import publish_logs
+from cell.campaign import CampaignRecord, CampaignStore, measured_holdout
 from cell.config import CellConfig
 from cell.devices import open_devices
 from cell.record.segments import SegmentInUseError, recover_segment
@@ -63,14 +65,24 @@ def start_campaign(plan_path: Path, directory: Path | None, config: CellConfig) 
 
 def run_campaign(store: CampaignStore, config: CellConfig, options: RunOptions, resumed: bool,
                  hooks: RunHooks | None = None, bus: Bus | None = None) -> RunResult:
-    """Run (or resume) the campaign in ``store`` to its end or until it must stop."""
+    """Run (or resume) the campaign in ``store`` to its end or until it must stop. Without
+    ``bus`` it opens the process's own and publishes the cell's logging on it for the run."""
     hooks = hooks or RunHooks()
     plan = store.plan()
     record = store.record(plan)
     store.check_plan(plan, record)             # refuse a changed plan before anything starts
-    own_bus = bus is None
-    bus = bus or Bus(config.cell, config.bus)
-    recorder = Recorder(bus) if config.recorder.in_process else None
+    with ExitStack() as stack:
+        if bus is None:                        # our own bus: its log topic carries our logging
+            bus = stack.enter_context(Bus(config.cell, config.bus))
+            stack.enter_context(publish_logs(bus))
+        if config.recorder.in_process:
+            stack.callback(Recorder(bus).close)
+        return _run(store, plan, record, config, options, resumed, hooks, bus)
+
+
+def _run(store: CampaignStore, plan: Plan, record: CampaignRecord, config: CellConfig, options: RunOptions,
+         resumed: bool, hooks: RunHooks, bus: Bus) -> RunResult:
+    """The run itself, on the bus (and recorder) ``run_campaign`` set up."""
     started = time.monotonic()
     devices = None
     try:
@@ -85,13 +97,13 @@ def run_campaign(store: CampaignStore, config: CellConfig, options: RunOptions, 
         try:
             stats = sequencer.run(resumed=resumed, record=record)
         except CampaignStopped:
-            sequencer.event("stopped", "stopped on request after the reading in hand; `cell resume` continues")
+            sequencer.event(msg.EventKind.STOPPED, "stopped on request after the reading in hand; `cell resume` continues")
             store.write_info(config.cell, "stopped")
             return RunResult("stopped", store, "stopped on request", overhead_s=sequencer.stats.overhead_s,
                              wall_s=time.monotonic() - started, simulated_s=devices.clock.simulated_s)
         except CampaignPaused as paused:
             detail = f"{paused.reason}: {paused.detail}"
-            sequencer.event("paused", detail, reason=paused.reason)
+            sequencer.event(msg.EventKind.PAUSED, detail, reason=paused.reason)
             store.write_info(config.cell, "paused", reason=detail)
             return RunResult("paused", store, detail, overhead_s=sequencer.stats.overhead_s,
                              wall_s=time.monotonic() - started, simulated_s=devices.clock.simulated_s)
@@ -103,27 +115,22 @@ def run_campaign(store: CampaignStore, config: CellConfig, options: RunOptions, 
         data = store.export_measurements(plan, record)
         if options.solve:
             result.calibration, result.report = _solve_and_report(store, plan, data, record, options)
-            sequencer.event("solved", f"{options.method}: wrote {result.calibration}")
-        sequencer.event("finished", f"{len(record.readings)} readings at {len(record.done_poses)} "
-                                    f"configurations, {len(record.skipped)} skipped")
+            sequencer.event(msg.EventKind.SOLVED, f"{options.method}: wrote {result.calibration}")
+        sequencer.event(msg.EventKind.FINISHED, f"{len(record.readings)} readings at {len(record.done_poses)} "
+                                                f"configurations, {len(record.skipped)} skipped")
         store.write_info(config.cell, "finished")
         result.wall_s = time.monotonic() - started
         return result
     finally:
         if devices is not None:
             devices.close()
-        if recorder is not None:
-            recorder.close()
-        if own_bus:
-            bus.close()
 
 
 def _solve_and_report(store: CampaignStore, plan: Plan, data, record, options: RunOptions) -> tuple[Path, Path]:
     from cell.reporting import write_campaign_report
     from solver.calibrate import calibrate
     from solver.result import write_result
-    holdout = [h for h in plan.spec.holdout if h in set(int(p) for p in data.pose)]
-    result = calibrate(plan.robot, data, options.method, holdout=holdout)
+    result = calibrate(plan.robot, data, options.method, holdout=measured_holdout(plan, data))
     path = store.directory / "calibration.yaml"
     write_result(result, path)
     # the same code as `cell report DIR`: exports and report/ from the files just written

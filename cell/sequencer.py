@@ -28,15 +28,14 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cell.record import messages as msg
-from cell.campaign import CampaignRecord, CampaignStore
-from cell.record.foxglove import frame_transform, frame_transforms, log_message, scene_update, smr_sphere
+from cell.campaign import CampaignRecord, CampaignStore, measurements_of
+from cell.record.foxglove import frame_transform, frame_transforms, scene_update, smr_sphere
 from cell.plan import Plan
 from drivers.base import (LimitError, RobotDriver, RobotFault, TrackerDriver, TrackerFailure,
                           TrackerFailureKind, TrackerReading)
 from drivers.motion import Clock, MotionModel
 from solver.calibrate import calibrate
 from solver.kinematics import flange_poses
-from solver.measurements import Measurements
 from solver.model import RobotModel
 from solver.registration import register
 
@@ -45,7 +44,6 @@ log = logging.getLogger(__name__)
 REFIT_EVERY = 10          # poses between quick sum calibrations; before that, rigid registrations
 REGISTER_READINGS = 3     # readings that fix the base frame (three points not on a line)
 ACK_TIMEOUT_S = 2.0       # then the sequencer repeats the announcement and the message
-WARNING_EVENTS = ("smr_failed", "smr_skipped", "pose_skipped", "robot_fault", "paused")
 
 
 class CampaignPaused(Exception):
@@ -91,7 +89,7 @@ class AckWaiter:
             self._cond.notify_all()
 
     def _on_event(self, key: str, message: dict) -> None:
-        if message.get("kind") == "recorder_error":
+        if message.get("kind") == msg.EventKind.RECORDER_ERROR:
             with self._cond:
                 self.recorder_error = str(message.get("detail"))
                 self._cond.notify_all()
@@ -157,8 +155,9 @@ class Sequencer:
         self.stats.measured = len(record.readings)
         self.stats.skipped = len(record.skipped)
         self.stats.retries = record.retries
-        self._event("resumed" if resumed else "started", f"{len(self.plan.ids)} configurations",
-                    directory=str(self.store.directory.resolve()), plan_fingerprint=self._fingerprint)
+        self.event(msg.EventKind.RESUMED if resumed else msg.EventKind.STARTED,
+                   f"{len(self.plan.ids)} configurations", directory=str(self.store.directory.resolve()),
+                   plan_fingerprint=self._fingerprint)
         deferred: list[tuple[int, np.ndarray]] = []
         for pose, target in zip(self.plan.ids, self.plan.joints_deg()):
             if pose in record.done_poses:
@@ -222,12 +221,12 @@ class Sequencer:
                 predicted[smr - 1] = aimed[smr - 1] + shift
             reading, reason = self._measure(pose, smr, predicted[smr - 1], first_radius)
             if reading is None and may_defer and on_guess and measured == 0 and reason == "not_found":
-                self._event("pose_deferred", f"configuration {pose}: not found on the layout guess; "
-                            "back once a registration exists", pose=pose, reason=reason)
+                self.event(msg.EventKind.POSE_DEFERRED, f"configuration {pose}: not found on the layout guess; "
+                           "back once a registration exists", pose=pose, reason=reason)
                 return False
             if reading is None:
-                self._durable_event("smr_skipped", f"SMR {smr} at configuration {pose}: {reason}",
-                                    pose=pose, smr=smr, reason=reason)
+                self.event(msg.EventKind.SMR_SKIPPED, f"SMR {smr} at configuration {pose}: {reason}",
+                           pose=pose, smr=smr, reason=reason)
                 record.skipped_smrs[(pose, smr)] = reason
                 continue
             message = msg.MeasurementMessage(
@@ -245,12 +244,12 @@ class Sequencer:
         if spheres:
             self._publish_smr_scene(pose, spheres)
         if measured == 0:
-            self._event("pose_skipped", f"configuration {pose}: no SMR could be measured",
-                                pose=pose, reason="no_smr")
+            self.event(msg.EventKind.POSE_SKIPPED, f"configuration {pose}: no SMR could be measured",
+                       pose=pose, reason="no_smr")
             record.skipped[pose] = "no SMR measured"
             self.stats.skipped += 1
         else:
-            self._event("pose_done", f"configuration {pose}: {measured} SMR(s)", pose=pose)
+            self.event(msg.EventKind.POSE_DONE, f"configuration {pose}: {measured} SMR(s)", pose=pose)
         record.done_poses.add(pose)
         return True
 
@@ -263,8 +262,8 @@ class Sequencer:
             except LimitError as err:
                 raise CampaignPaused("limit", f"configuration {pose}: {err}") from err
             except RobotFault as fault:
-                self._event("robot_fault", f"configuration {pose}: {fault.detail}", pose=pose,
-                                    reason=fault.code)
+                self.event(msg.EventKind.ROBOT_FAULT, f"configuration {pose}: {fault.detail}", pose=pose,
+                           reason=fault.code)
                 if attempt == 1:
                     raise CampaignPaused(fault.code, f"configuration {pose}: {fault.detail}") from fault
                 try:
@@ -290,8 +289,8 @@ class Sequencer:
             assert isinstance(result, TrackerFailure)
             reason = result.kind.value
             self.stats.retries += 1
-            self._event("smr_failed", f"SMR {smr} at configuration {pose}, attempt {attempt}: "
-                                f"{result.detail}", pose=pose, smr=smr, attempt=attempt, reason=reason)
+            self.event(msg.EventKind.SMR_FAILED, f"SMR {smr} at configuration {pose}, attempt {attempt}: "
+                       f"{result.detail}", pose=pose, smr=smr, attempt=attempt, reason=reason)
             if result.kind is TrackerFailureKind.OUTSIDE_ACCEPTANCE:
                 break
             if result.kind is TrackerFailureKind.NOT_FOUND:
@@ -332,8 +331,7 @@ class Sequencer:
         if kind == "guess":
             model = self.plan.robot.with_base(self.plan.base_guess)
         else:
-            data = Measurements(np.array([r.pose for r in rows]), np.array([r.smr - 1 for r in rows]),
-                                np.radians(np.array([r.joints_deg for r in rows])), np.array([r.xyz_mm for r in rows]))
+            data = measurements_of(rows)
             model = calibrate(self.plan.robot, data, "sum").model if kind == "refit" else register(self.plan.robot, data)
         self._model_key, self._model = key, model
         return model
@@ -347,29 +345,23 @@ class Sequencer:
             if self._acks.wait(key, ACK_TIMEOUT_S):
                 return
             log.warning("no durable ack for %s yet; repeating", key)
-            self._event("announce", "waiting for the recorder", directory=str(self.store.directory.resolve()),
-                        plan_fingerprint=self._fingerprint)
+            self.event(msg.EventKind.ANNOUNCE, "waiting for the recorder",
+                       directory=str(self.store.directory.resolve()), plan_fingerprint=self._fingerprint)
             if self._stop.is_set() and self._acks.recorder_error:
                 raise CampaignStopped()
 
-    def _durable_event(self, kind: str, detail: str, **fields) -> None:
+    def event(self, kind: msg.EventKind, detail: str, **fields) -> None:
+        """Publish a campaign event (durably, waiting for the recorder's ack, when its kind is
+        in ``DURABLE_EVENTS``) and log it: a warning for ``WARNING_EVENTS``, else info. Also
+        for events from outside the loop (paused, solved, finished, ...)."""
         event = msg.EventMessage(campaign=self.store.id, kind=kind, detail=detail, timestamp_ns=time.time_ns(),
                                  **fields)
-        self._publish_durable(msg.EVENT, msg.to_dict(event), event.key)
-        self._log(f"{kind}: {detail}", level=3 if kind in WARNING_EVENTS else 2)
-
-    def _event(self, kind: str, detail: str, **fields) -> None:
-        event = msg.EventMessage(campaign=self.store.id, kind=kind, detail=detail, timestamp_ns=time.time_ns(),
-                                 **fields)
-        self.bus.publish(msg.EVENT, msg.to_dict(event))
-        self._log(f"{kind}: {detail}", level=3 if kind in WARNING_EVENTS else 2)
-
-    def event(self, kind: str, detail: str, durable: bool = False, **fields) -> None:
-        """A campaign event from outside the loop (paused, solved, finished, ...)."""
-        (self._durable_event if durable else self._event)(kind, detail, **fields)
-
-    def _log(self, text: str, level: int = 2) -> None:
-        self.bus.publish(msg.LOG, log_message(level, text, "kincell.sequencer", time.time_ns()))
+        if event.kind in msg.DURABLE_EVENTS:
+            self._publish_durable(msg.EVENT, msg.to_dict(event), event.key)
+        else:
+            self.bus.publish(msg.EVENT, msg.to_dict(event))
+        level = logging.WARNING if event.kind in msg.WARNING_EVENTS else logging.INFO
+        log.log(level, "%s: %s", event.kind.value, detail)
 
     def _progress(self, state: str) -> None:
         total = len(self.plan.ids)

@@ -1,7 +1,10 @@
 """``cell daemon`` and ``cell ctl`` as separate processes over real Zenoh on loopback.
 
-The daemon is commanded only through ``cell ctl``; an exposed daemon (a router with usrpwd
-authentication and an ACL) must refuse unauthenticated, wrong-password and observer clients.
+The daemon is commanded the way ``cell ctl`` commands it: a client session on its endpoint asking
+``cmd/*``. The tests poll its status through one in-process session (a ``cell ctl`` process per
+poll would spend the test's time importing); a few commands go through the real ``cell ctl`` to
+test the command line itself. An exposed daemon (a router with usrpwd authentication and an ACL)
+must refuse unauthenticated, wrong-password and observer clients.
 """
 from __future__ import annotations
 
@@ -12,11 +15,13 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 import pytest
 import yaml
 
+from cell.config import load_config
+from cell.record.bus import Bus, BusError, ctl_bus_config
 from cell.record.segments import list_segments, read_segment
 
 REPO = Path(__file__).resolve().parents[1]
@@ -35,10 +40,34 @@ def write_yaml(path: Path, data: dict) -> Path:
 
 
 def ctl(config: Path, *args: str, timeout: float = 20.0) -> tuple[int, dict | None, str]:
+    """The real ``cell ctl``, as an operator runs it."""
     proc = subprocess.run([sys.executable, "-m", "cell.cli", "ctl", *args, "--config", str(config),
                            "--timeout", "3"], cwd=REPO, capture_output=True, text=True, timeout=timeout)
     reply = json.loads(proc.stdout) if proc.returncode == 0 and proc.stdout.strip() else None
     return proc.returncode, reply, proc.stderr
+
+
+def client(config: Path) -> Bus:
+    """A session of ``config``'s cell as ``cell ctl`` opens it (its endpoint and credentials)."""
+    cfg = load_config(config)
+    return Bus(cfg.cell, ctl_bus_config(cfg.bus))
+
+
+def ask(bus: Bus, action: str, payload: dict[str, Any] | None = None) -> dict | None:
+    """``cmd/<action>`` through ``bus``: the reply, or None when refused or unanswered."""
+    try:
+        return bus.request(f"cmd/{action}", payload, timeout_s=3.0)
+    except BusError:
+        return None
+
+
+def command(config: Path, action: str, payload: dict[str, Any] | None = None) -> dict | None:
+    """One command from a session of its own (a client with other credentials)."""
+    try:
+        with client(config) as bus:
+            return ask(bus, action, payload)
+    except BusError:                      # refused at the handshake: wrong or no credentials
+        return None
 
 
 def wait_for(predicate, timeout: float, step: float = 0.1) -> bool:
@@ -67,51 +96,74 @@ class DaemonProcess:
         return self.proc.returncode
 
 
+class Status:
+    """The daemon's status, polled through one client session."""
+
+    def __init__(self, bus: Bus) -> None:
+        self.bus = bus
+
+    def __call__(self) -> dict:
+        return ask(self.bus, "status") or {}
+
+    def state(self) -> str | None:
+        return self().get("state")
+
+    def done(self) -> int:
+        return (self().get("progress") or {}).get("done", 0)
+
+
 @pytest.fixture
-def local_daemon(tmp_path: Path) -> Iterator[tuple[DaemonProcess, Path]]:
+def local_daemon(tmp_path: Path) -> Iterator[tuple[DaemonProcess, Path, Bus]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = write_yaml(tmp_path / "cell.yaml", {"cell": "dtest", "time_scale": 0.004,
                                                  "bus": {"listen": [endpoint]}})
     daemon = DaemonProcess(config, tmp_path / "daemon.log")
     try:
-        assert wait_for(lambda: ctl(config, "status")[0] == 0, 20), daemon.log.read_text()
-        yield daemon, config
+        assert wait_for(lambda: command(config, "status") is not None, 20), daemon.log.read_text()
+        with client(config) as bus:          # the daemon answers now: one session for the test
+            yield daemon, config, bus
     finally:
         daemon.stop()
 
 
 def test_daemon_runs_pauses_resumes_and_finishes(local_daemon, tmp_path: Path) -> None:
-    daemon, config = local_daemon
+    daemon, config, bus = local_daemon
+    status = Status(bus)
     campaign = tmp_path / "campaign"
     # ~15 s of campaign at this time scale: room to pause it mid-way
     code, reply, err = ctl(config, "start", str(QUICK), "--campaign", str(campaign), "--time-scale", "0.03")
     assert code == 0, err
     assert reply["state"] == "running" and Path(reply["campaign"]) == campaign.resolve()
-    code, reply, _ = ctl(config, "start", str(QUICK))                  # one campaign at a time
-    assert code == 1
-    assert wait_for(lambda: (ctl(config, "status")[1] or {}).get("progress") is not None, 20)
-    code, reply, _ = ctl(config, "pause")
-    assert code == 0 and reply["state"] == "pausing"
-    assert wait_for(lambda: ctl(config, "status")[1]["state"] == "paused", 20)
-    done_at_pause = ctl(config, "status")[1]["progress"]["done"]
+    with pytest.raises(BusError, match="a campaign is running"):          # one campaign at a time
+        bus.request("cmd/start", {"plan": str(QUICK)}, timeout_s=3.0)
+    assert wait_for(lambda: status().get("progress") is not None, 20)
+    reply = ask(bus, "pause")
+    assert reply is not None and reply["state"] == "pausing"
+    assert wait_for(lambda: status.state() == "paused", 20)
+    done_at_pause = status.done()
     assert 0 < done_at_pause < 30
     assert all(read_segment(p).complete for p in list_segments(campaign / "log"))   # closed cleanly
-    code, reply, _ = ctl(config, "resume", "--time-scale", "0")
-    assert code == 0 and reply["state"] == "running"
-    assert wait_for(lambda: ctl(config, "status")[1]["state"] == "finished", 60)
-    status = ctl(config, "status")[1]
-    assert Path(status["calibration"]).is_file()
+    code, reply, err = ctl(config, "resume", "--time-scale", "0")
+    assert code == 0 and reply["state"] == "running", err
+    assert wait_for(lambda: status.state() == "finished", 60)
+    assert Path(status()["calibration"]).is_file()
     rows = (campaign / "measurements.csv").read_text().splitlines()[1:]
     keys = [tuple(r.split(",")[:2]) for r in rows]
     assert len(keys) == len(set(keys)) == 90                           # 30 poses x 3 SMRs, once each
     assert len(list_segments(campaign / "log")) == 2
+    # the refused start is one warning line in the daemon's log, not a traceback
+    log = daemon.log.read_text()
+    refused = [line for line in log.splitlines() if "refused" in line]
+    assert len(refused) == 1 and "WARNING" in refused[0] and "a campaign is running" in refused[0], log
+    assert "Traceback" not in log, log
 
 
 def test_sigterm_finishes_the_reading_in_hand_and_exits_0(local_daemon, tmp_path: Path) -> None:
-    daemon, config = local_daemon
+    daemon, config, bus = local_daemon
+    status = Status(bus)
     campaign = tmp_path / "campaign"
-    assert ctl(config, "start", str(QUICK), "--campaign", str(campaign), "--time-scale", "0.03")[0] == 0
-    assert wait_for(lambda: ((ctl(config, "status")[1] or {}).get("progress") or {}).get("done", 0) >= 2, 20)
+    assert ask(bus, "start", {"plan": str(QUICK), "campaign": str(campaign), "time_scale": 0.03}) is not None
+    assert wait_for(lambda: status.done() >= 2, 20)
     assert daemon.stop() == 0, daemon.log.read_text()[-3000:]
     segments = list_segments(campaign / "log")
     assert segments and all(read_segment(p).complete for p in segments)
@@ -126,14 +178,11 @@ def test_sigterm_finishes_the_reading_in_hand_and_exits_0(local_daemon, tmp_path
 
 
 def test_liveliness_token_follows_the_process(local_daemon) -> None:
-    from cell.record.bus import Bus, BusConfig
-    daemon, config = local_daemon
-    endpoint = yaml.safe_load(config.read_text())["bus"]["listen"][0]
-    with Bus("dtest", BusConfig(mode="client", connect=(endpoint,))) as bus:
-        assert bus.is_alive("alive", timeout_s=2.0)
-        daemon.proc.kill()
-        daemon.proc.wait()
-        assert wait_for(lambda: not bus.is_alive("alive", timeout_s=0.5), 5)
+    daemon, _, bus = local_daemon
+    assert bus.is_alive("alive", timeout_s=2.0)
+    daemon.proc.kill()
+    daemon.proc.wait()
+    assert wait_for(lambda: not bus.is_alive("alive", timeout_s=0.5), 5)
 
 
 # ---------------------------------------------------------------------------------- exposed
@@ -162,7 +211,8 @@ def exposed(tmp_path: Path) -> Iterator[tuple[Path, dict[str, Path]]]:
                                       {"cell": "secure", "bus": {"mode": "client", "connect": [endpoint]}})
     daemon = DaemonProcess(config, tmp_path / "daemon.log")
     try:
-        assert wait_for(lambda: ctl(clients["operator"], "status")[0] == 0, 20), (tmp_path / "daemon.log").read_text()
+        assert wait_for(lambda: command(clients["operator"], "status") is not None, 20), \
+            (tmp_path / "daemon.log").read_text()
         yield tmp_path, clients
     finally:
         daemon.stop()
@@ -172,18 +222,18 @@ def test_exposed_daemon_refuses_wrong_and_missing_credentials(exposed) -> None:
     tmp, clients = exposed
     for who in ("wrong", "anonymous"):
         campaign = tmp / f"campaign-{who}"
-        code, reply, err = ctl(clients[who], "start", str(QUICK), "--campaign", str(campaign))
-        assert code != 0 and reply is None, (who, err)
+        assert command(clients[who], "start", {"plan": str(QUICK), "campaign": str(campaign)}) is None, who
         assert not campaign.exists()
-    assert ctl(clients["operator"], "status")[1]["state"] == "idle"
+    code, reply, err = ctl(clients["wrong"], "status")              # and the command line says so
+    assert code == 1 and reply is None and err.count("\n") == 1, err
+    assert command(clients["operator"], "status")["state"] == "idle"
 
 
 def test_observer_reads_but_cannot_start(exposed) -> None:
     tmp, clients = exposed
     campaign = tmp / "campaign-observer"
-    code, reply, err = ctl(clients["observer"], "start", str(QUICK), "--campaign", str(campaign))
-    assert code != 0 and not campaign.exists()
-    assert ctl(clients["observer"], "status")[0] != 0        # cmd/* is the operators' alone
-    code, reply, err = ctl(clients["operator"], "start", str(QUICK), "--campaign", str(tmp / "campaign-op"))
-    assert code == 0, err
-    assert reply["state"] == "running"
+    assert command(clients["observer"], "start", {"plan": str(QUICK), "campaign": str(campaign)}) is None
+    assert not campaign.exists()
+    assert command(clients["observer"], "status") is None        # cmd/* is the operators' alone
+    reply = command(clients["operator"], "start", {"plan": str(QUICK), "campaign": str(tmp / "campaign-op")})
+    assert reply is not None and reply["state"] == "running"
