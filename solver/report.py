@@ -16,14 +16,14 @@ API (no pyplot state: the daemon reports on a worker thread), except Fig. 5, whi
 from __future__ import annotations
 
 import datetime as dt
-import html
 import logging
 import os
 import shutil
 from dataclasses import dataclass, field
+from functools import cache
 from pathlib import Path
 from types import MappingProxyType
-from typing import Callable, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -382,38 +382,46 @@ def _plot_prediction(out: Path, p: PredictionLog, radius_mm: float | None, figur
 
 
 # ------------------------------------------------------------------------------------ page
+# The page is solver/templates/report.html.j2 (Jinja2, autoescaped: no text of a campaign can
+# inject markup); the functions below only gather what it shows, as text and tables.
 
-def _e(text: object) -> str:
-    return html.escape(str(text))
+@dataclass(frozen=True)
+class _Best:
+    """A table cell shown as the best value of its row."""
+
+    text: str
+
+
+@dataclass(frozen=True)
+class _Table:
+    """A table of text cells. ``align``: one letter per column, ``l`` text, ``w`` wrapping text,
+    ``r`` numbers (columns past its end are numbers); ``row_classes``: a CSS class per row."""
+
+    head: Sequence[str]
+    rows: Sequence[Sequence[str | _Best]]
+    align: str = "l"
+    row_classes: Sequence[str] = ()
+
+    def column_class(self, j: int) -> str:
+        return {"l": "l", "w": "w", "r": ""}[self.align[j]] if j < len(self.align) else ""
+
+    def row_class(self, i: int) -> str:
+        return self.row_classes[i] if i < len(self.row_classes) else ""
+
+
+@cache
+def _templates():
+    from jinja2 import Environment, PackageLoader, StrictUndefined
+    env = Environment(loader=PackageLoader("solver", "templates"), autoescape=True, undefined=StrictUndefined,
+                      trim_blocks=True, lstrip_blocks=True)
+    env.tests["best"] = lambda cell: isinstance(cell, _Best)
+    return env
 
 
 def _num(v: float | None, digits: int = 4) -> str:
     if v is None or (isinstance(v, float) and not np.isfinite(v)):
         return "–"
     return f"{v:.{digits}g}"
-
-
-def _table(head: Sequence[str], rows: Sequence[Sequence[str]], align: str = "l",
-           row_class: Callable[[int], str] | None = None, raw: bool = False) -> str:
-    """An HTML table. ``align``: one letter per column, ``l`` text, ``w`` wrapping text, ``r``
-    numbers (columns past its end are numbers). ``raw``: cells are already HTML."""
-    cls = {"l": " class=l", "w": " class=w", "r": ""}
-
-    def cell(tag: str, j: int, c: str) -> str:
-        return f"<{tag}{cls[align[j]] if j < len(align) else ''}>{c}</{tag}>"
-    out = ['<div class="scroll"><table><thead><tr>' + "".join(cell("th", j, _e(h)) for j, h in enumerate(head))
-           + "</tr></thead><tbody>"]
-    for i, r in enumerate(rows):
-        rc = row_class(i) if row_class else ""
-        out.append(f"<tr{f' class={rc}' if rc else ''}>"
-                   + "".join(cell("td", j, c if raw else _e(c)) for j, c in enumerate(r)) + "</tr>")
-    return "\n".join(out) + "</tbody></table></div>"
-
-
-def _img(f: _Figure, number: int) -> str:
-    w, h = f.size_px
-    return (f'<figure id="fig-{_e(f.name[:-4])}"><img src="{_e(f.name)}" width="{w}" height="{h}" '
-            f'alt="{_e(f.caption)}"><figcaption><b>Figure {number}.</b> {_e(f.caption)}</figcaption></figure>')
 
 
 def _when(ns: int | None) -> str:
@@ -432,14 +440,15 @@ def _improvement(before: float, after: float) -> str:
     return "–" if before <= 0 else f"{100 * (1 - after / before):.1f} %"
 
 
-def _accuracy_tables(sets: list[tuple[str, Metrics]], n_smrs: int) -> str:
+def _accuracy_tables(sets: list[tuple[str, Metrics]], n_smrs: int) -> list[tuple[str, _Table]]:
+    """(heading, table): position, and orientation when there are three SMRs."""
     head = ["data set", "configurations", "readings", "RMSE / mm", "max / mm",
             *[f"RMSE SMR {k + 1} / mm" for k in range(n_smrs)], *[f"F{k + 1} / mm²" for k in range(n_smrs)],
             "RMSE(φ) / mm"]
     rows = [[name, str(m.n_poses), str(m.n_readings), _num(m.rmse_mm), _num(m.max_mm),
              *[_num(v) for v in m.smr_rmse_mm], *[_num(v) for v in m.F_mm2], _num(m.rmse_phi_mm)]
             for name, m in sets]
-    text = "<h3>Position</h3>" + _table(head, rows)
+    tables = [("Position", _Table(head, rows))]
     if n_smrs == 3:
         head = ["data set", "log-map RMS / mrad", "log-map max / mrad",
                 *[f"{a} RMS / mrad" for a in ("|Δa|", "|Δb|", "|Δc|")],
@@ -449,52 +458,41 @@ def _accuracy_tables(sets: list[tuple[str, Metrics]], n_smrs: int) -> str:
                  *(["–"] * 3 if m.euler_rms_rad is None else [_num(v * 1e3) for v in m.euler_rms_rad]),
                  *(["–"] * 3 if m.euler_max_rad is None else [_num(v * 1e3) for v in m.euler_max_rad])]
                 for name, m in sets]
-        text += "<h3>Orientation (configurations with all three SMRs)</h3>" + _table(head, rows)
-    return text
+        tables.append(("Orientation (configurations with all three SMRs)", _Table(head, rows)))
+    return tables
 
 
-def _comparison_html(table: ComparisonTable, method: str) -> str:
+def _comparison_table(table: ComparisonTable, method: str) -> tuple[_Table, str | None]:
+    """Every condition's values, the best calibrated one of each row marked; and the column of
+    this campaign's method, if it is one of them."""
     best_cols = range(1, len(table.columns))
-    head = ["quantity", *table.columns]
     body = []
     for name, values in table.rows:
         if all(v is None for v in values):
             continue                     # e.g. orientation with fewer than three SMRs
         finite = [(values[j], j) for j in best_cols if values[j] is not None]
         best = min(finite)[1] if finite else -1
-        cells = [_e(name)]
-        for j, v in enumerate(values):
-            text = _e(_num(v))
-            cells.append(f'<span class="best">{text}</span>' if j == best else text)
-        body.append(cells)
-    mine = [j for j, c in enumerate(table.columns) if c.split(" ", 1)[-1] == method]
-    note = (f"<p class=note>Bold: the best calibrated value of each row. This campaign's result is "
-            f"condition {_e(table.columns[mine[0]])}.</p>" if mine else "")
-    return _table(head, body, raw=True) + note
+        body.append([name, *(_Best(_num(v)) if j == best else _num(v) for j, v in enumerate(values))])
+    mine = [c for c in table.columns if c.split(" ", 1)[-1] == method]
+    return _Table(["quantity", *table.columns], body), (mine[0] if mine else None)
 
 
-def _parameter_html(rows: list[ParameterRow], base_matrix: np.ndarray) -> str:
+def _parameter_tables(rows: list[ParameterRow], base_matrix: np.ndarray) -> tuple[_Table, _Table]:
+    """The parameter table (held rows greyed) and the calibrated base frame."""
     def fmt(v: float, unit: str, sign: bool = False) -> str:
         return f"{v:{'+' if sign else ''}.{5 if unit == 'deg' else 4}f}"
-    body = [[_e(r.name), r.unit, fmt(r.nominal, r.unit), fmt(r.calibrated, r.unit), fmt(r.change, r.unit, True),
-             "–" if r.std is None else f"{r.std:.2g}", r.status, _e(r.reason)] for r in rows]
+    body = [[r.name, r.unit, fmt(r.nominal, r.unit), fmt(r.calibrated, r.unit), fmt(r.change, r.unit, True),
+             "–" if r.std is None else f"{r.std:.2g}", r.status, r.reason] for r in rows]
     head = ["parameter", "unit", "nominal", "calibrated", "change", "1-sigma", "status", "reason held"]
-    table = _table(head, body, align="llrrrrlw", row_class=lambda i: "fixed" if rows[i].status == "fixed" else "", raw=True)
-    base = _table(["tracker ← base", "x axis", "y axis", "z axis", "origin / mm"],
+    table = _Table(head, body, align="llrrrrlw", row_classes=["fixed" if r.status == "fixed" else "" for r in rows])
+    base = _Table(["tracker ← base", "x axis", "y axis", "z axis", "origin / mm"],
                   [[f"row {i + 1}", *[f"{v:.9f}" for v in base_matrix[i, :3]], f"{base_matrix[i, 3]:.4f}"]
                    for i in range(3)])
-    identified = sum(r.status == "identified" for r in rows)
-    return (f"<p>{identified} of {len(rows)} candidate parameters identified; the other {len(rows) - identified} "
-            "are linearly dependent on them at this data set and were held at their start values (the "
-            "reason names the combination): nominal, or for an SMR coordinate its registered location. Lengths in mm, angles in degrees; 1-sigma from σ̂²(JᵀJ)⁻¹ at "
-            "the solution. Joint and SMR rows compare with the robot file. The base has no nominal value "
-            "(the robot file's base is only a guess): its rows give the step from the base registered with "
-            "the nominal kinematics to the calibrated one, B = B₀·[Exp(r) | t] (t in mm, r in degrees about "
-            "the robot's base axes) — the coordinates its 1-sigma refers to.</p>"
-            + table + "<h3>Calibrated base frame (tracker ← robot base)</h3>" + base)
+    return table, base
 
 
-def _facts_html(f: CampaignFacts, data: Measurements, n_smrs: int) -> str:
+def _facts_tables(f: CampaignFacts, data: Measurements, n_smrs: int) -> dict[str, _Table | None]:
+    """The campaign's facts, what was skipped or given up on, and the incidents (None: none)."""
     counts = {int(p): int(c) for p, c in zip(*np.unique(data.pose, return_counts=True))}
     incomplete = sorted(p for p, c in counts.items() if c < n_smrs)
     span = (f.ended_ns - f.started_ns) / 1e9 if f.started_ns is not None and f.ended_ns is not None else None
@@ -514,20 +512,19 @@ def _facts_html(f: CampaignFacts, data: Measurements, n_smrs: int) -> str:
                                                                           sorted(f.retry_reasons.items()))
                                                         if f.retry_reasons else "")],
     ]
-    text = _table(["fact", "value"], rows, align="lw")
-    text += "<h3>Skipped configurations</h3>"
-    text += (_table(["configuration", "reason"], [[str(p), r] for p, r in sorted(f.skipped_poses.items())], align="rw")
-             if f.skipped_poses else "<p>None: every configuration gave at least one reading.</p>")
-    text += "<h3>SMRs given up on</h3>"
-    text += (_table(["configuration", "SMR", "reason"], [[str(p), str(s), r] for (p, s), r in sorted(f.skipped_smrs.items())],
-                    align="rrw") if f.skipped_smrs else "<p>None: every SMR was read where it was asked for.</p>")
-    if f.incidents:
-        text += "<h3>Incidents</h3>" + _table(["time", "event", "detail"],
-                                              [[_when(t), k, d] for t, k, d in f.incidents], align="llw")
-    return text
+    return {
+        "facts": _Table(["fact", "value"], rows, align="lw"),
+        "skipped_poses": _Table(["configuration", "reason"], [[str(p), r] for p, r in sorted(f.skipped_poses.items())],
+                                align="rw") if f.skipped_poses else None,
+        "skipped_smrs": _Table(["configuration", "SMR", "reason"],
+                               [[str(p), str(s), r] for (p, s), r in sorted(f.skipped_smrs.items())],
+                               align="rrw") if f.skipped_smrs else None,
+        "incidents": _Table(["time", "event", "detail"], [[_when(t), k, d] for t, k, d in f.incidents],
+                            align="llw") if f.incidents else None,
+    }
 
 
-def _prediction_html(p: PredictionLog, radius_mm: float | None) -> str:
+def _prediction_table(p: PredictionLog, radius_mm: float | None) -> _Table:
     rows = []
     for name, mask in (("all readings", np.ones_like(p.first_in_pose)),
                        ("first SMR of a configuration", p.first_in_pose),
@@ -538,10 +535,11 @@ def _prediction_html(p: PredictionLog, radius_mm: float | None) -> str:
         beyond = "–" if not radius_mm else str(int((e > radius_mm).sum()))
         rows.append([name, str(e.size), _num(float(np.median(e)), 3), _num(float(np.percentile(e, 95)), 3),
                      _num(float(e.max()), 3), beyond])
-    return _table(["readings", "count", "median / mm", "95 % / mm", "max / mm", "beyond the first radius"], rows)
+    return _Table(["readings", "count", "median / mm", "95 % / mm", "max / mm", "beyond the first radius"], rows)
 
 
-def _solver_html(c: CalibrationFile) -> str:
+def _solver_tables(c: CalibrationFile) -> tuple[_Table, _Table | None]:
+    """What the solver did, and the minimax distance-invariance constraints (None: none)."""
     s = c.solver
     rows = [["method", c.method], ["converged", str(s.get("converged", "–"))],
             ["iterations", str(s.get("iterations", "–"))],
@@ -553,35 +551,12 @@ def _solver_html(c: CalibrationFile) -> str:
         rows.append(["KKT residual (relative)", _num(s["kkt_residual"], 3)])
     if "qp_solver" in s:
         rows.append(["QP solver, SQP iterations", f"{s['qp_solver']}, {s.get('sqp_iterations', '–')}"])
-    text = _table(["item", "value"], rows, align="ll")
     cons = s.get("distance_constraints") or []
-    if cons:
-        text += "<h3>Distance-invariance constraints (eqs. 8–9)</h3>" + _table(
-            ["SMR pair", "measured distance / mm", "tolerance τ / mm", "model − measured / mm"],
-            [[f"{a}–{b}", f"{d['measured_mm']:.4f}", _num(d["tolerance_mm"], 3), _num(d["deviation_mm"], 3)]
-             for d in cons for a, b in [d["smrs"]]])
-    return text
-
-
-CSS = """
-body{font:14px/1.45 "DejaVu Sans",system-ui,sans-serif;color:#1d2329;margin:0;background:#eef0f3}
-main{max-width:1180px;margin:0 auto;padding:20px 28px 40px;background:#fff;box-sizing:border-box}
-h1{font-size:23px;margin:4px 0 2px}h2{font-size:18px;border-bottom:2px solid #dfe3e8;padding-bottom:3px;margin:34px 0 10px}
-h3{font-size:15px;margin:18px 0 6px}.sub{color:#5b6570;margin:0 0 12px}
-nav{font-size:13px;margin:8px 0 14px}nav a{margin-right:14px;color:#1f6fb2;text-decoration:none}
-.cards{display:grid;grid-template-columns:repeat(auto-fit,minmax(160px,1fr));gap:10px;margin:10px 0}
-.card{border:1px solid #dfe3e8;border-radius:6px;padding:8px 12px;background:#fafbfc}
-.card b{display:block;font-size:17px;font-weight:600;white-space:nowrap}.card span{color:#5b6570;font-size:12px}
-.scroll{overflow-x:auto;margin:8px 0 12px;max-width:100%}
-table{border-collapse:collapse;font-size:12.5px;font-variant-numeric:tabular-nums}
-th,td{border:1px solid #dfe3e8;padding:3px 7px;text-align:right;white-space:nowrap;vertical-align:top}
-th{background:#f0f2f5;font-weight:600;white-space:normal;vertical-align:bottom}.l{text-align:left}
-.w{text-align:left;white-space:normal;min-width:16em}
-tr.fixed td{color:#7a838c;background:#fafafa}.best{font-weight:700;color:#135a1f}
-figure{margin:14px 0 22px}figure img{display:block;box-sizing:border-box;max-width:100%;height:auto;border:1px solid #e6e8eb}
-figcaption{color:#4b5560;font-size:12.5px;margin-top:4px}.note{color:#5b6570;font-size:13px}
-a{color:#1f6fb2}
-"""
+    constraints = _Table(
+        ["SMR pair", "measured distance / mm", "tolerance τ / mm", "model − measured / mm"],
+        [[f"{a}–{b}", f"{d['measured_mm']:.4f}", _num(d["tolerance_mm"], 3), _num(d["deviation_mm"], 3)]
+         for d in cons for a, b in [d["smrs"]]]) if cons else None
+    return _Table(["item", "value"], rows, align="ll"), constraints
 
 
 def _write_page(out: Path, nominal: RobotModel, start: RobotModel, data: Measurements, held: np.ndarray,
@@ -626,13 +601,7 @@ def _write_page(out: Path, nominal: RobotModel, start: RobotModel, data: Measure
             _plot_conditions(out, table, start, fit, n_smrs, figures)
         if facts is not None and facts.prediction is not None and facts.prediction.error_mm.size:
             _plot_prediction(out, facts.prediction, facts.search_radius_mm, figures)
-    fig = {f.name: (i + 1, f) for i, f in enumerate(figures)}
 
-    def show(name: str) -> str:
-        return _img(fig[name][1], fig[name][0]) if name in fig else ""
-
-    title = f"Calibration report — {nominal.name}"
-    campaign = facts.campaign if facts else cal.path.parent.name
     cards = [(f"{_num(m_before.rmse_mm, 3)} → {_num(m_after.rmse_mm, 3)} mm",
               f"position RMSE, fit ({_improvement(m_before.rmse_mm, m_after.rmse_mm)} better)"),
              (f"{_num(m_after.max_mm, 3)} mm", f"max position error after (before {_num(m_before.max_mm, 3)})"),
@@ -647,67 +616,25 @@ def _write_page(out: Path, nominal: RobotModel, start: RobotModel, data: Measure
     if facts:
         cards.append((f"{facts.measured} / {facts.configurations}",
                       f"configurations measured; {facts.retries} retries"))
-    sections = [("summary", "Summary"), ("positioning", "Positioning"), ("orientation", "Orientation"),
-                ("heldout", "Held-out"), ("comparison", "Methods compared"), ("parameters", "Parameters"),
-                ("campaign", "Campaign"), ("solver", "Solver"), ("files", "Files")]
-    nav = "".join(f'<a href="#{i}">{_e(t)}</a>' for i, t in sections)
-    page = [f'<!doctype html><html lang="en"><head><meta charset="utf-8"><title>{_e(title)}</title>'
-            f'<meta name="viewport" content="width=device-width, initial-scale=1"><style>{CSS}</style></head><body><main>',
-            f"<h1>{_e(title)}</h1><p class=sub>campaign {_e(campaign)} · method <b>{_e(cal.method)}</b> · "
-            f"{len(ids)} configurations with readings, {len(held)} held out · {len(data)} SMR readings · "
-            f"{n_smrs} SMR{'s' if n_smrs > 1 else ''}</p><nav>{nav}</nav>",
-            '<section id="summary"><h2>Summary</h2><div class="cards">'
-            + "".join(f"<div class=card><b>{_e(v)}</b><span>{_e(k)}</span></div>" for v, k in cards) + "</div>",
-            "<p class=note>Before: the nominal kinematics with base and SMRs registered to the readings (the "
-            "solver's start). After: the calibrated model. Fit: the configurations the calibration used.</p>",
-            _accuracy_tables([("before (nominal), fit", m_before), (f"after ({cal.method}), fit", m_after)]
-                             + ([("before (nominal), held out", m_test[0]),
-                                 (f"after ({cal.method}), held out", m_test[1])] if m_test else []), n_smrs),
-            "</section>",
-            '<section id="positioning"><h2>Positioning accuracy (Figs. 2–3 a, b)</h2>',
-            show("position_box.png"), show("position_map.png"), "</section>",
-            '<section id="orientation"><h2>Orientation accuracy (Figs. 2–3 c, d and Fig. 4)</h2>']
-    if "orientation_box.png" in fig:
-        page += [show("orientation_box.png"), show("orientation_map.png"), show("orientation_logmap.png")]
-    else:
-        page.append(f"<p>Orientation needs all three SMRs of a configuration; this robot has {n_smrs} SMR"
-                    f"{'s' if n_smrs > 1 else ''}" + (" or no configuration had all three." if n_smrs == 3 else ".")
-                    + "</p>")
-    page.append("</section>")
-    page.append('<section id="heldout"><h2>Held-out configurations</h2>')
+    accuracy = [("before (nominal), fit", m_before), (f"after ({cal.method}), fit", m_after)]
     if m_test:
-        page.append(f"<p>{m_test[1].n_poses} configurations ({', '.join(map(str, held))}) were kept out of the "
-                    "fit: their errors say how the model does where it was not fitted.</p>"
-                    + _accuracy_tables([("before (nominal)", m_test[0]), (f"after ({cal.method})", m_test[1])], n_smrs))
-    else:
-        page.append("<p>None: no configuration was held out (the plan's <code>holdout:</code> is empty or none "
-                    "of its configurations was measured), so every error on this page is the fit's own and "
-                    "flatters the model.</p>")
-    page.append("</section>")
-    page.append('<section id="comparison"><h2>Methods compared (Table 3, Figs. 5–6)</h2>')
-    if table is not None:
-        page.append("<p>Every condition of the paper fitted to these readings: 0 nominal, 1–3 one SMR each, 4 the "
-                    "sum of squares, 5 minimax (max F_i, this paper), 6 pose errors. F_i, RMSE(φ) and orientation "
-                    "on the fit's readings" + ("; held-out rows on the held-out configurations" if m_test else "")
-                    + ".</p>" + _comparison_html(table, cal.method))
-        page += [show("compare.png"), show("conditions_box.png")]
-    else:
-        page.append(f"<p>The comparison could not be made: {_e(compare_error)}</p>")
-    page.append("</section>")
-    page.append('<section id="parameters"><h2>Parameters</h2>' + _parameter_html(rows, model.base) + "</section>")
-    page.append('<section id="campaign"><h2>Campaign</h2>')
-    if facts is not None:
-        page.append(_facts_html(facts, data, n_smrs))
-        if facts.prediction is not None and facts.prediction.error_mm.size:
-            page.append("<h3>Prediction error of the tracker search</h3>"
-                        + _prediction_html(facts.prediction, facts.search_radius_mm) + show("prediction.png"))
-    else:
-        page.append("<p>No campaign record: these readings did not come from a campaign.</p>")
-    page.append("</section>")
-    page.append('<section id="solver"><h2>Solver</h2>' + _solver_html(cal) + "</section>")
-    page.append('<section id="files"><h2>Files</h2><ul>'
-                + "".join(f'<li><a href="../{n}">{n}</a> — {_e(d)}</li>' for n, d in FILES
-                          if (out.parent / n).is_file())
-                + "</ul></section></main></body></html>")
-    (out / "index.html").write_text("\n".join(page), encoding="utf-8")
+        accuracy += [("before (nominal), held out", m_test[0]), (f"after ({cal.method}), held out", m_test[1])]
+    parameters, base = _parameter_tables(rows, model.base)
+    solver, constraints = _solver_tables(cal)
+    comparison, mine = _comparison_table(table, cal.method) if table is not None else (None, None)
+    page = _templates().get_template("report.html.j2").render(
+        title=f"Calibration report — {nominal.name}", campaign=facts.campaign if facts else cal.path.parent.name,
+        method=cal.method, configurations=len(ids), held=[int(p) for p in held], readings=len(data), n_smrs=n_smrs,
+        figures={f.name: (i + 1, f) for i, f in enumerate(figures)}, cards=cards,
+        accuracy=_accuracy_tables(accuracy, n_smrs),
+        heldout=None if not m_test else {"n_poses": m_test[1].n_poses, "tables": _accuracy_tables(
+            [("before (nominal)", m_test[0]), (f"after ({cal.method})", m_test[1])], n_smrs)},
+        comparison=comparison, mine=mine, compare_error=compare_error,
+        parameters=parameters, base=base, identified=sum(r.status == "identified" for r in rows),
+        facts=None if facts is None else _facts_tables(facts, data, n_smrs),
+        prediction=_prediction_table(facts.prediction, facts.search_radius_mm)
+        if facts is not None and facts.prediction is not None and facts.prediction.error_mm.size else None,
+        solver=solver, constraints=constraints,
+        files=[(n, d) for n, d in FILES if (out.parent / n).is_file()])
+    (out / "index.html").write_text(page, encoding="utf-8")
     return [f.name for f in figures]
