@@ -443,8 +443,9 @@ def cmd_ctl(args: argparse.Namespace, console: Console) -> int:
         with Bus(cell, bus_config) as bus:
             reply = bus.request(f"cmd/{args.action}", payload or None, timeout_s=args.timeout)
     except BusUnreachable:
-        console.print(f"[red]failed:[/red] no daemon of cell {escape(repr(cell))} is reachable at {escape(where)}; "
-                      f"start one with `{escape(start)}`", highlight=False, soft_wrap=True)
+        refused = f" (or it refused user {bus_config.user!r})" if bus_config.user else ""
+        console.print(f"[red]failed:[/red] no daemon of cell {escape(repr(cell))} is reachable at {escape(where)}"
+                      f"{escape(refused)}; start one with `{escape(start)}`", highlight=False, soft_wrap=True)
         return 1
     except BusTimeout:
         console.print(f"[red]failed:[/red] no daemon of cell {escape(repr(cell))} answered at {escape(where)} "

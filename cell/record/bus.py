@@ -20,6 +20,8 @@ Defaults and the exposure rule:
 Zenoh matches ACL rules by *inclusion*: a rule on ``cmd/**`` does not catch a query on ``**``.
 ``Bus.serve`` therefore answers only queries on exactly its key, so a wildcard query that the
 ACL let through never reaches a command handler.
+
+Payloads are ``cell.record.codec`` JSON, the encoding the MCAP segments store.
 """
 from __future__ import annotations
 
