@@ -94,7 +94,10 @@ class AckWaiter:
                 self.recorder_error = str(message.get("detail"))
                 self._cond.notify_all()
 
-    def wait(self, key: str, timeout_s: float) -> bool:
+    def wait(self, key: str, timeout_s: float, pause_on_error: bool = True) -> bool:
+        """Whether ``key`` was acknowledged within ``timeout_s``. A recorder that reported a
+        write failure pauses the campaign (CampaignPaused), or with ``pause_on_error`` False
+        just ends the wait: it will acknowledge nothing more."""
         deadline = time.monotonic() + timeout_s
         with self._cond:
             while key not in self._acked and self.recorder_error is None:
@@ -103,6 +106,8 @@ class AckWaiter:
                     return False
                 self._cond.wait(left)
             if self.recorder_error is not None and key not in self._acked:
+                if not pause_on_error:
+                    return False
                 raise CampaignPaused("recorder_error", self.recorder_error)
             self._acked.discard(key)
             return True
@@ -351,17 +356,29 @@ class Sequencer:
                 raise CampaignStopped()
 
     def event(self, kind: msg.EventKind, detail: str, **fields) -> None:
-        """Publish a campaign event (durably, waiting for the recorder's ack, when its kind is
-        in ``DURABLE_EVENTS``) and log it: a warning for ``WARNING_EVENTS``, else info. Also
-        for events from outside the loop (paused, solved, finished, ...)."""
+        """Publish a campaign event and log it (a warning for ``WARNING_EVENTS``, else info);
+        also for events from outside the loop (paused, solved, finished, ...).
+
+        ``DURABLE_EVENTS`` wait for the recorder's ack as readings do. A closing event (the
+        recorder closes its segment on it, and ``cell run`` its recorder right after) waits for
+        its ack up to ``ACK_TIMEOUT_S``, and is logged first, so the record tells how the run
+        ended and holds that line too; other events are logged after they are published (an
+        opening one tells the recorder where to write).
+        """
         event = msg.EventMessage(campaign=self.store.id, kind=kind, detail=detail, timestamp_ns=time.time_ns(),
                                  **fields)
+        level = logging.WARNING if event.kind in msg.WARNING_EVENTS else logging.INFO
+        closing = event.kind in msg.CLOSING_EVENTS
+        if closing:
+            log.log(level, "%s: %s", event.kind.value, detail)
         if event.kind in msg.DURABLE_EVENTS:
             self._publish_durable(msg.EVENT, msg.to_dict(event), event.key)
         else:
             self.bus.publish(msg.EVENT, msg.to_dict(event))
-        level = logging.WARNING if event.kind in msg.WARNING_EVENTS else logging.INFO
-        log.log(level, "%s: %s", event.kind.value, detail)
+        if closing:
+            self._acks.wait(event.key, ACK_TIMEOUT_S, pause_on_error=False)
+        else:
+            log.log(level, "%s: %s", event.kind.value, detail)
 
     def _progress(self, state: str) -> None:
         total = len(self.plan.ids)

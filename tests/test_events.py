@@ -9,15 +9,19 @@ configurations that were measured.
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from cell.campaign import CampaignStore, measured_holdout, measurements_of
-from cell.config import default_config
+from cell.config import RecorderConfig, default_config
 from cell.plan import load_plan
 from cell.record import messages as msg
+from cell.record.bus import Bus
+from cell.record.logbridge import publish_logs
+from cell.record.recorder import Recorder
 from cell.runner import RunOptions, run_campaign, start_campaign
 from cell.record.segments import list_segments, read_segment
 from solver.measurements import read_measurements
@@ -84,3 +88,30 @@ def test_holdout_is_what_was_measured_in_plan_order() -> None:
     data = measurements_of(messages)
     assert data.pose.tolist() == [29, 3, 1, 16] and data.smr.tolist() == [0] * 4
     assert measured_holdout(plan, data) == [1, 16, 29]
+
+
+class SlowRecorder(Recorder):
+    """The real recorder on a slow disk: a closing event takes 0.3 s to reach the segment."""
+
+    def _write(self, key: str, topic: str, message: dict, durable: bool) -> bool:
+        if topic == msg.EVENT and message.get("kind") in msg.CLOSING_EVENTS:
+            time.sleep(0.3)
+        return super()._write(key, topic, message, durable)
+
+
+def test_the_closing_event_is_recorded_before_the_run_returns(tmp_path: Path) -> None:
+    """A run ends by publishing ``finished`` (or ``stopped``, ``paused``); the in-process recorder
+    is closed right after. The sequencer waits for the recorder to have the closing event, so
+    the record says how the run ended even when the disk is slow."""
+    config = default_config().model_copy(update={"recorder": RecorderConfig(in_process=False)})
+    store = start_campaign(QUICK, tmp_path / "campaign", config)
+    with Bus(config.cell, config.bus) as bus, publish_logs(bus):
+        recorder = SlowRecorder(bus)
+        result = run_campaign(store, config, RunOptions(solve=False), resumed=False, bus=bus)
+        recorder.close()                       # what run_campaign does with its own recorder
+    assert result.state == "finished"
+    record = store.record()
+    assert record.finished, "the finished event did not reach the segment before the recorder closed"
+    logs = [m.message["message"] for p in list_segments(store.log_dir) for m in read_segment(p).messages
+            if m.topic.endswith("/log")]
+    assert any(line.startswith("finished: 90 readings") for line in logs)    # its log line too
