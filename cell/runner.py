@@ -97,7 +97,8 @@ def _run(store: CampaignStore, plan: Plan, record: CampaignRecord, config: CellC
         try:
             stats = sequencer.run(resumed=resumed, record=record)
         except CampaignStopped:
-            sequencer.event(msg.EventKind.STOPPED, "stopped on request after the reading in hand; `cell resume` continues")
+            sequencer.event(msg.EventKind.STOPPED,
+                            "stopped on request after the reading in hand; `cell resume` continues")
             store.write_info(config.cell, "stopped")
             return RunResult("stopped", store, "stopped on request", overhead_s=sequencer.stats.overhead_s,
                              wall_s=time.monotonic() - started, simulated_s=devices.clock.simulated_s)

@@ -11,7 +11,9 @@ Everything is made from files on disk — calibration.yaml, measurements.csv, th
 the campaign's record (``CampaignFacts``, gathered by ``cell.reporting``) — so the report written
 at a campaign's end and ``cell report DIR`` later are the same. Figures use matplotlib's object
 API (no pyplot state: the daemon reports on a worker thread), except Fig. 5, which is
-``solver.compare.plot_comparison`` as ``cell compare`` draws it.
+``solver.compare.plot_comparison`` as ``cell compare`` draws it. The page itself is the Jinja2
+template ``templates/report.html.j2`` (autoescaped: no campaign's text becomes markup); this
+module gathers what it shows as text and tables.
 """
 from __future__ import annotations
 
