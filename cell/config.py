@@ -14,20 +14,24 @@ from __future__ import annotations
 
 import difflib
 from pathlib import Path
-from typing import Annotated, Any, ClassVar
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar
 
 from annotated_types import Ge
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 from pydantic.fields import FieldInfo
 
 from cell.record.bus import BusConfig
-from drivers.base import DriverError, DriverSpec
-from drivers.registry import (ROBOT_GROUP, TRACKER_GROUP, UnknownOption, available, check_options, driver_class,
-                              kind, options_model)
+from drivers import ROBOT_GROUP, TRACKER_GROUP
 from solver.errors import InputError
-from solver.model import RobotModel
 from solver.schema import Finite, Flag, Int, NonNegative, Positive, StrictModel, Text, located
 from solver.yamlio import LocatedYaml, load_located
+
+if TYPE_CHECKING:
+    from drivers.base import DriverSpec
+    from solver.model import RobotModel
+
+# The driver registry (and with it numpy and the solver's model) is imported only when a driver
+# section is validated or opened, so that `cell ctl` on the default config stays light.
 
 NodeId = Annotated[Int, Ge(1)]
 
@@ -44,6 +48,7 @@ class DriverConfig(BaseModel):
     @field_validator("interface")
     @classmethod
     def _known(cls, interface: str) -> str:
+        from drivers.registry import available, kind
         known = available(cls.group)
         if interface not in known:
             near = difflib.get_close_matches(interface, list(known), n=1)
@@ -56,6 +61,8 @@ class DriverConfig(BaseModel):
     def _options(cls, data: Any) -> Any:
         """The section with its options validated by the driver's schema and normalised; left
         as it is when there is no known interface to check them against (reported as such)."""
+        from drivers.base import DriverError
+        from drivers.registry import UnknownOption, available, check_options, driver_class, kind
         if not isinstance(data, dict) or not isinstance(data.get("interface"), str) \
                 or data["interface"] not in available(cls.group):
             return data
@@ -75,6 +82,7 @@ class DriverConfig(BaseModel):
     def located_fields(cls, data: Any) -> dict[str, FieldInfo]:
         """The keys a section may hold: ``interface`` and the options of the driver it names
         (for the error messages of ``solver.schema``)."""
+        from drivers.registry import available, driver_class, options_model
         fields = dict(cls.model_fields)
         interface = data.get("interface") if isinstance(data, dict) else None
         if isinstance(interface, str) and interface in available(cls.group):
@@ -87,6 +95,7 @@ class DriverConfig(BaseModel):
         return fields
 
     def spec(self) -> DriverSpec:
+        from drivers.base import DriverSpec
         return DriverSpec(self.interface, dict(self.model_extra or {}))
 
 
@@ -162,6 +171,7 @@ def check_for_robot(config: CellConfig, robot: RobotModel, path: str | Path | No
     """What the drivers' options say about the robot (one value per joint, one node id per joint,
     one normal per SMR), checked against ``robot`` (the plan's) before any device is opened or
     campaign created: InputError at the option's line in the config file ``path``."""
+    from drivers.registry import driver_class, options_model
     for section, driver in (("robot", config.robot), ("tracker", config.tracker)):
         model = options_model(driver_class(driver.group, driver.interface))
         problem = None if model is None else model.model_validate(driver.model_extra or {}).robot_problem(robot)

@@ -25,14 +25,13 @@ from typing import TYPE_CHECKING, Any, Mapping
 
 from pydantic import BaseModel, ValidationError
 
+from drivers import ROBOT_GROUP, TRACKER_GROUP
 from drivers.base import DriverError, DriverOptions, DriverSpec, RobotDriver, TrackerDriver
 from solver.model import RobotModel
 
 if TYPE_CHECKING:
     from drivers.sim.scene import SimScene
 
-ROBOT_GROUP = "kincell.robot_drivers"
-TRACKER_GROUP = "kincell.tracker_drivers"
 
 BUILTIN_ROBOTS = {"sim": "drivers.sim.robot:SimRobot", "can": "drivers.can.robot:CanRobot"}
 BUILTIN_TRACKERS = {"sim": "drivers.sim.tracker:SimTracker"}
