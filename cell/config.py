@@ -135,8 +135,10 @@ class CellConfig(StrictModel):
     cell: Annotated[Text, Field(pattern=r"^[A-Za-z0-9_-]+$")] = "sim"   # the <cell> of the Zenoh keys
     seed: Annotated[Int, Ge(0)] = 0          # the simulated world and its noise
     time_scale: NonNegative = 0.0            # simulated devices' clock: 1 real time, 0 no waiting
-    robot: RobotDriverConfig = RobotDriverConfig(interface="sim")
-    tracker: TrackerDriverConfig = TrackerDriverConfig(interface="sim")
+    # the built-in simulated drivers with their defaults: nothing to validate (and nothing to
+    # import, so `cell ctl` stays light)
+    robot: RobotDriverConfig = RobotDriverConfig.model_construct(interface="sim")
+    tracker: TrackerDriverConfig = TrackerDriverConfig.model_construct(interface="sim")
     simulation: SimulationConfig = SimulationConfig()
     bus: BusConfig = BusConfig()
     recorder: RecorderConfig = RecorderConfig()

@@ -21,9 +21,8 @@ import math
 import types
 import typing
 from dataclasses import dataclass
-from typing import Annotated, Any, TypeVar
+from typing import TYPE_CHECKING, Annotated, Any, TypeVar
 
-import numpy as np
 from annotated_types import Ge, Gt, Le, Len
 from pydantic import (AfterValidator, AllowInfNan, BaseModel, BeforeValidator, ConfigDict, Strict, StrictBool,
                       StrictInt, StrictStr, ValidationError)
@@ -32,6 +31,9 @@ from pydantic_core import PydanticCustomError
 
 from solver.errors import InputError
 from solver.yamlio import LocatedYaml, Where
+
+if TYPE_CHECKING:                 # numpy only where a matrix is checked: `cell ctl` loads this module
+    import numpy as np
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -108,6 +110,7 @@ def check_rigid(matrix: np.ndarray) -> tuple[str, int | None] | None:
     """Why the 4x4 ``matrix`` is not a rigid transform, with the row to blame (None: the matrix
     as a whole), or None if it is one: last row [0, 0, 0, 1], rotation orthonormal, no
     reflection, all to RIGID_TOLERANCE."""
+    import numpy as np
     m = np.asarray(matrix, dtype=float)
     if np.abs(m[3] - [0.0, 0.0, 0.0, 1.0]).max() > RIGID_TOLERANCE:
         return f"the last row must be [0, 0, 0, 1], got {_got([float(v) for v in m[3]])}", 3
@@ -122,7 +125,7 @@ def check_rigid(matrix: np.ndarray) -> tuple[str, int | None] | None:
 
 
 def _rigid(rows: tuple[tuple[float, ...], ...]) -> tuple[tuple[float, ...], ...]:
-    problem = check_rigid(np.asarray(rows, dtype=float))
+    problem = check_rigid(rows)
     if problem is not None:
         message, row = problem
         raise located(message, *(() if row is None else (row,)))
@@ -140,6 +143,7 @@ class Transform(StrictModel):
     matrix: RigidMatrix
 
     def array(self) -> np.ndarray:
+        import numpy as np
         return np.asarray(self.matrix, dtype=float)
 
 

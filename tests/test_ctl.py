@@ -21,10 +21,11 @@ import pytest
 from rich.console import Console
 
 REPO = Path(__file__).resolve().parents[1]
-HEAVY = ("numpy", "scipy", "pinocchio", "matplotlib", "osqp", "drivers", "cell.planning", "cell.sequencer",
+HEAVY = ("numpy", "scipy", "pinocchio", "matplotlib", "osqp", "drivers.", "cell.planning", "cell.sequencer",
          "cell.runner", "jinja2")
-LIGHT_SOLVER = {"solver", "solver.errors", "solver.methods", "solver.yamlio"}
+LIGHT_SOLVER = {"solver", "solver.errors", "solver.methods", "solver.yamlio", "solver.schema"}
 
+# ("drivers" itself only names the entry-point groups; its modules are heavy)
 # runs a command in-process, then reports every module it loaded
 LOADED = """
 import json, sys
@@ -96,12 +97,12 @@ def test_ctl_without_a_daemon_says_so_in_one_line(no_daemon: Path) -> None:
 
 
 def test_file_and_line_are_printed_literally(tmp_path: Path) -> None:
-    """An error at line 100 reads ``cell.yaml:100:``; rich's emoji codes would print 💯."""
+    """An error at line 100 reads ``cell.yaml:100:1:``; rich's emoji codes would print 💯 for ``:100:``."""
     config = tmp_path / "cell.yaml"
     config.write_text("# padding\n" * 99 + "bogus: 1\n", encoding="utf-8")
     proc = cell("ctl", "status", "--config", str(config))
     assert proc.returncode == 2
-    assert f"{config}:100: bogus:" in proc.stderr and "💯" not in proc.stderr, proc.stderr
+    assert f"{config}:100:1: bogus:" in proc.stderr and "💯" not in proc.stderr, proc.stderr
 
 
 def test_terminal_log_prints_messages_literally() -> None:
