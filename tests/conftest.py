@@ -1,4 +1,8 @@
-"""Shared test support.
+"""Shared test support: the repository's paths, the nominal robot and its simulated world,
+``free_port`` and ``wait_for``, and Foxglove's schemas.
+
+Test modules import the plain helpers (``from conftest import free_port, wait_for``); the
+fixtures need no import. A module that wants its own simulated world seed sets ``WORLD_SEED``.
 
 Foxglove's published JSON schemas are not part of the project (the cell writes its own copies,
 ``cell.record.foxglove``); tests that check the cell's 3-D and log messages against Foxglove's
@@ -13,13 +17,51 @@ from __future__ import annotations
 
 import json
 import os
+import socket
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Callable
 
 import pytest
 
+if TYPE_CHECKING:
+    from drivers.sim.world import SimWorld
+    from solver.model import RobotModel
+
 REPO = Path(__file__).resolve().parents[1]
+ROBOT = REPO / "plans" / "robots" / "irb2600.yaml"       # the nominal IRB 2600 of the shipped plans
+
+
+def free_port() -> int:
+    """A TCP port on loopback that nothing listens on right now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_for(predicate: Callable[[], Any], timeout_s: float = 3.0, step_s: float = 0.01) -> bool:
+    """Poll ``predicate`` until it is true or ``timeout_s`` passed; its last answer, as a bool."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(step_s)
+    return bool(predicate())
+
+
+@pytest.fixture(scope="session")
+def nominal() -> "RobotModel":
+    """The nominal IRB 2600 (``ROBOT``); models are immutable, so one serves every test."""
+    from solver.robotfile import load_robot
+    return load_robot(ROBOT)
+
+
+@pytest.fixture(scope="module")
+def world(request: pytest.FixtureRequest, nominal: "RobotModel") -> "SimWorld":
+    """The simulated world of ``nominal`` drawn with the module's ``WORLD_SEED`` (default 0)."""
+    from drivers.sim.world import make_world
+    return make_world(nominal, seed=getattr(request.module, "WORLD_SEED", 0))
 # the Foxglove message types the cell publishes (cell.record.recorder.FOXGLOVE_TOPICS)
 FOXGLOVE_NAMES = ("foxglove.FrameTransforms", "foxglove.SceneUpdate", "foxglove.Log")
 

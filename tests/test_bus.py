@@ -15,7 +15,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -42,6 +41,7 @@ from cell.record.bus import (
     zenoh_config,
 )
 from solver.errors import InputError
+from conftest import free_port, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 CELL = "t"
@@ -49,21 +49,6 @@ PASSWORDS = {"op": "op-secret", "viewer": "viewer-secret", "robotd": "robotd-sec
              "recorder": "recorder-secret"}
 ACL = AclConfig(operators=["op"], observers=["viewer"], drivers={"robotd": ["robot/**"]},
                 services=["recorder"])
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 def publish_until(bus: Bus, suffix: str, message: dict[str, Any], seen: Callable[[], bool],

@@ -28,7 +28,6 @@ import os
 import random
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -40,6 +39,7 @@ import pytest
 import yaml
 
 from cell.record.segments import list_segments, read_segment
+from conftest import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 QUICK = REPO / "plans" / "irb2600-quick.yaml"      # 30 configurations
@@ -127,12 +127,6 @@ def wait_until(predicate, timeout: float, proc: subprocess.Popen | None = None,
             return predicate()
         time.sleep(poll_s)
     return False
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # ------------------------------------------------------------------------------------ campaign files

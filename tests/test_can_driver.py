@@ -30,9 +30,9 @@ from drivers.sim.can_drives import SimulatedDrives  # noqa: E402
 from drivers.motion import MotionModel
 from drivers.sim.clock import SimClock  # noqa: E402
 from drivers.sim.scene import SimScene  # noqa: E402
-from drivers.sim.world import SimWorld, make_world  # noqa: E402
+from drivers.sim.world import SimWorld  # noqa: E402
 from solver.model import RobotModel  # noqa: E402
-from solver.robotfile import load_robot
+from conftest import wait_for
 
 ROBOT_YAML = Path(__file__).resolve().parents[1] / "plans" / "robots" / "irb2600.yaml"
 ONE_COUNT_DEG = 1.0 / cia402.DEFAULT_COUNTS_PER_DEG
@@ -48,18 +48,8 @@ class Cell:
     channel: str
 
 
-@pytest.fixture(scope="module")
-def robot_model() -> RobotModel:
-    return load_robot(ROBOT_YAML)
-
-
-@pytest.fixture(scope="module")
-def world(robot_model: RobotModel) -> SimWorld:
-    return make_world(robot_model, seed=0)
-
-
 @pytest.fixture
-def make_cell(robot_model: RobotModel, world: SimWorld) -> Iterator[Callable[..., Cell]]:
+def make_cell(nominal: RobotModel, world: SimWorld) -> Iterator[Callable[..., Cell]]:
     """Simulated drives plus a connected CAN driver on a fresh virtual channel."""
     with contextlib.ExitStack() as stack:
         def make(time_scale: float = 0.0, silent_node_at_move: tuple[int, int] | None = None,
@@ -71,7 +61,7 @@ def make_cell(robot_model: RobotModel, world: SimWorld) -> Iterator[Callable[...
             drives = stack.enter_context(SimulatedDrives.matching(
                 options, scene, silent_node_at_move=silent_node_at_move))
             robot = stack.enter_context(open_robot(DriverSpec("can", options),
-                                                   DriverContext(robot_model, scene)))
+                                                   DriverContext(nominal, scene)))
             return Cell(robot, drives, scene, channel)
         yield make
 
@@ -80,15 +70,6 @@ def make_cell(robot_model: RobotModel, world: SimWorld) -> Iterator[Callable[...
 def background() -> Iterator[Callable[..., Future]]:
     with ThreadPoolExecutor(max_workers=1) as pool:
         yield pool.submit
-
-
-def wait_for(condition: Callable[[], bool], timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if condition():
-            return True
-        time.sleep(0.005)
-    return condition()
 
 
 def random_targets(robot: RobotDriver, n: int, seed: int) -> np.ndarray:

@@ -32,7 +32,6 @@ from solver.calibrate import calibrate
 from solver.compensation import (TOL_MM, TOL_RAD, compensate_joints, compensate_poses, flange_frames,
                                  base_frame, singularity_margin)
 from solver.kinematics import flange_poses, smr_positions
-from solver.robotfile import load_robot
 from solver.result import write_result
 
 REPO = Path(__file__).resolve().parents[1]
@@ -52,11 +51,6 @@ def well_conditioned(model, n: int, rng: np.random.Generator) -> np.ndarray:
     q = q[singularity_margin(model, q) >= MIN_MARGIN]
     assert len(q) >= n
     return q[:n]
-
-
-@pytest.fixture(scope="module")
-def nominal():
-    return load_robot(ROBOT)
 
 
 @pytest.fixture(scope="module")

@@ -21,11 +21,6 @@ from solver.yamlio import load_located
 ROBOT = Path(__file__).resolve().parents[1] / "plans" / "robots" / "irb2600.yaml"
 
 
-@pytest.fixture(scope="module")
-def nominal():
-    return load_robot(ROBOT)
-
-
 def floor_mm(world, true_xyz, n_params: int) -> float:
     sigma = world.noise.sigma_mm(true_xyz)
     n = 3 * true_xyz.shape[0]

@@ -12,13 +12,14 @@ from __future__ import annotations
 import io
 import json
 import logging
-import socket
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 from rich.console import Console
+
+from conftest import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 HEAVY = ("numpy", "scipy", "pinocchio", "matplotlib", "osqp", "drivers.", "cell.planning", "cell.sequencer",
@@ -36,12 +37,6 @@ except SystemExit as exit:
     code = exit.code
 print(json.dumps({"code": code, "modules": sorted(sys.modules)}))
 """
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def loaded(*args: str) -> tuple[int, list[str]]:

@@ -10,10 +10,8 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 from typing import Any, Iterator
 
@@ -23,15 +21,10 @@ import yaml
 from cell.config import load_config
 from cell.record.bus import Bus, BusError, ctl_bus_config
 from cell.record.segments import list_segments, read_segment
+from conftest import free_port, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 QUICK = REPO / "plans" / "irb2600-quick.yaml"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def write_yaml(path: Path, data: dict) -> Path:
@@ -68,15 +61,6 @@ def command(config: Path, action: str, payload: dict[str, Any] | None = None) ->
             return ask(bus, action, payload)
     except BusError:                      # refused at the handshake: wrong or no credentials
         return None
-
-
-def wait_for(predicate, timeout: float, step: float = 0.1) -> bool:
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if predicate():
-            return True
-        time.sleep(step)
-    return False
 
 
 class DaemonProcess:

@@ -2,7 +2,6 @@
 the user sees an exit-2 error naming the file, never a traceback."""
 from __future__ import annotations
 
-import socket
 import string
 from pathlib import Path
 
@@ -16,6 +15,7 @@ from cell.plan import load_plan
 from solver.errors import InputError
 from solver.measurements import read_measurements
 from solver.robotfile import load_robot
+from conftest import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = REPO / "plans" / "robots" / "irb2600.yaml"
@@ -128,18 +128,12 @@ def test_cli_never_shows_a_traceback(tmp_path_factory, capsys, text: str) -> Non
     assert not (folder / "campaign").exists()
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture(scope="module")
 def daemon():
     from cell.record.bus import Bus, BusConfig
     from cell.config import CellConfig
     from cell.daemon import Daemon
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     d = Daemon(CellConfig(cell="fuzz", bus=BusConfig(listen=(endpoint,))))
     client = Bus("fuzz", BusConfig(mode="client", connect=(endpoint,)))
     yield client

@@ -16,7 +16,7 @@ import threading
 import time
 import uuid
 from pathlib import Path
-from typing import Any, Callable, Iterator
+from typing import Any, Iterator
 
 import jsonschema
 import pytest
@@ -27,18 +27,10 @@ from cell.record.foxglove import FOXGLOVE_SCHEMAS
 from cell.record.logbridge import BusLogHandler, foxglove_level, publish_logs
 from cell.record.recorder import Recorder
 from cell.record.segments import list_segments, read_segment
+from conftest import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("KINCELL_SHARED", REPO.parent / "shared"))
-
-
-def wait_for(predicate: Callable[[], bool], timeout_s: float = 5.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 class Logs:

@@ -19,11 +19,11 @@ from drivers.registry import DriverContext, open_robot, open_tracker
 from drivers.motion import MotionModel
 from drivers.sim.clock import SimClock
 from drivers.sim.scene import SimScene
-from drivers.sim.world import SimWorld, make_world
+from drivers.sim.world import SimWorld
 from solver.model import RobotModel
-from solver.robotfile import load_robot
 
 ROBOT = Path(__file__).resolve().parents[1] / "plans" / "robots" / "irb2600.yaml"
+WORLD_SEED = 7                      # the conftest `world` fixture's seed
 HOME = np.zeros(6)
 LONG_S = 60.0                         # a timeout no test move comes near
 
@@ -35,16 +35,6 @@ class Cell:
     scene: SimScene
     robot: RobotDriver
     tracker: TrackerDriver
-
-
-@pytest.fixture(scope="module")
-def nominal() -> RobotModel:
-    return load_robot(ROBOT)
-
-
-@pytest.fixture(scope="module")
-def world(nominal: RobotModel) -> SimWorld:
-    return make_world(nominal, seed=7)
 
 
 def make_cell(nominal: RobotModel, world: SimWorld, time_scale: float = 0.0,

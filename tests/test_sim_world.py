@@ -19,16 +19,7 @@ from solver.model import RobotModel
 from solver.robotfile import load_robot
 
 ROBOT = Path(__file__).resolve().parents[1] / "plans" / "robots" / "irb2600.yaml"
-
-
-@pytest.fixture(scope="module")
-def nominal() -> RobotModel:
-    return load_robot(ROBOT)
-
-
-@pytest.fixture(scope="module")
-def world(nominal: RobotModel) -> SimWorld:
-    return make_world(nominal, seed=11)
+WORLD_SEED = 11                      # the conftest `world` fixture's seed
 
 
 # ---------------------------------------------------------------------------------- (a) noise

@@ -16,18 +16,12 @@ from solver.measurements import Measurements
 from solver.metrics import evaluate
 from solver.minimax import DistanceConstraints, MinimaxProblem, minimax_sqp
 from solver.model import RobotModel, se3_exp
-from solver.robotfile import load_robot
 from solver.objectives import point_residuals, pose_residuals
 from solver.qp import kkt_residual, solve_osqp, solve_primal_dual
 from solver.registration import register
 from solver.uncertainty import covariance, predicted_rms_mm
 
 ROBOT = Path(__file__).resolve().parent.parent / "plans" / "robots" / "irb2600.yaml"
-
-
-@pytest.fixture(scope="module")
-def nominal() -> RobotModel:
-    return load_robot(ROBOT)
 
 
 def perturbed(model: RobotModel, rng: np.random.Generator) -> RobotModel:
