@@ -11,9 +11,10 @@ refused before anything moves.
 from __future__ import annotations
 
 import enum
+import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, ClassVar, Sequence
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 
@@ -64,8 +65,8 @@ class JointLimits:
     speed_deg_s: tuple[float, ...]
     accel_deg_s2: tuple[float, ...]
 
-    def check(self, target_deg: Sequence[float]) -> np.ndarray:
-        """``target_deg`` as an array, or LimitError naming the first joint out of range."""
+    def check(self, target_deg: np.ndarray) -> np.ndarray:
+        """``target_deg`` as a float array, or LimitError naming the first joint out of range."""
         target = np.asarray(target_deg, dtype=float)
         if target.shape != (len(self.lower_deg),):
             raise LimitError(f"target has {target.size} joints, the robot has {len(self.lower_deg)}")
@@ -87,6 +88,10 @@ class RobotStatus:
 class RobotDriver(ABC):
     """A robot arm. ``move_to`` blocks until the arm is at rest and returns what the encoders read.
 
+    As python-can's buses do, the public ``move_to`` makes the checks every robot shares (the
+    target's shape, finiteness and joint limits, a sane timeout), so a robot moves only within its
+    limits whatever the backend; the backend implements ``_move_to`` for a target already checked.
+
     Thread-safety: ``stop`` may be called from another thread while ``move_to`` blocks; nothing
     else needs to be.
     """
@@ -103,13 +108,21 @@ class RobotDriver(ABC):
     @abstractmethod
     def limits(self) -> JointLimits: ...
 
-    @abstractmethod
-    def move_to(self, target_deg: Sequence[float], timeout_s: float) -> np.ndarray:
-        """Move to ``target_deg`` and return the joint readings at rest (deg).
+    def move_to(self, target_deg: np.ndarray, timeout_s: float) -> np.ndarray:
+        """Move to ``target_deg`` (n,) and return the joint readings at rest (deg).
 
-        Raises LimitError (nothing moved), RobotFault (stopped on a fault) or
-        RobotFault("timeout") if it is not at rest within ``timeout_s``.
+        Raises LimitError (nothing moved: outside the limits, wrong length, not finite),
+        RobotFault (stopped on a fault) or RobotFault("timeout") if it is not at rest within
+        ``timeout_s``.
         """
+        target = self.limits.check(target_deg)
+        if not (math.isfinite(timeout_s) and timeout_s > 0):
+            raise DriverError(f"timeout_s must be a positive number of seconds, got {timeout_s!r}")
+        return self._move_to(target, float(timeout_s))
+
+    @abstractmethod
+    def _move_to(self, target_deg: np.ndarray, timeout_s: float) -> np.ndarray:
+        """The backend's move to a target within the limits (float array, deg)."""
 
     @abstractmethod
     def read_joints(self) -> np.ndarray:
@@ -170,7 +183,10 @@ class TrackerFailure:
 
 
 class TrackerDriver(ABC):
-    """A laser tracker aimed by prediction: it searches around ``predicted_mm`` for the SMR."""
+    """A laser tracker aimed by prediction: it searches around ``predicted_mm`` for the SMR.
+
+    The public ``measure`` checks the request (an SMR number >= 1, three finite coordinates, a
+    finite radius >= 0, an attempt >= 0) and calls the backend's ``_measure``."""
 
     interface: ClassVar[str]
 
@@ -180,11 +196,26 @@ class TrackerDriver(ABC):
     @abstractmethod
     def close(self) -> None: ...
 
-    @abstractmethod
-    def measure(self, target: int, predicted_mm: Sequence[float], search_radius_mm: float,
+    def measure(self, target: int, predicted_mm: np.ndarray, search_radius_mm: float,
                 attempt: int = 0) -> TrackerReading | TrackerFailure:
-        """Measure SMR ``target`` near ``predicted_mm`` (tracker frame). Failures are returned,
-        not raised: they are a normal outcome the sequencer handles (retry, widen, skip)."""
+        """Measure SMR ``target`` near ``predicted_mm`` (3,) mm, tracker frame. Failures are
+        returned, not raised: they are a normal outcome the sequencer handles (retry, widen,
+        skip); a request no tracker could accept raises DriverError."""
+        if isinstance(target, bool) or int(target) != target or target < 1:
+            raise DriverError(f"SMR target must be a number >= 1, got {target!r}")
+        if isinstance(attempt, bool) or int(attempt) != attempt or attempt < 0:
+            raise DriverError(f"attempt must be an integer >= 0, got {attempt!r}")
+        predicted = np.asarray(predicted_mm, dtype=float)
+        if predicted.shape != (3,) or not np.all(np.isfinite(predicted)):
+            raise DriverError(f"predicted_mm must be three finite numbers, got {predicted_mm!r}")
+        if not (math.isfinite(search_radius_mm) and search_radius_mm >= 0):
+            raise DriverError(f"search_radius_mm must be >= 0, got {search_radius_mm!r}")
+        return self._measure(int(target), predicted, float(search_radius_mm), int(attempt))
+
+    @abstractmethod
+    def _measure(self, target: int, predicted_mm: np.ndarray, search_radius_mm: float,
+                 attempt: int) -> TrackerReading | TrackerFailure:
+        """The backend's measurement of a checked request."""
 
     @abstractmethod
     def reset(self) -> None:

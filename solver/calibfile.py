@@ -15,7 +15,7 @@ always were, the robust loss's keys (``loss``, ``downweighted``, ...) and the mi
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Final, Literal
 
 import yaml
 from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, StrictFloat, StrictInt, StrictStr,
@@ -30,7 +30,7 @@ from solver.model import RobotModel
 from solver.robotfile import robot_from_yaml, robot_to_dict
 from solver.yamlio import LocatedYaml, load_located
 
-FORMAT = "kincell.calibration/1"
+FORMAT: Final = "kincell.calibration/1"
 _PARTS: dict[str, type[BaseModel]] = {"robust": RobustReport, "minimax": MinimaxReport}
 _FIRST = ("iterations", "time_s", "converged", "condition_number", "lm_iterations")   # key order on disk
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 import csv
 import io
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 from solver.calibrate import CalibrationResult, calibrate
 from solver.measurements import Measurements
@@ -48,7 +48,7 @@ def _fmt(v: float | None) -> str:
     return f"{v:.4g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.3e}"
 
 
-def compare(nominal: RobotModel, data: Measurements, holdout: int = 0,
+def compare(nominal: RobotModel, data: Measurements, holdout: int | Sequence[int] = 0,
             on_condition: Callable[[str], None] | None = None) -> ComparisonTable:
     """Fit every condition the robot's SMR count allows and tabulate them."""
     results: dict[str, CalibrationResult] = {}
@@ -94,7 +94,8 @@ def plot_comparison(table: ComparisonTable, path: str) -> None:
     width = 0.8 / len(f_rows)
     fig, ax = plt.subplots(figsize=(8, 4), dpi=120)
     for i, (name, vals) in enumerate(f_rows):
-        ax.bar(x + (i - (len(f_rows) - 1) / 2) * width, vals[1:], width, label=name.split(" ")[0])
+        ax.bar(x + (i - (len(f_rows) - 1) / 2) * width, [np.nan if v is None else v for v in vals[1:]], width,
+               label=name.split(" ")[0])
     calibrated = np.array([v for _, vals in f_rows for v in vals[1:]])
     ax.set_ylim(0.9 * calibrated.min(), 1.04 * calibrated.max())
     ax.set_xticks(x, columns, rotation=20)

@@ -148,7 +148,7 @@ def solve_ik(model: RobotModel, target: np.ndarray, q0: np.ndarray,
     pos_err, rot_err = np.linalg.norm(e[:, :3], axis=1), np.linalg.norm(e[:, 3:], axis=1)
     return IKSolution(q=q, position_error_mm=pos_err, rotation_error_rad=rot_err,
                       converged=(pos_err <= TOL_MM) & (rot_err <= TOL_RAD),
-                      within_limits=~outside.any(axis=1),
+                      within_limits=np.asarray(~outside.any(axis=1)),
                       violated_joint=np.where(outside.any(axis=1), outside.argmax(axis=1), -1),
                       iterations=iterations)
 
@@ -224,7 +224,9 @@ def read_targets(path: str | Path, model: RobotModel, with_poses: bool) -> Targe
     col = {c: header.index(c) for c in need}
     id_col = header.index("id") if "id" in header else None
     lo, hi = np.degrees(model.limits[:, 0]), np.degrees(model.limits[:, 1])
-    ids, values, lines = [], [], []
+    ids: list[str] = []
+    values: list[list[float]] = []
+    lines: list[int] = []
     for line, row in rows:
         if not row or all(not c.strip() for c in row):
             continue
@@ -329,7 +331,9 @@ def compensate_file(calibration: str | Path, out: str | Path, joints: str | Path
         table = read_targets(joints, nominal_model, with_poses=False)
         sol = compensate_joints(nominal_model, calibrated, table.q)
     else:
+        assert poses is not None, "give joints or poses"
         table = read_targets(poses, calibrated, with_poses=True)
+        assert table.poses is not None                 # read with_poses
         sol = compensate_poses(calibrated, table.poses, table.q)
     failures = _failures(table, sol, calibrated)
     if failures:

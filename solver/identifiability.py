@@ -46,6 +46,7 @@ def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
         if np.linalg.norm(Js[:, j]) <= tol * pivots[0]:
             fixed.append(FixedParameter(names[j], "does not move the readings used"))
             continue
+        assert coefs is not None
         coef = coefs[:, c]
         top = np.argsort(-np.abs(coef))[:3]
         terms = " ".join(f"{coef[t]:+.3g}·{names[keep[t]]}" for t in top if abs(coef[t]) > 1e-3)

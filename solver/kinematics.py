@@ -89,7 +89,8 @@ def _walk(model: RobotModel, q: np.ndarray) -> ChainFrames:
     n_pose, n = q.shape
     # columns of the running rotation, each (N, 3); arrays are never modified in place, so the
     # lists below can hold references instead of copies
-    cols = tuple(np.broadcast_to(model.base[:3, c], (n_pose, 3)) for c in range(3))
+    cols = (np.broadcast_to(model.base[:3, 0], (n_pose, 3)), np.broadcast_to(model.base[:3, 1], (n_pose, 3)),
+            np.broadcast_to(model.base[:3, 2], (n_pose, 3)))
     t = np.broadcast_to(model.base[:3, 3], (n_pose, 3))
     axes, origins, joint_origins, joint_axes, pivots, rotations = [], [], [t], [], [], []
     chain = CHAINS[model.convention]

@@ -93,7 +93,7 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
     if not header:
         raise InputError(path, "empty file; expected a header pose,smr,q1..qN,x,y,z", line=1)
     header = [h.strip() for h in header]
-    joint_cols = []
+    joint_cols: list[str] = []
     while f"q{len(joint_cols) + 1}" in header:
         joint_cols.append(f"q{len(joint_cols) + 1}")
     need = ["pose", "smr", *joint_cols, "x", "y", "z"]

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
 from types import MappingProxyType
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -590,7 +590,8 @@ def _write_page(out: Path, nominal: RobotModel, start: RobotModel, data: Measure
     except Exception as err:   # the page must still be written: the result itself is on disk
         log.warning("comparison of the methods failed: %s", err)
         compare_error = f"{type(err).__name__}: {err}"
-    with matplotlib.rc_context(dict(STYLE)):
+    style: dict[Any, Any] = dict(STYLE)         # matplotlib types its keys as a Literal of every rc name
+    with matplotlib.rc_context(style):
         _plot_position(out, data, n_smrs, before, after, cal.method, held_index, pose_index, len(order), figures)
         if n_smrs == 3 and complete_index.size:
             _plot_orientation(out, before, after, cal.method, complete_index, held_index, len(order), figures)
@@ -623,7 +624,7 @@ def _write_page(out: Path, nominal: RobotModel, start: RobotModel, data: Measure
     solver, constraints = _solver_tables(cal)
     comparison, mine = _comparison_table(table, cal.method) if table is not None else (None, None)
     page = _templates().get_template("report.html.j2").render(
-        title=f"Calibration report — {nominal.name}", campaign=facts.campaign if facts else cal.path.parent.name,
+        title=f"Calibration report — {nominal.name}", campaign=facts.campaign if facts else (cal.path.parent.name if cal.path else ""),
         method=cal.method, configurations=len(ids), held=[int(p) for p in held], readings=len(data), n_smrs=n_smrs,
         figures={f.name: (i + 1, f) for i, f in enumerate(figures)}, cards=cards,
         accuracy=_accuracy_tables(accuracy, n_smrs),

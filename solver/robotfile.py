@@ -24,16 +24,16 @@ from __future__ import annotations
 import math
 from dataclasses import replace
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, cast
 
 import numpy as np
 from annotated_types import Ge, Len
 from pydantic import field_validator, model_validator
 
 from solver.compliance import Compliance, compliance_for
-from solver.model import CONVENTIONS, MAX_SMRS, RobotModel
-from solver.schema import (Direction, Finite, Int, NonNegative, Shape, StrictModel, Text, Transform, Vec3, located,
-                           per_joint_type)
+from solver.model import CONVENTIONS, MAX_SMRS, Convention, RobotModel
+from solver.schema import (Direction, Finite, Int, NonNegative, PerJointNonNegative, Shape, StrictModel, Text,
+                           Transform, Vec3, located)
 from solver.yamlio import LocatedYaml, load_located
 
 # the clearance model's defaults (cell.planning.clearance); mm
@@ -78,10 +78,11 @@ class CalibratedCompliance(StrictModel):
     coefficients: dict[str, Finite] | None = None    # by name (comp.j2, comp.j2.l3.wx, ...); missing: 0
 
 
+
 class Collision(StrictModel):
     """The planner's capsule model of the arm (``cell.planning.clearance``); mm."""
 
-    radii_mm: per_joint_type(NonNegative) | None = None    # per body; default: scaled to the arm
+    radii_mm: PerJointNonNegative | None = None    # per body; default: scaled to the arm
     smr_radius_mm: NonNegative = SMR_RADIUS_MM
     fixture_radius_mm: NonNegative | None = None           # SMR plate capsule; default: fits the SMRs
     floor_clearance_mm: NonNegative = FLOOR_CLEARANCE_MM
@@ -131,10 +132,11 @@ class RobotFile(StrictModel):
     def _counts(self) -> "RobotFile":
         """What depends on the number of joints and SMRs."""
         n, k = len(self.joints), len(self.smrs)
-        numbered = [("compliant_joints", i, j) for i, j in enumerate(self.compliant_joints or ())]
+        numbered: list[tuple[tuple[str | int, ...], int]] = [
+            (("compliant_joints", i), j) for i, j in enumerate(self.compliant_joints or ())]
         if self.compliance is not None:
-            numbered += [("compliance", "joints", i, j) for i, j in enumerate(self.compliance.joints)]
-        for *where, j in numbered:
+            numbered += [(("compliance", "joints", i), j) for i, j in enumerate(self.compliance.joints)]
+        for where, j in numbered:
             if j > n:
                 raise located(f"joint {j} does not exist; the robot has joints 1..{n}", *where)
         if self.links is not None and len(self.links) != n:
@@ -167,7 +169,7 @@ def robot_from_yaml(doc: LocatedYaml) -> RobotModel:
     table = np.array([[j.a, j.d, j.theta, j.alpha, 0.0 if j.beta is None else j.beta] for j in spec.joints])
     a, d, theta, alpha, beta = table.T
     model = RobotModel(
-        name=spec.name if spec.name is not None else Path(doc.path).stem, convention=spec.convention,
+        name=spec.name if spec.name is not None else Path(doc.path).stem, convention=cast(Convention, spec.convention),
         a=a, d=d, theta=np.radians(theta), alpha=np.radians(alpha), beta=np.radians(beta),
         has_beta=np.array([j.beta is not None for j in spec.joints]),
         limits=np.radians(np.array([j.limits for j in spec.joints], dtype=float)),

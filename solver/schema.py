@@ -27,7 +27,7 @@ from annotated_types import Ge, Gt, Le, Len
 from pydantic import (AfterValidator, AllowInfNan, BaseModel, BeforeValidator, ConfigDict, Strict, StrictBool,
                       StrictInt, StrictStr, ValidationError)
 from pydantic.fields import FieldInfo
-from pydantic_core import PydanticCustomError
+from pydantic_core import ErrorDetails, PydanticCustomError
 
 from solver.errors import InputError
 from solver.yamlio import LocatedYaml, Where
@@ -91,14 +91,11 @@ def _listed(value: Any) -> Any:
     return (value,) if isinstance(value, (int, float)) and not isinstance(value, bool) else value
 
 
-def per_joint_type(item: Any) -> Any:
-    """One number for every joint, or one per joint: read as a tuple (the count is checked
-    where the joint count is known, ``drivers.motion.per_joint``)."""
-    return Annotated[tuple[item, ...], BeforeValidator(_listed), Len(1),
-                     Shape("must be a number, or a list of one number per joint")]
-
-
-PerJoint = per_joint_type(Positive)
+# One number for every joint, or one per joint: read as a tuple (the count is checked where the
+# joint count is known, ``drivers.motion.per_joint``).
+_PER_JOINT_SHAPE = Shape("must be a number, or a list of one number per joint")
+PerJoint = Annotated[tuple[Positive, ...], BeforeValidator(_listed), Len(1), _PER_JOINT_SHAPE]
+PerJointNonNegative = Annotated[tuple[NonNegative, ...], BeforeValidator(_listed), Len(1), _PER_JOINT_SHAPE]
 
 
 # ---------------------------------------------------------------------- rigid transforms
@@ -106,7 +103,7 @@ PerJoint = per_joint_type(Positive)
 Row4 = tuple[Finite, Finite, Finite, Finite]
 
 
-def check_rigid(matrix: np.ndarray) -> tuple[str, int | None] | None:
+def check_rigid(matrix: np.ndarray | tuple[tuple[float, ...], ...]) -> tuple[str, int | None] | None:
     """Why the 4x4 ``matrix`` is not a rigid transform, with the row to blame (None: the matrix
     as a whole), or None if it is one: last row [0, 0, 0, 1], rotation orthonormal, no
     reflection, all to RIGID_TOLERANCE."""
@@ -177,7 +174,7 @@ _SHAPE_KINDS = frozenset({"missing", "too_short", "too_long", "tuple_type", "lis
 _MAPPING_KINDS = frozenset({"model_type", "model_attributes_type", "dict_type"})
 
 
-def _describe(doc: LocatedYaml, model: type[BaseModel], error: dict) -> tuple[str, Where]:
+def _describe(doc: LocatedYaml, model: type[BaseModel], error: ErrorDetails) -> tuple[str, Where]:
     """A person's message for one pydantic error, and the location to report it at."""
     kind, loc, value = error["type"], tuple(error["loc"]), error.get("input")
     got = _got(value)
@@ -207,8 +204,8 @@ def _describe(doc: LocatedYaml, model: type[BaseModel], error: dict) -> tuple[st
     if kind == "missing" and len(trail) >= 2 and isinstance(loc[-1], int) and trail[-2].inner_length:
         return f"must have {trail[-2].inner_length} items, got {_got(_at(doc.data, loc[:-1]))}", loc[:-1]
     if kind == "missing":
-        hint = step.description if step is not None else None
-        return "missing" + (f"; required: {hint}" if hint else ""), loc
+        required = step.description if step is not None else None
+        return "missing" + (f"; required: {required}" if required else ""), loc
     if kind == "float_type":
         quoted = " (quoted: numbers are written without quotes)" if isinstance(value, str) and _numeric(value) else ""
         return f"must be a number, got {got}{quoted}", _existing(doc, loc)

@@ -50,8 +50,8 @@ def acme(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
             def close(self): pass
             @property
             def limits(self): return self._limits
-            def move_to(self, target_deg, timeout_s):
-                self._q = self._limits.check(target_deg)
+            def _move_to(self, target_deg, timeout_s):
+                self._q = target_deg
                 return self._q.copy()
             def read_joints(self): return self._q.copy()
             def stop(self): pass

@@ -303,8 +303,7 @@ class CanRobot(RobotDriver):
                 log.debug("%s: release: %s", joint.label, exc)
         self._teardown()
 
-    def move_to(self, target_deg: Sequence[float], timeout_s: float) -> np.ndarray:
-        target = self._limits.check(target_deg)          # LimitError: nothing sent
+    def _move_to(self, target: np.ndarray, timeout_s: float) -> np.ndarray:
         deadline = time.monotonic() + float(timeout_s)
         if self._network is None:
             raise RobotFault("disconnected", "not connected")

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import math
 import threading
-from typing import Annotated, Sequence
+from typing import Annotated
 
 import numpy as np
 from annotated_types import Ge
@@ -106,7 +106,7 @@ class SimRobot(RobotDriver):
         return self._limits
 
     # ---------------------------------------------------------------------------- motion
-    def move_to(self, target_deg: Sequence[float], timeout_s: float) -> np.ndarray:
+    def _move_to(self, target: np.ndarray, timeout_s: float) -> np.ndarray:
         with self._lock:
             self._require_connected()
             if self._state is RobotState.MOVING:
@@ -114,7 +114,6 @@ class SimRobot(RobotDriver):
             if self._fault is not None:
                 code, detail = self._fault
                 raise RobotFault(code, f"{detail} (reset_fault() first)")
-            target = self._limits.check(target_deg)        # LimitError: nothing has moved
             start = self._scene.joints()[0]
             self._moves += 1
             injected = self._moves == self._protective_stop_at

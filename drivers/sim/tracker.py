@@ -22,7 +22,7 @@ import math
 import threading
 import time
 from dataclasses import dataclass
-from typing import Annotated, Sequence
+from typing import Annotated
 
 import numpy as np
 from annotated_types import Ge
@@ -137,9 +137,11 @@ class SimTracker(TrackerDriver):
             self._connected = True
 
     # ----------------------------------------------------------------------- measurement
-    def measure(self, target: int, predicted_mm: Sequence[float], search_radius_mm: float,
-                attempt: int = 0) -> TrackerReading | TrackerFailure:
-        predicted = self._check_request(target, predicted_mm, search_radius_mm, attempt)
+    def _measure(self, target: int, predicted: np.ndarray, search_radius_mm: float,
+                 attempt: int) -> TrackerReading | TrackerFailure:
+        n_smrs = self._world.true.n_smrs
+        if target > n_smrs:
+            raise DriverError(f"SMR target {target} is outside 1..{n_smrs}")
         with self._lock:
             self._calls += 1
             if self._calls == self._disconnect_at:
@@ -188,21 +190,6 @@ class SimTracker(TrackerDriver):
                               offset_mm=offset, duration_s=duration)
 
     # --------------------------------------------------------------------------- helpers
-    def _check_request(self, target: int, predicted_mm: Sequence[float], search_radius_mm: float,
-                       attempt: int) -> np.ndarray:
-        """The prediction as an array; DriverError for a request no tracker could accept."""
-        n_smrs = self._world.true.n_smrs
-        if not 1 <= int(target) <= n_smrs or int(target) != target:
-            raise DriverError(f"SMR target {target} is outside 1..{n_smrs}")
-        if int(attempt) != attempt or attempt < 0:
-            raise DriverError(f"attempt must be an integer >= 0, got {attempt}")
-        predicted = np.asarray(predicted_mm, dtype=float)
-        if predicted.shape != (3,) or not np.all(np.isfinite(predicted)):
-            raise DriverError(f"predicted_mm must be three finite numbers, got {predicted_mm!r}")
-        if not (math.isfinite(search_radius_mm) and search_radius_mm >= 0):
-            raise DriverError(f"search_radius_mm must be >= 0, got {search_radius_mm}")
-        return predicted
-
     def _look(self, target: int) -> _Sight:
         """Where SMR ``target`` truly is now and how squarely it faces the tracker (at the origin)."""
         joints_deg, _ = self._scene.joints()
