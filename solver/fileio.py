@@ -13,9 +13,7 @@ import math
 import os
 import stat
 from pathlib import Path
-from typing import Any, Iterator
-
-import numpy as np
+from typing import Any, Callable, Iterator
 
 from solver.errors import InputError
 
@@ -28,15 +26,22 @@ MAX_INPUT_BYTES = 16 * 2**20
 MAX_LINE_CHARS = 4096
 
 
-def read_input_bytes(path: str | Path, limit: int = MAX_INPUT_BYTES) -> bytes:
-    """The bytes of a user's input file. Anything that is not a regular file (FIFO, device,
-    directory) or is larger than ``limit`` bytes is an InputError, raised before reading: the file
-    is opened without blocking and checked on the open descriptor, so it cannot be swapped between
-    the check and the read."""
+def read_input_bytes(path: str | Path, limit: int = MAX_INPUT_BYTES,
+                     too_big: Callable[[int], InputError] | None = None) -> bytes:
+    """The bytes of a user's input file — the one reader of every file kind (CSV here, YAML in
+    ``solver.yamlio``). Anything that is not a regular file (FIFO, device, directory) or is larger
+    than ``limit`` bytes is an InputError, raised before reading: the file is opened without
+    blocking and checked on the open descriptor, so it cannot be swapped between the check and
+    the read. ``too_big(size)`` words the size refusal for the file kind."""
+    def oversize(size: int) -> InputError:
+        return too_big(size) if too_big else InputError(
+            path, f"is {size:,} bytes; input files are limited to {limit:,} bytes")
     try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
-    except FileNotFoundError:
+        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
+    except (FileNotFoundError, NotADirectoryError):
         raise InputError(path, "no such file") from None
+    except IsADirectoryError:
+        raise InputError(path, "is a directory, not a regular file") from None
     except OSError as exc:
         raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
     try:
@@ -44,7 +49,7 @@ def read_input_bytes(path: str | Path, limit: int = MAX_INPUT_BYTES) -> bytes:
         if not stat.S_ISREG(info.st_mode):
             raise InputError(path, f"is {_kind(info.st_mode)}, not a regular file")
         if info.st_size > limit:
-            raise InputError(path, f"is {info.st_size:,} bytes; input files are limited to {limit:,} bytes")
+            raise oversize(info.st_size)
         with os.fdopen(fd, "rb", closefd=False) as fh:      # buffered: reads until EOF or the limit
             data = fh.read(limit + 1)
     except OSError as exc:
@@ -52,7 +57,7 @@ def read_input_bytes(path: str | Path, limit: int = MAX_INPUT_BYTES) -> bytes:
     finally:
         os.close(fd)
     if len(data) > limit:                    # grew while we looked
-        raise InputError(path, f"is over {limit:,} bytes; input files are limited to {limit:,} bytes")
+        raise oversize(len(data))
     return data
 
 
@@ -129,6 +134,7 @@ def plain(value: Any) -> Any:
         return {k: plain(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
         return [plain(v) for v in value]
+    import numpy as np                       # here only: this module is on `cell ctl`'s path
     if isinstance(value, np.ndarray):
         return plain(value.tolist())
     if isinstance(value, np.generic):

@@ -29,15 +29,14 @@ schemas themselves (pydantic, ``solver.schema``) validate the loaded data: ``Loc
 """
 from __future__ import annotations
 
-import os
 import re
-import stat
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import yaml
 
 from solver.errors import InputError
+from solver.fileio import read_input_bytes
 
 if TYPE_CHECKING:
     from pydantic import BaseModel
@@ -117,7 +116,7 @@ class LocatedYaml:
 def load_located(path: str | Path, text: str | bytes | None = None) -> LocatedYaml:
     """Read, check and parse the YAML file at ``path`` (or ``text`` said to come from it). An
     empty document loads as ``None``; everything in the module docstring is refused."""
-    raw = _read(Path(path)) if text is None else text.encode("utf-8") if isinstance(text, str) else text
+    raw = read_input_bytes(path, MAX_BYTES, lambda size: _too_big(Path(path), size)) if text is None else text.encode("utf-8") if isinstance(text, str) else text
     if len(raw) > MAX_BYTES:
         raise _too_big(Path(path), len(raw))
     decoded = _decode(path, raw)
@@ -130,43 +129,6 @@ def load_located(path: str | Path, text: str | bytes | None = None) -> LocatedYa
 
 
 # ------------------------------------------------------------------------------- the bytes
-
-_KINDS = ((stat.S_ISFIFO, "a FIFO (named pipe)"), (stat.S_ISCHR, "a character device"),
-          (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
-
-
-def _read(path: Path) -> bytes:
-    """The file's bytes. Opened without blocking (a FIFO would wait for a writer) and checked to
-    be a regular file of at most MAX_BYTES before anything is read."""
-    try:
-        fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_BINARY", 0))
-    except (FileNotFoundError, NotADirectoryError):
-        raise InputError(path, "no such file") from None
-    except IsADirectoryError:
-        raise InputError(path, "is a directory, not a YAML file") from None
-    except OSError as exc:
-        raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
-    try:
-        info = os.fstat(fd)
-        if stat.S_ISDIR(info.st_mode):
-            raise InputError(path, "is a directory, not a YAML file")
-        if not stat.S_ISREG(info.st_mode):
-            kind = next((name for test, name in _KINDS if test(info.st_mode)), "not a regular file")
-            raise InputError(path, f"is {kind}, not a regular file; YAML is read from regular files only")
-        if info.st_size > MAX_BYTES:
-            raise _too_big(path, info.st_size)
-    except BaseException:
-        os.close(fd)
-        raise
-    with os.fdopen(fd, "rb") as f:
-        try:
-            raw = f.read(MAX_BYTES + 1)          # a file still growing cannot slip past the size
-        except OSError as exc:
-            raise InputError(path, f"cannot read: {exc.strerror or exc}") from None
-    if len(raw) > MAX_BYTES:
-        raise _too_big(path, len(raw))
-    return raw
-
 
 def _too_big(path: Path, size: int) -> InputError:
     return InputError(path, f"{size} bytes is more than the {MAX_BYTES // 2**20} MiB a kincell YAML file may have "

@@ -24,7 +24,7 @@ from conftest import free_port
 REPO = Path(__file__).resolve().parents[1]
 HEAVY = ("numpy", "scipy", "pinocchio", "matplotlib", "osqp", "drivers.", "cell.planning", "cell.sequencer",
          "cell.runner", "jinja2")
-LIGHT_SOLVER = {"solver", "solver.errors", "solver.methods", "solver.yamlio", "solver.schema"}
+LIGHT_SOLVER = {"solver", "solver.errors", "solver.methods", "solver.yamlio", "solver.schema", "solver.fileio"}
 
 # ("drivers" itself only names the entry-point groups; its modules are heavy)
 # runs a command in-process, then reports every module it loaded
