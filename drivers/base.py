@@ -14,7 +14,7 @@ import enum
 import math
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, ClassVar, TypeVar
 
 import numpy as np
 
@@ -85,7 +85,30 @@ class RobotStatus:
     faults: tuple[str, ...] = ()
 
 
-class RobotDriver(ABC):
+_D = TypeVar("_D", bound="Driver")
+
+
+class Driver(ABC):
+    """A device of the cell, named by its ``interface`` in the cell config: connected before use,
+    closed after, also as a context manager."""
+
+    interface: ClassVar[str]
+
+    @abstractmethod
+    def connect(self) -> None: ...
+
+    @abstractmethod
+    def close(self) -> None: ...
+
+    def __enter__(self: _D) -> _D:
+        self.connect()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class RobotDriver(Driver):
     """A robot arm. ``move_to`` blocks until the arm is at rest and returns what the encoders read.
 
     As python-can's buses do, the public ``move_to`` makes the checks every robot shares (the
@@ -95,14 +118,6 @@ class RobotDriver(ABC):
     Thread-safety: ``stop`` may be called from another thread while ``move_to`` blocks; nothing
     else needs to be.
     """
-
-    interface: ClassVar[str]
-
-    @abstractmethod
-    def connect(self) -> None: ...
-
-    @abstractmethod
-    def close(self) -> None: ...
 
     @property
     @abstractmethod
@@ -138,13 +153,6 @@ class RobotDriver(ABC):
     @abstractmethod
     def reset_fault(self) -> None:
         """Clear a fault so the robot can move again; RobotFault if it cannot be cleared."""
-
-    def __enter__(self) -> "RobotDriver":
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 # ----------------------------------------------------------------------------------- tracker
@@ -182,19 +190,11 @@ class TrackerFailure:
     duration_s: float = 0.0
 
 
-class TrackerDriver(ABC):
+class TrackerDriver(Driver):
     """A laser tracker aimed by prediction: it searches around ``predicted_mm`` for the SMR.
 
     The public ``measure`` checks the request (an SMR number >= 1, three finite coordinates, a
     finite radius >= 0, an attempt >= 0) and calls the backend's ``_measure``."""
-
-    interface: ClassVar[str]
-
-    @abstractmethod
-    def connect(self) -> None: ...
-
-    @abstractmethod
-    def close(self) -> None: ...
 
     def measure(self, target: int, predicted_mm: np.ndarray, search_radius_mm: float,
                 attempt: int = 0) -> TrackerReading | TrackerFailure:
@@ -220,13 +220,6 @@ class TrackerDriver(ABC):
     @abstractmethod
     def reset(self) -> None:
         """Recover from a failure (re-establish the beam / connection)."""
-
-    def __enter__(self) -> "TrackerDriver":
-        self.connect()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 class DriverOptions(StrictModel):

@@ -72,6 +72,18 @@ def background() -> Iterator[Callable[..., Future]]:
         yield pool.submit
 
 
+def start_moving(cell: Cell, background: Callable[..., Future], by_deg: list[float],
+           after_s: float) -> tuple[np.ndarray, np.ndarray, Future]:
+    """Start a move of ``cell``'s arm by ``by_deg`` in the background and return (start, target,
+    the move's future) ``after_s`` seconds after the arm is seen moving."""
+    start = cell.robot.read_joints()
+    target = start + np.array(by_deg)
+    move = background(cell.robot.move_to, target, 30.0)
+    assert wait_for(lambda: cell.scene.joints()[1], 2.0), "the arm never started moving"
+    time.sleep(after_s)
+    return start, target, move
+
+
 def random_targets(robot: RobotDriver, n: int, seed: int) -> np.ndarray:
     limits = robot.limits
     return np.random.default_rng(seed).uniform(limits.lower_deg, limits.upper_deg,
@@ -157,11 +169,7 @@ def test_out_of_limit_targets_are_refused_before_any_can_traffic(
 def test_stop_halts_a_move_in_progress(make_cell: Callable[..., Cell], background) -> None:
     cell = make_cell(time_scale=1.0)
     robot = cell.robot
-    start = robot.read_joints()
-    target = start + np.array([120.0, 0, 0, 0, 0, 0])          # ~2.7 s for joint 1
-    move = background(robot.move_to, target, 30.0)
-    assert wait_for(lambda: cell.scene.joints()[1], 2.0), "the arm never started moving"
-    time.sleep(0.3)
+    start, target, move = start_moving(cell, background, [120.0, 0, 0, 0, 0, 0], 0.3)   # ~2.7 s for joint 1
     stopped_at = time.monotonic()
     robot.stop()
     with pytest.raises(RobotFault) as info:
@@ -234,12 +242,7 @@ def test_silent_node_is_a_fault_within_its_heartbeat_timeout(
 def test_node_silent_mid_move_stops_the_other_joints(make_cell: Callable[..., Cell],
                                                      background) -> None:
     cell = make_cell(time_scale=1.0)
-    robot = cell.robot
-    start = robot.read_joints()
-    target = start + np.array([100.0, 40.0, 0, 0, 0, 0])
-    move = background(robot.move_to, target, 30.0)
-    assert wait_for(lambda: cell.scene.joints()[1], 2.0)
-    time.sleep(0.2)
+    start, target, move = start_moving(cell, background, [100.0, 40.0, 0, 0, 0, 0], 0.2)
     cell.drives.go_silent(2)
     with pytest.raises(RobotFault) as info:
         move.result(timeout=5.0)
@@ -281,11 +284,7 @@ def test_drive_fault_mid_move_stops_the_arm_promptly(make_cell: Callable[..., Ce
                                                      background) -> None:
     cell = make_cell(time_scale=1.0)
     robot = cell.robot
-    start = robot.read_joints()
-    target = start + np.array([80.0, 0, 30.0, 0, 0, 0])
-    move = background(robot.move_to, target, 30.0)
-    assert wait_for(lambda: cell.scene.joints()[1], 2.0)
-    time.sleep(0.2)
+    start, target, move = start_moving(cell, background, [80.0, 0, 30.0, 0, 0, 0], 0.2)
     injected = time.monotonic()
     cell.drives.inject_fault(1, 0x8611)
     with pytest.raises(RobotFault) as info:

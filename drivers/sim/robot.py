@@ -25,7 +25,7 @@ from annotated_types import Ge
 from drivers.base import DriverError, DriverOptions, JointLimits, RobotDriver, RobotFault, RobotState, RobotStatus
 from drivers.motion import DEFAULT_ACCEL_DEG_S2, DEFAULT_SPEED_DEG_S, MotionModel, per_joint, per_joint_problem
 from drivers.registry import DriverContext
-from drivers.sim.scene import SimScene
+from drivers.sim.scene import scene_of
 from solver.model import RobotModel
 from solver.schema import Int, NonNegative, PerJoint, Positive
 
@@ -60,15 +60,12 @@ class SimRobot(RobotDriver):
 
     def __init__(self, context: DriverContext, options: SimRobotOptions | None = None) -> None:
         options = options or SimRobotOptions()
-        if context.scene is None:
-            raise DriverError("the simulated robot needs a simulated scene (DriverContext.scene)")
-        if not isinstance(context.scene, SimScene):
-            raise DriverError(f"DriverContext.scene must be a SimScene, got {type(context.scene).__name__}")
+        scene = scene_of(context, "robot")
         model = context.robot
         n = model.n_joints
-        if context.scene.world.true.n_joints != n:
+        if scene.world.true.n_joints != n:
             raise DriverError(f"the robot model has {n} joints, the simulated world "
-                              f"{context.scene.world.true.n_joints}")
+                              f"{scene.world.true.n_joints}")
         speed = tuple(per_joint(options.speed_deg_s, n, "speed_deg_s", DEFAULT_SPEED_DEG_S).tolist())
         accel = tuple(per_joint(options.accel_deg_s2, n, "accel_deg_s2", DEFAULT_ACCEL_DEG_S2).tolist())
         # the file's limits are round degrees; undo the radian round trip (-119.99999999999999)
@@ -76,7 +73,7 @@ class SimRobot(RobotDriver):
         upper = tuple(round(math.degrees(v), 9) for v in model.limits[:, 1])
         self._limits = JointLimits(lower, upper, speed, accel)
         self._motion = MotionModel.of(speed, accel, options.settle_s)
-        self._scene = context.scene
+        self._scene = scene
         self._counts_per_deg = options.counts_per_deg
         self._protective_stop_at = options.protective_stop_at_move
         self._moves = 0                               # moves started since construction

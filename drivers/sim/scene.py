@@ -8,11 +8,16 @@ from __future__ import annotations
 
 import hashlib
 import threading
+from typing import TYPE_CHECKING
 
 import numpy as np
 
+from drivers.base import DriverError
 from drivers.sim.clock import SimClock
 from drivers.sim.world import SimWorld
+
+if TYPE_CHECKING:
+    from drivers.registry import DriverContext
 
 
 class SimScene:
@@ -42,3 +47,14 @@ class SimScene:
         joints, _ = self.joints()
         counts = np.round(joints * 1e6).astype(np.int64)        # micro-degrees: far below any encoder
         return int.from_bytes(hashlib.blake2b(counts.tobytes(), digest_size=8).digest(), "little") >> 1
+
+
+def scene_of(context: "DriverContext", device: str) -> SimScene:
+    """The simulated scene a simulated ``device`` ("robot", "tracker") runs on, or DriverError:
+    simulated drivers only make sense on the world the cell built for them."""
+    scene = context.scene
+    if scene is None:
+        raise DriverError(f"the simulated {device} needs a simulated scene (DriverContext.scene)")
+    if not isinstance(scene, SimScene):
+        raise DriverError(f"DriverContext.scene must be a SimScene, got {type(scene).__name__}")
+    return scene

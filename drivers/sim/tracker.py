@@ -30,7 +30,7 @@ from annotated_types import Ge
 from drivers.base import (DriverError, DriverOptions, TrackerDriver, TrackerFailure, TrackerFailureKind,
                           TrackerReading)
 from drivers.registry import DriverContext
-from drivers.sim.scene import SimScene
+from drivers.sim.scene import scene_of
 from solver.kinematics import flange_poses
 from solver.model import RobotModel
 from solver.schema import Direction, Fraction, Int, NonNegative, Positive
@@ -95,12 +95,8 @@ class SimTracker(TrackerDriver):
 
     def __init__(self, context: DriverContext, options: SimTrackerOptions | None = None) -> None:
         options = options or SimTrackerOptions()
-        if context.scene is None:
-            raise DriverError("the simulated tracker needs a simulated scene (DriverContext.scene)")
-        if not isinstance(context.scene, SimScene):
-            raise DriverError(f"DriverContext.scene must be a SimScene, got {type(context.scene).__name__}")
-        self._scene = context.scene
-        self._world = context.scene.world
+        self._scene = scene_of(context, "tracker")
+        self._world = self._scene.world
         problem = options.robot_problem(self._world.true)
         if problem is not None:
             raise DriverError(" ".join(problem))
