@@ -1,6 +1,6 @@
 """The two hardware interfaces the sequencer drives, and the messages that cross them.
 
-Units are those of controllers and trackers (DESIGN.md): degrees for joints, millimetres for
+Units are those of controllers and trackers (docs/design.md): degrees for joints, millimetres for
 positions, seconds for time. Real drivers and simulated stand-ins implement the same classes, and
 the sequencer cannot tell them apart.
 

@@ -1,4 +1,4 @@
-"""calibration.yaml (DESIGN.md, format kincell.calibration/1): its one schema, writer and reader.
+"""calibration.yaml (docs/design.md, format kincell.calibration/1): its one schema, writer and reader.
 
 Every tool that reads a calibration — ``cell predict``, the report and exports, ``cell
 recalibrate``'s baseline, ``cell compensate`` — goes through ``load_calibration`` (everything) or

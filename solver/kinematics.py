@@ -1,6 +1,6 @@
 """Forward kinematics and the analytic identification Jacobian, for all poses at once.
 
-Each joint's transform is a chain of five elementary motions (DESIGN.md):
+Each joint's transform is a chain of five elementary motions (docs/design.md):
   dh:  Rz(theta + q) · Tz(d) · Tx(a) · Rx(alpha) · Ry(beta)
   mdh: Rx(alpha) · Tx(a) · Ry(beta) · Rz(theta + q) · Tz(d)
 Walking the chain once per batch of poses gives every point and, at each elementary motion, its

@@ -1,4 +1,4 @@
-"""SMR readings: the measurements CSV (DESIGN.md) and its in-memory form.
+"""SMR readings: the measurements CSV (docs/design.md) and its in-memory form.
 
 CSV: one row per SMR reading, ``pose,smr,q1..qN,x,y,z``; smr is 1-based, joints in degrees,
 x y z in mm in the tracker frame. Extra columns are allowed and ignored. In memory joints are

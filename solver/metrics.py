@@ -1,4 +1,4 @@
-"""Accuracy of a model on a data set, with the paper's definitions (DESIGN.md, Metric definitions)."""
+"""Accuracy of a model on a data set, with the paper's definitions (docs/design.md, Metric definitions)."""
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass

@@ -1,7 +1,7 @@
 """Orientation from three SMRs: the frame their triangle spans, and its derivative.
 
 The frame of points p1, p2, p3: origin p1, x along p2 - p1, z normal to the triangle,
-y = z × x (DESIGN.md: "R built from the three SMRs"). Orientation errors compare the frame of the
+y = z × x (docs/design.md: "R built from the three SMRs"). Orientation errors compare the frame of the
 measured points with the frame of the model's points, both ways the paper uses: ISO 9283 Euler
 angle deviations (its eq. 4) and the log-map angle |log(R_m^T R_c)| (its eq. 5).
 """

@@ -9,10 +9,10 @@ at its boundary. Layout of the model (the URDF export in ``solver.urdf`` has the
   placement, since Pinocchio's universe joint cannot carry a placement);
 * joints ``joint1``..``jointN`` are revolute about their local z; the configuration ``q`` is the
   controller reading in radians (the ``theta`` offsets live in the placements);
-* frame ``flange`` (on the last joint) is the flange frame of DESIGN.md, and frames
+* frame ``flange`` (on the last joint) is the flange frame of docs/design.md, and frames
   ``smr1``..``smrK`` are the SMRs in it.
 
-Each joint transform of DESIGN.md is split at its joint rotation ``Rz(q_i)``:
+Each joint transform of docs/design.md is split at its joint rotation ``Rz(q_i)``:
 
   dh:  T_i = Rz(theta_i) · Rz(q_i) · F_i,        F_i = Tz(d_i) · Tx(a_i) · Rx(alpha_i) · Ry(beta_i)
        placement_i = F_{i-1} · Rz(theta_i)  (F_0 = I),              flange = F_n

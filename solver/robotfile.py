@@ -1,4 +1,4 @@
-"""The robot file (DESIGN.md): its schema, reading and validating it into a ``RobotModel``, and
+"""The robot file (docs/design.md): its schema, reading and validating it into a ``RobotModel``, and
 writing one back.
 
 Robot files are in millimetres and degrees; the model is in millimetres and radians. This module

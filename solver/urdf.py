@@ -10,7 +10,7 @@ URDF is in metres and radians (the solver's millimetres are converted here). Fra
    └ ... jointN (revolute, z)
   linkN
    └ flange (fixed)            origin = fixed part of the last link
-  flange                       flange frame of DESIGN.md
+  flange                       flange frame of docs/design.md
    ├ smr1_joint (fixed)        origin xyz = robot.smrs[0]
    │ smr1
    └ ... smrK

@@ -1,5 +1,5 @@
 """The parameter layout: one object per model structure that owns names, blocks, the angle mask,
-the scaling and the file units. Checked against the parameter order as DESIGN.md and
+the scaling and the file units. Checked against the parameter order as docs/design.md and
 docs/solver.md define it, spelled out here independently, for DH and MDH arms with and without
 Hayati betas, one to three SMRs and both compliance models; and through its users (retract,
 the identification Jacobian, minimax's constraint rows, the parameter table)."""

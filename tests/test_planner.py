@@ -7,7 +7,7 @@ The must-shows of the planner issue:
   * the ordering cuts the motion time by >= 30 % against random orders (``test_ordering_...``);
   * every configuration of the shipped plans passes the limit, visibility, beam and clearance
     checks, re-checked here independently: the robot and plan files read as plain YAML, forward
-    kinematics written out from DESIGN.md's conventions with 4x4 matrices (no solver code), and
+    kinematics written out from docs/design.md's conventions with 4x4 matrices (no solver code), and
     segment distances computed by coal (``test_shipped_plans_pass_independent_checks``).
 """
 from __future__ import annotations
@@ -63,7 +63,7 @@ def _trans(axis: int, length: float) -> np.ndarray:
 
 def skeleton(robot_file: dict, q_deg: np.ndarray) -> tuple[list[tuple[np.ndarray, np.ndarray, int]], np.ndarray]:
     """Link segments (start, end, body) in the base frame and the flange transform, for one
-    configuration, straight from DESIGN.md:  dh  Rz(theta+q) Tz(d) Tx(a) Rx(alpha) Ry(beta);
+    configuration, straight from docs/design.md:  dh  Rz(theta+q) Tz(d) Tx(a) Rx(alpha) Ry(beta);
     mdh  Rx(alpha) Tx(a) Ry(beta) Rz(theta+q) Tz(d). Body i is what joint i moves."""
     T = np.eye(4)
     segments, body = [], 0

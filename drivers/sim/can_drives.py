@@ -67,7 +67,7 @@ EPS_S = 1e-9             # simulated-time slack: an end reached up to rounding c
 
 @dataclass(frozen=True)
 class _Trapezoid:
-    """A rest-to-rest move in counts, as drivers/sim/motion.py shapes it, then servo settling."""
+    """A rest-to-rest move in counts, as drivers/motion.py shapes it, then servo settling."""
 
     start: float
     distance: float

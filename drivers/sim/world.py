@@ -12,7 +12,7 @@ Noise is keyed, not streamed: the draw for (seed, pose, smr, attempt) comes from
 the same numbers. World construction uses separate seed streams (a spawn key) so it never
 overlaps a measurement stream.
 
-Units as in the solver: mm and rad inside; files are written in mm / deg (DESIGN.md).
+Units as in the solver: mm and rad inside; files are written in mm / deg (docs/design.md).
 """
 from __future__ import annotations
 

@@ -25,7 +25,7 @@ smrs:
   - [50.0, 0.0, 80.0]
   - [-25.0, 43.301, 80.0]
   - [-25.0, -43.301, 80.0]
-# Capsule envelope of the links for the planner's clearance checks (cell/clearance.py): radius of
+# Capsule envelope of the links for the planner's clearance checks (cell/planning/clearance.py): radius of
 # the body each joint moves (turret, upper arm, elbow, forearm, wrist, flange), mm.
 collision:
   radii_mm: [110, 85, 75, 60, 50, 45]
