@@ -80,6 +80,7 @@ class MinimaxReport(_Report):
     sqp_iterations: Count
     qp_solver: StrictStr
     qp_iterations: Count
+    qp_fallbacks: Count = 0            # QPs OSQP left unsolved that the primal-dual QP solved
     active_set: list[Annotated[StrictInt, Field(ge=1, le=MAX_SMRS)]]   # 1-based SMRs with F_i = max F
     lam: list[Finite] = Field(alias="lambda")                         # multipliers of the F_i rows
     kkt_residual: NonNegative          # relative
@@ -93,6 +94,7 @@ class SolverReport(_Report):
     time_s: NonNegative
     converged: StrictBool
     lm_iterations: Count
+    stop_reason: StrictStr | None = None   # the test that stopped the last fit (lm.BY_*, minimax.BY_*)
     robust: RobustReport | None = None     # with a robust loss
     minimax: MinimaxReport | None = None   # with the minimax method
 
@@ -227,7 +229,7 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
         # each point of the tool, as the paper's Table 3 compares them.
         unseen = [j for j in range(model.n_smrs) if method == "pose" or j != int(method[-1]) - 1]
         model = locate_smrs(model, fit, unseen)
-    iterations, converged = lm.iterations, lm.converged
+    iterations, converged, reason = fitted.lm_iterations, lm.converged, lm.reason
     trusted = fit
     robust = minimax = None
     if loss != "linear":
@@ -241,8 +243,10 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
         model, jac, res = mm.model, mm.jacobian, mm.residuals
         iterations += mm.iterations
         converged = converged and mm.converged
+        reason = mm.reason
         minimax = MinimaxReport(
             sqp_iterations=int(mm.iterations), qp_solver=qp, qp_iterations=int(mm.qp_iterations),
+            qp_fallbacks=int(mm.qp_fallbacks),
             active_set=[int(i) + 1 for i in mm.active], lam=[float(v) for v in mm.lam],
             kkt_residual=float(mm.kkt_residual),
             distance_constraints=[
@@ -258,6 +262,7 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
         method=method, model=model, nominal=initial, identified=[names[j] for j in free],
         fixed=ident.fixed, std=_std(jac, res, free, names), metrics=metrics,
         solver=SolverReport(iterations=int(iterations), time_s=elapsed, converged=bool(converged),
-                            lm_iterations=int(lm.iterations), robust=robust, minimax=minimax),
+                            lm_iterations=int(fitted.lm_iterations), stop_reason=reason,
+                            robust=robust, minimax=minimax),
         holdout_poses=[int(p) for p in held], condition_number=ident.condition_number,
     )

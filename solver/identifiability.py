@@ -4,6 +4,14 @@ Columns are scaled so that 1 mm and 1 mrad weigh alike; a column whose pivot fal
 ``tol`` times the largest is a combination of the others (or does not move the readings at all)
 and is held at its nominal value. Nothing is picked by hand: the same rule serves any arm,
 convention and measurement set.
+
+The cut-off is what the data can resolve, not what floating point can: a pivot of 1e-4 of the
+largest means the parameter's 1-sigma is ~1e4 times that of the best-resolved direction (tracker
+noise of 10 µm then allows ~0.1 m or ~0.1 rad: no physical information). Below it a parameter
+only absorbs noise and unmodelled error (on the real UR5 data a 1e-7 cut-off kept two such
+directions, condition 1.2e6, and joint 5 drifted to theta -9°, alpha -97.7°); at 1e-4 the same
+data keep the 25 parameters other identifiers keep, condition ~260. Exact dependencies (parallel
+axes, a base rotation about joint 1's axis) sit at ~1e-16 and are held either way.
 """
 from __future__ import annotations
 
@@ -11,6 +19,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import scipy.linalg
+
+
+RESOLVABLE_PIVOT = 1e-4     # relative pivot on the scaled Jacobian below which a column is held
+EXACT_DEPENDENCE = 1e-9     # relative size of what the identified columns leave of an exact combination
 
 
 @dataclass(frozen=True)
@@ -31,7 +43,7 @@ class Identifiability:
 
 
 def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
-            tol: float = 1e-7) -> Identifiability:
+            tol: float = RESOLVABLE_PIVOT) -> Identifiability:
     """Identifiable parameter set of ``jacobian`` (rows, P) whose columns are in ``names`` order."""
     Js = jacobian * scale
     _, R, perm = scipy.linalg.qr(Js, mode="economic", pivoting=True)
@@ -50,7 +62,15 @@ def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
         coef = coefs[:, c]
         top = np.argsort(-np.abs(coef))[:3]
         terms = " ".join(f"{coef[t]:+.3g}·{names[keep[t]]}" for t in top if abs(coef[t]) > 1e-3)
-        fixed.append(FixedParameter(names[j], f"linearly dependent: ≈ {terms} (scaled units)"))
+        left = float(np.linalg.norm(Js[:, j] - basis @ coef)) / pivots[0]
+        if not terms:
+            fixed.append(FixedParameter(names[j], "does not move the readings used"))
+        elif left <= EXACT_DEPENDENCE:
+            fixed.append(FixedParameter(names[j], f"linearly dependent: ≈ {terms} (scaled units)"))
+        else:
+            fixed.append(FixedParameter(names[j], f"not resolved by these readings (what the others leave "
+                                                  f"of it is {left:.2g} of the best-resolved direction, "
+                                                  f"cut-off {tol:g}): ≈ {terms} (scaled units)"))
     sv = np.linalg.svd(basis, compute_uv=False)
     cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
     return Identifiability(keep, tuple(fixed), cond)

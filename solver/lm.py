@@ -6,6 +6,12 @@ iterate with no re-parameterisation. Damping follows Nielsen's rule on a Marquar
 steps are taken in scaled units (1 mm ~ 1 mrad) so the stopping test means the same for every
 parameter.
 
+Stopping follows MINPACK's tests (``lmder``), which say when more iterations cannot change the
+answer by more than the data resolve: the relative cost change, actual and predicted, below
+``ftol``; the scaled step below ``xtol`` of the scaled parameters; the gradient orthogonal to the
+residuals (largest cosine between r and a column of J below ``gtol``). Each result says which one
+stopped it, or that the iteration cap did (then ``converged`` is false).
+
 Every loop is bounded: ``max_iterations`` steps, and at most MAX_REJECTIONS damping increases per
 step (the damping grows by 2, 4, 8, ... per rejection, so 1e30 is reached within about a dozen;
 the bound holds even when a trial's cost is NaN). Non-finite residuals or Jacobians at the start
@@ -21,6 +27,13 @@ import numpy as np
 from solver.model import RobotModel
 
 MAX_REJECTIONS = 64
+FTOL = XTOL = 1.49012e-8      # sqrt(machine epsilon), MINPACK's lmder1 defaults
+GTOL = 1e-10
+
+# why LM stopped (LMResult.reason)
+BY_COST, BY_STEP, BY_GRADIENT = "relative cost change below ftol", "step below xtol", "gradient below gtol"
+BY_DAMPING = "no step lowers the cost any further"
+BY_CAP, BY_REJECTIONS = "iteration cap reached", "no step accepted within the damping bound"
 
 # residuals (m,) and their Jacobian (m, P) over the model's full parameter vector
 ResidualFn = Callable[[RobotModel], tuple[np.ndarray, np.ndarray]]
@@ -34,11 +47,12 @@ class LMResult:
     cost: float                 # sum of squared residuals
     iterations: int
     converged: bool
+    reason: str                 # which test stopped it (BY_*)
 
 
 def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarray,
-                        max_iterations: int = 100, step_tol: float = 1e-9,
-                        cost_tol: float = 1e-14) -> LMResult:
+                        max_iterations: int = 100, ftol: float = FTOL, xtol: float = XTOL,
+                        gtol: float = GTOL) -> LMResult:
     """Minimise |r(model)|^2 over the parameters at indices ``free``."""
     scale = model.parameter_scale()[free]
     n_params = model.layout.size
@@ -47,12 +61,14 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
         raise ValueError("the residuals or their Jacobian are not finite at the start; nothing to fit")
     cost = float(r @ r)
     mu, nu = None, 2.0
-    converged = False
     it = 0
     for it in range(1, max_iterations + 1):
         Js = J[:, free] * scale
         A = Js.T @ Js
         g = Js.T @ r
+        norms = np.sqrt(np.diag(A)) * np.sqrt(cost)
+        if cost == 0.0 or (np.abs(g) <= gtol * np.maximum(norms, 1e-300)).all():
+            return LMResult(model, r, J, cost, it - 1, True, BY_GRADIENT)
         diag = np.maximum(np.diag(A), 1e-12 * np.diag(A).max())
         if mu is None:
             mu = 1e-6 * diag.max()
@@ -71,14 +87,19 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
                 break
             mu *= nu
             nu *= 2.0
-            if np.linalg.norm(step_s) < step_tol or mu > 1e30:
-                return LMResult(model, r, J, cost, it, True)
+            x_norm = float(np.linalg.norm(model.parameter_vector()[free] / scale))
+            if np.linalg.norm(step_s) <= xtol * (xtol + x_norm):
+                return LMResult(model, r, J, cost, it, True, BY_STEP)
+            if mu > 1e30:
+                return LMResult(model, r, J, cost, it, True, BY_DAMPING)
         else:
-            return LMResult(model, r, J, cost, it, False)
-        small_step = np.linalg.norm(step_s) < step_tol * (1.0 + np.linalg.norm(model.parameter_vector()[free] / scale))
-        small_gain = cost - cost_new <= cost_tol * max(cost, 1e-300)
+            return LMResult(model, r, J, cost, it, False, BY_REJECTIONS)
+        x_norm = float(np.linalg.norm(model.parameter_vector()[free] / scale))
+        small_step = np.linalg.norm(step_s) <= xtol * (xtol + x_norm)
+        small_gain = cost - cost_new <= ftol * cost and 2.0 * predicted <= ftol * cost and rho <= 2.0
         model, r, J, cost = trial, r_new, J_new, cost_new
-        if small_step or small_gain:
-            converged = True
-            break
-    return LMResult(model, r, J, cost, it, converged)
+        if small_gain:
+            return LMResult(model, r, J, cost, it, True, BY_COST)
+        if small_step:
+            return LMResult(model, r, J, cost, it, True, BY_STEP)
+    return LMResult(model, r, J, cost, it, False, BY_CAP)

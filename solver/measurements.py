@@ -195,3 +195,46 @@ def measurements_csv(data: Measurements, xyz: np.ndarray | None = None,
                          *(repr(float(v)) for v in q_deg[m]), *(f"{v:.6f}" for v in xyz[m]),
                          *(repr(float(col[m])) for col in extra.values())])
     return out.getvalue()
+
+
+# The target/deviation layout of published tracker data sets (e.g. the UR5 set of Jacobi 2025):
+# step_order, x_t y_t z_t (commanded position), x_dif y_dif z_dif (measured - commanded),
+# joint_1 .. joint_N (degrees); one SMR, positions in mm.
+DEVIATION_COLUMNS = ("step_order", "x_t", "y_t", "z_t", "x_dif", "y_dif", "z_dif")
+
+
+def read_deviation_csv(path: str | Path) -> Measurements:
+    """Readings of a target/deviation CSV (``DEVIATION_COLUMNS`` then ``joint_1..joint_N``): one
+    SMR per pose, measured = target + deviation, pose ids from ``step_order``. Every problem raises
+    InputError naming file, line and column, as ``read_measurements`` does."""
+    path = Path(path)
+    rows = csv_rows(path)
+    _, header = next(rows, (1, []))
+    header = [h.strip() for h in header]
+    joints: list[str] = []
+    while f"joint_{len(joints) + 1}" in header:
+        joints.append(f"joint_{len(joints) + 1}")
+    missing = [c for c in DEVIATION_COLUMNS if c not in header] or ([] if joints else ["joint_1"])
+    if missing:
+        raise InputError(path, f"missing column {missing[0]!r}; the header must hold "
+                               f"{','.join(DEVIATION_COLUMNS)},joint_1..joint_N", line=1, field=missing[0])
+    col = {name: header.index(name) for name in (*DEVIATION_COLUMNS, *joints)}
+    poses, qs, xyzs = [], [], []
+    seen: dict[int, int] = {}
+    for line, row in rows:
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) < len(header):
+            raise InputError(path, f"{len(row)} values but the header has {len(header)} columns", line=line)
+        pose = _integer(path, line, "step_order", row[col["step_order"]])
+        if pose in seen:
+            raise InputError(path, f"step {pose} is already on line {seen[pose]}", line=line, field="step_order")
+        seen[pose] = line
+        value = {c: parse_real(path, line, c, row[col[c]], MAX_COORDINATE_MM, "mm") for c in DEVIATION_COLUMNS[1:]}
+        poses.append(pose)
+        xyzs.append([value[f"{a}_t"] + value[f"{a}_dif"] for a in "xyz"])
+        qs.append([parse_real(path, line, c, row[col[c]], MAX_JOINT_DEG, "deg") for c in joints])
+    if not poses:
+        raise InputError(path, "no readings after the header", line=2)
+    return Measurements(np.asarray(poses, dtype=np.int64), np.zeros(len(poses), dtype=int),
+                        np.radians(np.asarray(qs, dtype=float)), np.asarray(xyzs, dtype=float))

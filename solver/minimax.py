@@ -10,22 +10,34 @@ disagree with what the tracker saw by more than the tracker's own evidence allow
 Each SQP iteration solves the QP of ``solver.qp`` (eq. 18) with the Gauss-Newton Lagrangian
 Hessian sum_i lam_i 2 J_i^T J_i (in place of the paper's BFGS: exact to first order here and
 positive definite from the first step), then backtracks on the merit max_i F_i + rho * violation.
-It starts from the ``sum`` solution (the paper's III-E).
+It starts from the ``sum`` solution (the paper's III-E). With one SMR there is one F: minimax is
+the ``sum`` problem, and that solution is returned at once.
+
+Every QP's status is checked: a subproblem OSQP leaves unsolved is solved again by the
+primal-dual iteration; if that fails too the SQP stops there, unconverged, and says so. A step
+is never taken on an unsolved QP.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 
 from solver.kinematics import identification_jacobian
 from solver.measurements import Measurements
 from solver.model import RobotModel
-from solver.qp import QP_SOLVERS, MinimaxQP, QPSolution
+from solver.qp import QP_SOLVERS, MinimaxQP, QPSolution, solve_primal_dual
 
 PAIRS = ((0, 1), (1, 2), (2, 0))
 LAMBDA_FLOOR = 0.02   # keeps H positive definite when one SMR's multiplier is 0
+
+# why the SQP stopped (MinimaxResult.reason)
+BY_ONE_SMR = "one SMR: minimax is the sum problem, solved by the sum fit"
+BY_PREDICTION = "predicted decrease below tolerance"
+BY_NO_DESCENT = "no descent the linearisation can see"
+BY_SQP_CAP = "SQP iteration cap reached"
 
 
 @dataclass(frozen=True)
@@ -67,6 +79,8 @@ class MinimaxResult:
     iterations: int
     qp_iterations: int
     converged: bool
+    reason: str                # which test stopped it (BY_*, or the QP failure)
+    qp_fallbacks: int          # subproblems OSQP left unsolved and the primal-dual QP solved
     time_s: float
     jacobian: np.ndarray       # (3N, P) at the solution, full parameter vector
     residuals: np.ndarray
@@ -145,10 +159,12 @@ class MinimaxProblem:
 
 def minimax_sqp(model: RobotModel, data: Measurements, free: np.ndarray,
                 constraints: DistanceConstraints | None = None, qp_solver: str = "osqp",
-                max_iterations: int = 50, tol: float = 1e-11) -> MinimaxResult:
-    """Solve the constrained minimax problem from ``model`` (the ``sum`` solution)."""
+                max_iterations: int = 50, tol: float = 1e-11,
+                solve_qp: Callable[[MinimaxQP], QPSolution] | None = None) -> MinimaxResult:
+    """Solve the constrained minimax problem from ``model`` (the ``sum`` solution). ``solve_qp``:
+    a QP solver instance in place of ``qp_solver``'s (which still decides the fallback)."""
     start = time.perf_counter()
-    solve_qp = QP_SOLVERS[qp_solver]()
+    solve_qp = solve_qp or QP_SOLVERS[qp_solver]()
     problem = MinimaxProblem(data, free, constraints or DistanceConstraints.from_data(data, model.n_smrs))
     scale = problem.scale(model)
     n_params = model.layout.size
@@ -157,12 +173,21 @@ def minimax_sqp(model: RobotModel, data: Measurements, free: np.ndarray,
     mu = np.zeros(2 * len(problem.constraints.pairs))
     rho = 0.0          # penalty of the merit function, raised to exceed the multipliers
     lin = problem.linearise(model)
-    qp_iterations, converged, it = 0, False, 0
+    qp_iterations, fallbacks, converged, it, reason = 0, 0, False, 0, BY_SQP_CAP
+    if k == 1 and not problem.constraints.pairs:
+        return _result(problem, lin, np.ones(1), mu, 0, 0, 0, True, BY_ONE_SMR, start)
     for it in range(1, max_iterations + 1):
         phi = lin.F.max()
         qp = problem.qp(lin, lam)
         sol: QPSolution = solve_qp(qp)
         qp_iterations += sol.iterations
+        if not sol.solved and qp_solver != "primal-dual":
+            sol = solve_primal_dual(qp)
+            qp_iterations += sol.iterations
+            fallbacks += 1
+        if not sol.solved:
+            reason = f"QP subproblem not solved at SQP iteration {it}"
+            break
         rho = max(rho, 2.0 * float(sol.mu.sum()),
                   1e-3 * phi / max(problem.constraints.tau_mm.max(initial=1e-3), 1e-6))
         step = np.zeros(n_params)
@@ -170,7 +195,7 @@ def minimax_sqp(model: RobotModel, data: Measurements, free: np.ndarray,
         predicted = sol.t - rho * np.maximum(qp.d, 0.0).sum()   # first-order merit change (<= 0)
         lam, mu = sol.lam, sol.mu
         if -predicted <= tol * phi:
-            converged = True
+            converged, reason = True, BY_PREDICTION
             break
         current = phi + rho * problem.violation(lin.model)
         alpha, trial = 1.0, None
@@ -182,19 +207,30 @@ def minimax_sqp(model: RobotModel, data: Measurements, free: np.ndarray,
             alpha *= 0.5
         if trial is None:
             converged = -predicted <= 1e-6 * phi    # no descent left that the model can see
+            reason = BY_NO_DESCENT
             break
         lin = trial
         if alpha * np.linalg.norm(sol.step) < tol and -predicted <= 1e-6 * phi:
-            converged = True
+            converged, reason = True, BY_PREDICTION
             break
+    return _result(problem, lin, lam, mu, it, qp_iterations, fallbacks, converged, reason, start)
+
+
+def _result(problem: MinimaxProblem, lin: Linearisation, lam: np.ndarray, mu: np.ndarray, it: int,
+            qp_iterations: int, fallbacks: int, converged: bool, reason: str, start: float) -> MinimaxResult:
+    """The result at ``lin`` with its relative KKT residual: stationarity as MINPACK's gradient
+    test measures it (each parameter's gradient against |r| times its Jacobian column, so it is
+    small at a minimum even where every gradient is small, as with one SMR), the multipliers'
+    sum, complementarity and feasibility."""
     F, phi = lin.F, lin.F.max()
     C, d = problem.constraint_rows(lin.model)
     stationarity = lam @ lin.grads + mu @ C
-    kkt = max(np.abs(stationarity).max() / max(np.abs(lin.grads).max(), 1e-300),
+    column = np.sqrt(np.einsum("k,kii->i", np.maximum(lam, 0.0), lin.hessians) * 2.0 * max(phi, 1e-300))
+    kkt = max(float(np.abs(stationarity / np.maximum(column, 1e-300)).max(initial=0.0)),
               abs(1.0 - lam.sum()), float(np.abs(lam * (F - phi)).max() / max(phi, 1e-300)),
               float(np.maximum(d, 0).max(initial=0) / max(problem.constraints.tau_mm.max(initial=1.0), 1e-12)))
-    active = [i for i in range(k) if F[i] >= phi * (1.0 - 1e-6)]
+    active = [i for i in range(F.size) if F[i] >= phi * (1.0 - 1e-6)]
     return MinimaxResult(model=lin.model, F=F, lam=lam, mu=mu, active=active, kkt_residual=float(kkt),
                          constraint_deviation_mm=problem.constraints.deviation(lin.model), iterations=it,
-                         qp_iterations=qp_iterations, converged=converged,
+                         qp_iterations=qp_iterations, converged=converged, reason=reason, qp_fallbacks=fallbacks,
                          time_s=time.perf_counter() - start, jacobian=lin.jacobian, residuals=lin.residuals)

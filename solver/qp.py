@@ -16,7 +16,7 @@ the optimum: stationarity in t), mu >= 0 for the c rows.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable
 
 import numpy as np
@@ -76,8 +76,9 @@ class OsqpSolver:
     solution of the identified active set.
     """
 
-    def __init__(self, eps: float = 1e-5) -> None:
+    def __init__(self, eps: float = 1e-5, max_iter: int = 20_000) -> None:
         self.eps = eps
+        self.max_iter = max_iter
         self._solver: osqp.OSQP | None = None
         self._shape: tuple[int, int, int] | None = None
 
@@ -99,14 +100,20 @@ class OsqpSolver:
             P = sp.block_diag([sp.identity(p, format="csc"), sp.csc_matrix((1, 1))], format="csc")
             self._solver.setup(P, np.r_[np.zeros(p), 1.0], _dense_csc(G), np.full(G.shape[0], -np.inf),
                                upper, verbose=False, eps_abs=self.eps, eps_rel=self.eps,
-                               polishing=True, max_iter=20_000)
+                               polishing=True, max_iter=self.max_iter)
         else:
             self._solver.update(Ax=G.ravel(order="F"), u=upper)
         res = self._solver.solve(raise_error=False)
         z, y = res.x, res.y
-        return QPSolution(step=to_s @ (root * z[:p]), t=float(kappa * z[p]), lam=np.maximum(y[:k], 0.0),
-                          mu=np.maximum(y[k:] * w * kappa, 0.0), iterations=int(res.info.iter),
-                          solved=res.info.status_val in (1, 2))   # solved / solved inaccurate
+        if z is None or y is None or not (np.isfinite(z).all() and np.isfinite(y).all()):
+            return QPSolution(step=np.full(p, np.nan), t=float("nan"), lam=np.full(k, np.nan),
+                              mu=np.full(C_s.shape[0], np.nan), iterations=int(res.info.iter), solved=False)
+        sol = QPSolution(step=to_s @ (root * z[:p]), t=float(kappa * z[p]), lam=np.maximum(y[:k], 0.0),
+                         mu=np.maximum(y[k:] * w * kappa, 0.0), iterations=int(res.info.iter), solved=False)
+        # solved; "solved inaccurate" only where its KKT conditions hold as the primal-dual's must
+        status = int(res.info.status_val)
+        ok = status == 1 or (status == 2 and kkt_residual(qp, sol) < 1e-6 * max(1.0, np.abs(qp.b).max(initial=0)))
+        return replace(sol, solved=ok)
 
 
 def solve_osqp(qp: MinimaxQP, eps: float = 1e-5) -> QPSolution:

@@ -30,6 +30,7 @@ class RobustFit:
     weights: np.ndarray          # (groups,) final weights, 1 = fully trusted
     scale: float                 # robust per-axis sigma of the residuals, mm
     outer_iterations: int
+    lm_iterations: int           # LM iterations of every round together
 
 
 def loss_weights(norms: np.ndarray, scale: float, loss: str) -> np.ndarray:
@@ -48,6 +49,7 @@ def robust_fit(model: RobotModel, residuals: ResidualFn, free: np.ndarray, group
         raise ValueError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
     weights: np.ndarray | None = None
     lm = levenberg_marquardt(model, residuals, free)
+    lm_iterations = lm.iterations
     outer = 1
     for outer in range(1, max_outer + 1):
         r = residuals(lm.model)[0].reshape(-1, group)
@@ -65,5 +67,6 @@ def robust_fit(model: RobotModel, residuals: ResidualFn, free: np.ndarray, group
             r_, J_ = residuals(m)
             return r_ * root, J_ * root[:, None]
         lm = levenberg_marquardt(lm.model, weighted, free)
+        lm_iterations += lm.iterations
     assert weights is not None
-    return RobustFit(lm, weights, scale, outer)
+    return RobustFit(lm, weights, scale, outer, lm_iterations)
