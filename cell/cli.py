@@ -47,8 +47,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="QP solver of the minimax SQP (default osqp)")
     s.add_argument("--model", choices=MODELS, default="geometric",
                    help="geometric (kinematic parameters) or compliance (plus gravity joint deflection)")
-    s.add_argument("--loss", choices=LOSSES, default="linear",
-                   help="linear (least squares) or huber / cauchy against mis-locked readings")
+    s.add_argument("--loss", choices=LOSSES, default="outlier",
+                   help="outlier (default: least squares, far-off readings down-weighted and listed), linear (plain least squares: turns that off), huber, cauchy")
     s.add_argument("--out", type=Path, help="calibration.yaml to write (default: next to the data)")
     s.add_argument("--urdf", type=Path, help="also write the calibrated robot as URDF (metres)")
 

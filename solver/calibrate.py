@@ -21,7 +21,7 @@ from solver.compliance import compliance_for
 from solver.identifiability import FixedParameter, Identifiability, analyse
 from solver.robust import RobustFit, robust_fit
 from solver.measurements import Measurements
-from solver.methods import METHODS, MODELS
+from solver.methods import DEFAULT_LOSS, METHODS, MODELS
 from solver.metrics import Metrics, evaluate
 from solver.minimax import DistanceConstraints, minimax_sqp
 from solver.model import MAX_SMRS, RobotModel
@@ -42,7 +42,7 @@ class _Report(BaseModel):
 
 
 class DownweightedReading(_Report):
-    """A reading the robust fit weighted below one half (for the pose method: a whole pose)."""
+    """A reading the robust fit down-weighted (``flagged``; for the pose method: a whole pose)."""
 
     pose: StrictInt
     smr: Annotated[StrictInt, Field(ge=1, le=MAX_SMRS)] | None = None   # 1-based; None for a pose
@@ -57,9 +57,9 @@ class DownweightedReading(_Report):
 
 
 class RobustReport(_Report):
-    """What a robust loss (``--loss huber|cauchy``) did."""
+    """What a robust loss (the default ``outlier``, or ``huber`` / ``cauchy``) did."""
 
-    loss: Literal["huber", "cauchy"]
+    loss: Literal["outlier", "huber", "cauchy"]
     robust_sigma_mm: NonNegative       # the median-based per-axis sigma the weights are relative to
     outer_iterations: Count            # reweighting rounds
     downweighted: list[DownweightedReading]
@@ -154,15 +154,22 @@ def _objective(method: str, data: Measurements, model: RobotModel):
     return point_residuals(data)
 
 
-def _outlier_rows(fit: Measurements, used: Measurements, weights: np.ndarray) -> np.ndarray:
-    """Row indices into ``fit`` of the readings of ``used`` weighted below one half."""
-    low = {(int(p), int(k)) for p, k, w in zip(used.pose, used.smr, weights) if w < 0.5}
+def flagged(weights: np.ndarray, loss: str) -> np.ndarray:
+    """Which weights mark a down-weighted reading: for ``outlier`` every weight below one (the
+    reading is beyond OUTLIER_SIGMAS), for ``huber`` / ``cauchy`` (which weigh every reading
+    somewhat) below one half."""
+    return weights < (1.0 if loss == "outlier" else 0.5)
+
+
+def _outlier_rows(fit: Measurements, used: Measurements, weights: np.ndarray, loss: str) -> np.ndarray:
+    """Row indices into ``fit`` of the readings of ``used`` the robust fit down-weighted."""
+    low = {(int(p), int(k)) for p, k, f in zip(used.pose, used.smr, flagged(weights, loss)) if f}
     return np.array([i for i, (p, k) in enumerate(zip(fit.pose, fit.smr)) if (int(p), int(k)) in low], dtype=int)
 
 
 def _robust_report(method: str, fit: Measurements, fitted: RobustFit, loss: str) -> RobustReport:
     """Which readings (or poses) the robust fit down-weighted, for the result file."""
-    low = np.nonzero(fitted.weights < 0.5)[0]
+    low = np.nonzero(flagged(fitted.weights, loss))[0]
     if method == "pose":
         ids, _, xyz = fit.pose_table(3)
         ids = ids[~np.isnan(xyz).any(axis=(1, 2))]          # the pose residuals' poses
@@ -183,12 +190,13 @@ def _std(jacobian: np.ndarray, residuals: np.ndarray, free: np.ndarray, names: l
 
 def calibrate(nominal: RobotModel, data: Measurements, method: str = "minimax",
               holdout: int | Sequence[int] = 0, qp: str = "osqp",
-              distance_tol_mm: float | None = None, loss: str = "linear",
+              distance_tol_mm: float | None = None, loss: str = DEFAULT_LOSS,
               model: str = "geometric") -> CalibrationResult:
     """Calibrate ``nominal`` on ``data`` with ``method``. ``holdout``: a number of poses to keep
     out of the fit for validation (chosen spread over the data), or the pose ids to keep out.
-    ``loss``: ``linear`` (least squares, the paper's) or ``huber`` / ``cauchy`` against gross
-    errors; minimax then runs on the readings the robust fit trusts. ``model``: ``geometric``
+    ``loss``: ``outlier`` (least squares with readings far outside the robust spread
+    down-weighted and listed; the default), ``linear`` (plain least squares, the paper's) or
+    ``huber`` / ``cauchy``; minimax then runs on the readings the robust fit did not flag. ``model``: ``geometric``
     (the kinematic parameters) or ``compliance`` (plus gravity-induced joint deflection)."""
     # The matrices here are small (readings x ~40); threaded BLAS only adds wake-up latency,
     # measured 10x slower QR and lstsq on two cores.
@@ -236,7 +244,7 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
         robust = _robust_report(method, fit, fitted, loss)
         if group == 3:
             rows = fit.of_smrs([int(method[-1]) - 1]) if method.startswith("single-") else fit
-            trusted = fit.select(~np.isin(np.arange(len(fit)), _outlier_rows(fit, rows, fitted.weights)))
+            trusted = fit.select(~np.isin(np.arange(len(fit)), _outlier_rows(fit, rows, fitted.weights, loss)))
     if method == "minimax":
         cons = DistanceConstraints.from_data(trusted, model.n_smrs, tau_mm=distance_tol_mm)
         mm = minimax_sqp(model, trusted, free, cons, qp_solver=qp)

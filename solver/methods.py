@@ -8,5 +8,8 @@ from __future__ import annotations
 
 METHODS: tuple[str, ...] = ("sum", "single-1", "single-2", "single-3", "pose", "minimax")
 MODELS: tuple[str, ...] = ("geometric", "compliance")
-LOSSES: tuple[str, ...] = ("linear", "huber", "cauchy")
+LOSSES: tuple[str, ...] = ("outlier", "linear", "huber", "cauchy")
+# The default: least squares, but readings far outside the robust spread (mis-locks) are
+# down-weighted and listed; ``linear`` is plain least squares (``solver.robust``).
+DEFAULT_LOSS = "outlier"
 QP_SOLVER_NAMES: tuple[str, ...] = ("osqp", "primal-dual")

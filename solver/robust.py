@@ -6,8 +6,13 @@ fit. Each reading (or, for the pose method, each pose) gets a weight from its re
 relative to a robust scale — the median residual, which gross errors barely move — and LM is
 rerun on the weighted residuals until the weights settle.
 
+- ``outlier`` (the default): least squares on every reading within OUTLIER_SIGMAS robust sigmas
+  (weight exactly 1, so a clean campaign's fit is the plain least-squares fit), and a weight
+  (k / u)^2 beyond, which bounds what a far reading can contribute to a few sigma^2: a
+  mis-lock millimetres off counts for nothing while a borderline reading still counts.
 - ``huber``: weight 1 up to ``k`` scales, then k / (e / scale): outliers count linearly.
 - ``cauchy``: weight 1 / (1 + (e / (c scale))^2): outliers fade out.
+- ``linear``: plain least squares, no reweighting.
 """
 from __future__ import annotations
 
@@ -21,6 +26,10 @@ from solver.model import RobotModel
 
 HUBER_K = 3.0
 CAUCHY_C = 3.0
+# 6 per-axis sigmas on a 3-D reading's residual norm (a clean reading is that far once in ~10^7),
+# in the units of ``loss_weights``: norm / (sigma sqrt(3))
+OUTLIER_SIGMAS = 6.0
+OUTLIER_K = OUTLIER_SIGMAS / np.sqrt(3.0)
 CHI3_MEDIAN = 1.5382       # median of |x| for x ~ N(0, I_3): converts a median norm to a sigma
 
 
@@ -39,6 +48,8 @@ def loss_weights(norms: np.ndarray, scale: float, loss: str) -> np.ndarray:
         return np.where(u <= HUBER_K, 1.0, HUBER_K / np.maximum(u, 1e-300))
     if loss == "cauchy":
         return 1.0 / (1.0 + (u / CAUCHY_C) ** 2)
+    if loss == "outlier":
+        return np.where(u <= OUTLIER_K, 1.0, (OUTLIER_K / np.maximum(u, 1e-300)) ** 2)
     return np.ones_like(norms)
 
 
@@ -57,7 +68,8 @@ def robust_fit(model: RobotModel, residuals: ResidualFn, free: np.ndarray, group
         # a per-axis sigma from the median residual norm (chi distribution with `group` dof)
         scale = float(np.median(norms)) / (CHI3_MEDIAN if group == 3 else np.sqrt(group - 0.5))
         new = loss_weights(norms, scale * np.sqrt(group), loss)
-        if loss == "linear" or (weights is not None and np.abs(new - weights).max() < tol):
+        settled = weights is not None and np.abs(new - weights).max() < tol
+        if loss == "linear" or settled or (weights is None and (new == 1.0).all()):
             weights = new
             break
         weights = new

@@ -97,7 +97,7 @@ def test_bad_compliance_block_names_its_line(nominal, tmp_path: Path) -> None:
     assert f"{path}:" in str(err.value) and "nope" in str(err.value)
 
 
-@pytest.mark.parametrize("loss", ["huber", "cauchy"])
+@pytest.mark.parametrize("loss", ["outlier", "huber", "cauchy"])
 def test_robust_loss_keeps_the_noise_floor_under_mislocks(nominal, loss: str) -> None:
     """2 % of readings mis-locked by a few mm: least squares is pulled >= 3x above the noise
     floor on held-out poses; the robust loss stays within 1.5x and names the bad readings."""
@@ -107,7 +107,7 @@ def test_robust_loss_keeps_the_noise_floor_under_mislocks(nominal, loss: str) ->
         fit, true_fit = world.dataset(100, seed)
         held, _ = clean.dataset(300, seed + 50, first_pose=10_001)      # judged on clean readings
         floor = floor_mm(clean, true_fit, 33)
-        plain = evaluate(calibrate(nominal, fit, "sum").model, held).rmse_mm
+        plain = evaluate(calibrate(nominal, fit, "sum", loss="linear").model, held).rmse_mm
         robust = calibrate(nominal, fit, "sum", loss=loss)
         assert plain >= 3 * floor, (plain, floor)
         assert evaluate(robust.model, held).rmse_mm <= 1.5 * floor
@@ -122,7 +122,7 @@ def test_robust_minimax_runs_on_the_trusted_readings(nominal) -> None:
     fit, _ = world.dataset(100, 5)
     held, _ = make_world(nominal, seed=5).dataset(300, 55, first_pose=10_001)
     result = calibrate(nominal, fit, "minimax", loss="cauchy")
-    plain = calibrate(nominal, fit, "minimax")
+    plain = calibrate(nominal, fit, "minimax", loss="linear")
     assert result.solver.converged and len(result.solver.minimax.active_set) >= 1
     # the fit metrics still count the mis-locked readings; on clean held-out poses it is good
     assert evaluate(result.model, held).rmse_mm < 0.05 < evaluate(plain.model, held).rmse_mm

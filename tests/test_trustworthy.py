@@ -15,7 +15,9 @@ import numpy as np
 import pytest
 
 from conftest import REPO
-from drivers.sim.world import make_world
+from drivers.sim.world import TrackerNoise, make_world
+from solver.metrics import evaluate
+from test_compliance_robust import floor_mm
 from solver.calibrate import calibrate
 from solver.errors import InputError
 from solver.identifiability import analyse
@@ -102,7 +104,6 @@ def test_ur5_keeps_the_25_resolvable_parameters_and_converges(ur5: RobotModel, s
     assert result.solver.converged and result.solver.lm_iterations < 20
     assert result.solver.stop_reason
     # the calibrated arm predicts the held-out poses to the noise (0.02 mm per axis)
-    from solver.metrics import evaluate
     assert evaluate(result.model, test).rmse_mm < 0.06 < evaluate(result.nominal, test).rmse_mm
 
 
@@ -167,3 +168,31 @@ def test_an_unsolved_subproblem_stops_the_sqp_and_says_why(three_smrs) -> None:
                          solve_qp=lambda qp: solve_primal_dual(qp, max_iterations=1))
     assert not result.converged and "QP subproblem not solved at SQP iteration 1" == result.reason
     np.testing.assert_array_equal(result.model.parameter_vector(), model.parameter_vector())   # no step taken
+
+
+def test_default_loss_changes_nothing_on_a_clean_campaign(nominal: RobotModel) -> None:
+    data, _ = make_world(nominal, seed=7).dataset(80, 7)
+    for method in ("sum", "minimax"):
+        default = calibrate(nominal, data, method)
+        plain = calibrate(nominal, data, method, loss="linear")
+        assert default.solver.robust is not None and default.solver.robust.loss == "outlier"
+        assert default.solver.robust.downweighted == []
+        np.testing.assert_array_equal(default.model.parameter_vector(), plain.model.parameter_vector())
+
+
+@pytest.mark.parametrize("method", ["sum", "minimax"])
+def test_default_loss_keeps_mislocked_campaigns_at_the_noise_floor(nominal: RobotModel, method: str) -> None:
+    """2 % of readings mis-locked: with default settings the held-out error on clean poses stays
+    within 1.1x of the noise floor, and the report lists every mis-locked reading."""
+    world = make_world(nominal, seed=1, noise=TrackerNoise(mislock_rate=0.02))
+    clean = make_world(nominal, seed=1)
+    fit, true_fit = world.dataset(100, 1)
+    held, _ = clean.dataset(300, 51, first_pose=10_001)
+    floor = floor_mm(clean, true_fit, 33)
+    result = calibrate(nominal, fit, method)
+    assert evaluate(result.model, held).rmse_mm <= 1.1 * floor
+    assert evaluate(calibrate(nominal, fit, method, loss="linear").model, held).rmse_mm > 3 * floor
+    gross = np.linalg.norm(fit.xyz - true_fit, axis=1) > 0.5
+    listed = {(d.pose, d.smr - 1) for d in result.solver.robust.downweighted}
+    assert gross.sum() > 0 and {(int(p), int(s)) for p, s in zip(fit.pose[gross], fit.smr[gross])} <= listed
+    assert len(listed) <= gross.sum() + 2
