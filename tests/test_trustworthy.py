@@ -8,6 +8,8 @@ without the data set runs them.
 from __future__ import annotations
 
 import csv
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -196,3 +198,20 @@ def test_default_loss_keeps_mislocked_campaigns_at_the_noise_floor(nominal: Robo
     listed = {(d.pose, d.smr - 1) for d in result.solver.robust.downweighted}
     assert gross.sum() > 0 and {(int(p), int(s)) for p, s in zip(fit.pose[gross], fit.smr[gross])} <= listed
     assert len(listed) <= gross.sum() + 2
+
+
+def test_accuracy_real_tool_reports_the_geometric_fit(standin: Path, tmp_path: Path) -> None:
+    tool = [sys.executable, str(REPO / "tools" / "accuracy_real.py")]
+    out = subprocess.run([*tool, str(standin)], capture_output=True, text=True, cwd=REPO, timeout=120)
+    assert out.returncode == 0, out.stderr
+    row = next(line for line in out.stdout.splitlines() if line.strip("│ ").startswith("sum"))
+    cells = [c.strip() for c in row.strip("│").split("│")]
+    rmse, mean_abs, params, cond, iterations, converged = (float(cells[1]), float(cells[2]), int(cells[4]),
+                                                           float(cells[5]), int(cells[6]), cells[7])
+    assert 0 < mean_abs <= rmse < 0.06 and params == 25 and cond < 1e4 and iterations < 20
+    assert converged == "True" and "j5.theta: not resolved" in out.stdout
+    missing = subprocess.run([*tool, str(tmp_path / "none")], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert missing.returncode == 2 and "no such directory" in missing.stderr
+    (tmp_path / "3D_UR5_uncalibrated_grid_cleaned.csv").write_text(",".join(HEADER) + "\n0,1,2\n")
+    bad = subprocess.run([*tool, str(tmp_path)], capture_output=True, text=True, cwd=REPO, timeout=60)
+    assert bad.returncode == 2 and "3D_UR5_uncalibrated_grid_cleaned.csv:2" in bad.stderr
