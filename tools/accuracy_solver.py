@@ -6,9 +6,13 @@ noise only unless --compliance):
   * fit RMSE of ``sum`` against the noise floor sqrt(3)·sigma·sqrt((n-p)/n);
   * RMS error against the noise-free truth on 300 held-out poses, against the Cramér–Rao
     prediction (J^T W J)^-1 mapped to those poses;
-  * ``minimax`` against ``sum``: worst F_i and the size of the active set.
+  * ``minimax`` against ``sum``: worst F_i and the size of the active set;
+  * the mis-lock case: the same worlds with ``--mislock-rate`` of the readings locked on a wrong
+    return (mm off), fitted with default settings: RMSE on 300 clean held-out poses against the
+    noise floor, for ``sum`` and ``minimax`` (target within 1.1x), and least squares
+    (``--loss linear``) beside them for contrast.
 
-    python tools/accuracy_solver.py [--seeds 10] [--poses 100] [--compliance]
+    python tools/accuracy_solver.py [--seeds 10] [--poses 100] [--compliance] [--mislock-rate 0.02]
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ from rich.console import Console
 from rich.progress import track
 from rich.table import Table
 
-from drivers.sim.world import make_world
+from drivers.sim.world import TrackerNoise, make_world
 from solver.calibrate import calibrate
 from solver.kinematics import identification_jacobian, point_positions
 from solver.robotfile import load_robot
@@ -35,6 +39,7 @@ def main() -> None:
     ap.add_argument("--poses", type=int, default=100)
     ap.add_argument("--held-out", type=int, default=300)
     ap.add_argument("--compliance", action="store_true", help="add unmodelled gravity compliance")
+    ap.add_argument("--mislock-rate", type=float, default=0.02, help="mis-locked share of the readings")
     args = ap.parse_args()
     nominal = load_robot(ROBOT)
     table = Table(title=f"IRB 2600, {args.poses} poses x 3 SMRs, {args.held_out} held-out poses"
@@ -69,12 +74,49 @@ def main() -> None:
         table.add_row(str(seed), f"{rmse * 1e3:.2f}", f"{floor * 1e3:.2f}", f"{rmse / floor:.3f}",
                       f"{err * 1e3:.2f}", f"{cr * 1e3:.2f}", f"{err / cr:.3f}", f"{F_sum:.5f}",
                       f"{F_mm:.5f}", f"{(F_mm / F_sum - 1) * 100:+.2f} %", str(active))
-    console = Console()
+    console = Console(width=150)
     console.print(table)
     console.print(f"fit RMSE / floor: mean {np.mean(floor_ratios):.4f}, worst {max(floor_ratios, key=lambda r: abs(r - 1)):.4f}")
     console.print(f"held-out error vs truth / Cramér–Rao (RMS over seeds): {np.sqrt(np.sum(err2) / np.sum(cr2)):.4f}")
     console.print("minimax active-set sizes: " + ", ".join(
         f"{k}: {active_sizes.count(k)}" for k in (1, 2, 3)) + f" of {len(active_sizes)}")
+    mislock(nominal, args, console)
+
+
+def mislock(nominal, args: argparse.Namespace, console: Console) -> None:
+    """The mis-lock case: held-out RMSE on clean poses / noise floor, default settings."""
+    table = Table(title=f"mis-locks: {args.mislock_rate:.0%} of the readings, default settings; "
+                        "held-out RMSE on clean poses / noise floor")
+    for col in ("seed", "mis-locked", "floor µm", "sum", "minimax", "sum, linear", "minimax, linear", "flagged"):
+        table.add_column(col, justify="right")
+    worst = {"sum": 0.0, "minimax": 0.0}
+    for seed in track(range(args.seeds), description="mis-locks", console=Console(stderr=True)):
+        world = make_world(nominal, seed=seed, compliance=args.compliance,
+                           noise=TrackerNoise(mislock_rate=args.mislock_rate))
+        clean = make_world(nominal, seed=seed, compliance=args.compliance)
+        fit, true_fit = world.dataset(args.poses, seed)
+        held, _ = clean.dataset(args.held_out, seed + 10_000, first_pose=100_001)
+        ratios, flagged = {}, 0
+        for method in ("sum", "minimax"):
+            for loss in (None, "linear"):
+                result = calibrate(nominal, fit, method, **({} if loss is None else {"loss": loss}))
+                if loss is None:
+                    n, p = 3 * len(fit), len(result.identified)
+                    sigma = clean.noise.sigma_mm(true_fit)
+                    floor = float(np.sqrt(3 * np.mean(sigma ** 2) * (n - p) / n))
+                    flagged = len(result.solver.robust.downweighted) if result.solver.robust else 0
+                rmse = float(np.sqrt(np.mean(np.sum((point_positions(result.model, held.q, held.smr)
+                                                     - held.xyz) ** 2, axis=1))))
+                ratios[method, loss] = rmse / floor
+        gross = int((np.linalg.norm(fit.xyz - true_fit, axis=1) > 0.5).sum())
+        for method in worst:
+            worst[method] = max(worst[method], ratios[method, None])
+        table.add_row(str(seed), str(gross), f"{floor * 1e3:.2f}", f"{ratios['sum', None]:.3f}",
+                      f"{ratios['minimax', None]:.3f}", f"{ratios['sum', 'linear']:.3f}",
+                      f"{ratios['minimax', 'linear']:.3f}", str(flagged))
+    console.print(table)
+    console.print(f"mis-locks, default settings: worst held-out / floor: sum {worst['sum']:.3f}, "
+                  f"minimax {worst['minimax']:.3f} (target <= 1.1)")
 
 
 if __name__ == "__main__":
