@@ -9,11 +9,14 @@
     <campaign>/report/            the report
 
 Progress is rebuilt from the segments alone: a measurement counts once it is in a segment,
-acknowledged or not (the recorder fsyncs before it acknowledges, so every acknowledged one is).
+acknowledged or not (the recorder fsyncs before it acknowledges, so every acknowledged one is),
+and passes its integrity check: a damaged record is left out, so resume measures it again, and
+is listed (``CampaignRecord.damaged``) for ``cell resume`` and the report.
 """
 from __future__ import annotations
 
 import datetime as dt
+import logging
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,16 +26,19 @@ import numpy as np
 import yaml
 
 from cell.record import messages as msg
-from cell.record.segments import list_segments, read_segment
+from cell.record.segments import DamagedRecord, list_segments, read_segment
 from cell.plan import Plan, load_plan
 from solver.errors import InputError
 from solver.fileio import write_text_atomic
 from solver.measurements import Measurements, measurements_csv
 
+log = logging.getLogger(__name__)
 
 @dataclass
 class CampaignRecord:
-    """What the segments hold: each (pose, smr) reading once, and the configurations finished."""
+    """What the segments hold: each (pose, smr) reading once, and the configurations finished.
+    ``damaged``: durable records that failed their integrity check (left out of everything else);
+    ``unverified_segments``: segments written before seals existed, read without a check."""
 
     readings: dict[tuple[int, int], msg.MeasurementMessage] = field(default_factory=dict)
     done_poses: set[int] = field(default_factory=set)         # every SMR read or given up on
@@ -43,6 +49,8 @@ class CampaignRecord:
     incomplete_segments: list[str] = field(default_factory=list)
     retries: int = 0
     finished: bool = False
+    damaged: list[DamagedRecord] = field(default_factory=list)
+    unverified_segments: list[str] = field(default_factory=list)
 
 
 def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
@@ -53,6 +61,11 @@ def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
         record.segments.append(path.name)
         if not contents.complete:
             record.incomplete_segments.append(path.name)
+        record.damaged.extend(d for d in contents.damaged if d.durable)
+        durable_topics = ("/" + msg.MEASUREMENT, "/" + msg.EVENT)
+        if not contents.sealed and any(m.topic.endswith(durable_topics) for m in contents.messages):
+            record.unverified_segments.append(path.name)
+            log.warning("%s has no seals (written before record integrity): read unverified", path)
         # the segment's metadata (fsynced when it opened) names the plan even before any event
         for name, values in contents.metadata:
             if name == "campaign" and values.get("plan_fingerprint"):
@@ -71,6 +84,8 @@ def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
                     record.retries += 1
                 if event.kind is msg.EventKind.FINISHED:
                     record.finished = True
+    # a damaged record must be measured again: the campaign is not finished until it is
+    record.finished = record.finished and not record.damaged
     # a configuration is done when each SMR was read or given up on; skipped if none was read
     poses = {p for p, _ in record.readings} | {p for p, _ in record.skipped_smrs}
     for pose in poses:

@@ -12,19 +12,29 @@ rebuilds progress from segments alone. So the writer is built for a SIGKILL at a
   moment the recorder may acknowledge a measurement;
 * ``close()`` appends the summary/index/footer, so a cleanly stopped segment opens with
   ``mcap.reader.make_reader``; a cut one is rewritten by ``recover_segment``.
+
+Integrity: unchunked messages carry no CRC, and mcap's readers skip unknown opcodes, so a
+changed byte could pass unseen or make a record vanish. So every durable record is *sealed*
+(a ``kincell.seal`` Metadata record just before it: seq n and H_n = SHA-256(H_{n-1}, seq,
+topic, times, payload), a hash chain per segment), and the reader walks the file with its own
+framing, accounting for every byte: a record that does not parse, is out of place, or fails
+its seal is reported as a located ``DamagedRecord`` and left out, the rest is still read.
 """
 from __future__ import annotations
 
 import errno
+import hashlib
+import io
 import json
 import os
 import re
 import struct
 import threading
 import time
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any, Iterator, Mapping
+from typing import IO, Any, Mapping
 
 try:
     import fcntl
@@ -32,9 +42,11 @@ except ImportError:  # not POSIX: no advisory locks, recovery then trusts the ca
     fcntl = None  # type: ignore[assignment]
 
 from mcap.exceptions import McapError
-from mcap.reader import make_reader
-from mcap.records import Channel, DataEnd, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader
+from mcap.data_stream import ReadDataStream
+from mcap.opcode import Opcode
+from mcap.records import (AttachmentIndex, Channel, Chunk, ChunkIndex, DataEnd, Footer, Header, Message,
+                          MessageIndex, Metadata, MetadataIndex, Schema, Statistics, SummaryOffset)
+from mcap.stream_reader import breakup_chunk
 from mcap.writer import CompressionType, IndexType, Writer
 
 from cell.record.codec import decode_object, encode_json
@@ -50,8 +62,18 @@ SEGMENT_RE = re.compile(r"^(\d{4,})\.mcap$")
 SEGMENT_FAMILY_RE = re.compile(r"^(\d{4,})\.mcap(?:\..+)?$")  # NNNN.mcap plus .damaged etc.
 DAMAGED_SUFFIX = ".damaged"
 RECOVERING_SUFFIX = ".recovering"
-RECOVERY_CHUNK_SIZE = 1024 * 1024
 NS_PER_S = 1_000_000_000
+# record integrity (docs/cell.md, "Record integrity"): every message on a sealed channel is followed
+# by a Metadata record SEAL_RECORD holding its place in the segment's hash chain
+SEAL_RECORD = "kincell.seal"
+SEAL_CHANNEL_KEY = "kincell.seal"           # channel metadata: the channel's messages are sealed
+SEAL_SCHEME = "sha256-chain/1"
+SEAL_GENESIS = hashlib.sha256(b"kincell.seal/1").digest()   # H_0 of every segment
+RECOVERY_RECORD = "kincell.recovery"
+# free-space reserve: a fraction of the file system, between a floor and a ceiling
+RESERVE_FRACTION = 0.01
+RESERVE_FLOOR = 256 << 10
+RESERVE_CEILING = 64 << 20
 
 
 # --------------------------------------------------------------------------------------------
@@ -98,12 +120,55 @@ class SegmentMessage:
 
 
 @dataclass(frozen=True)
+class DamagedRecord:
+    """A record of a segment that failed its integrity check, located: the segment's file name,
+    the record's byte offset, its place in the hash chain (``seq``) when known, its topic, and
+    what it was (``kind``, ``pose``, ``smr`` as far as the damaged bytes still tell).
+
+    ``durable`` is False only for a record known to be on an unsealed (non-durable) channel;
+    a record that cannot be told apart is counted as durable. ``problem`` says what failed.
+    """
+
+    segment: str
+    offset: int
+    problem: str
+    seq: int | None = None
+    topic: str | None = None
+    kind: str | None = None
+    pose: int | None = None
+    smr: int | None = None
+    durable: bool = True
+
+    def describe(self) -> str:
+        """One line for a person: where, what it was, what is wrong."""
+        what = " ".join(x for x in (
+            self.kind or "", f"pose {self.pose}" if self.pose is not None else "",
+            f"SMR {self.smr}" if self.smr is not None else "") if x) or "record"
+        where = f"{self.segment} @{self.offset}" + (f" seq {self.seq}" if self.seq is not None else "")
+        topic = f" on {self.topic}" if self.topic else ""
+        return f"{where}: {what}{topic}: {self.problem}"
+
+    def to_dict(self) -> dict[str, Any]:
+        return {k: v for k, v in self.__dict__.items() if v is not None}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "DamagedRecord":
+        names = cls.__dataclass_fields__
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+
+@dataclass(frozen=True)
 class SegmentContents:
     """Everything readable in a segment, in file order.
 
-    ``complete``: the file ends with a valid footer and opens with ``make_reader``.
+    ``complete``: the file ends with a valid footer, opens with ``make_reader``, its data and
+    summary CRCs hold and no record is damaged.
     ``readable_bytes``: offset just past the last whole record that was read;
     ``trailing_bytes``: what follows it and could not be read (0 for a complete file).
+    ``messages`` holds only what passed the integrity check; ``damaged`` lists what did not
+    (also what an earlier recovery dropped, read from its ``kincell.recovery`` record).
+    ``sealed``: the segment was written with seals; one without (written before seals existed)
+    is read unverified.
     """
 
     path: Path
@@ -114,6 +179,8 @@ class SegmentContents:
     readable_bytes: int
     trailing_bytes: int
     error: str | None = None
+    damaged: tuple[DamagedRecord, ...] = ()
+    sealed: bool = False
 
     def topics(self) -> dict[str, int]:
         """Message count per topic, in order of first appearance."""
@@ -133,6 +200,7 @@ class RecoveryReport:
     dropped_bytes: int
     damaged_path: Path | None = None
     error: str | None = None
+    damaged: tuple[DamagedRecord, ...] = ()
 
     @property
     def nothing_to_do(self) -> bool:
@@ -169,6 +237,43 @@ def next_segment_path(log_dir: str | Path) -> Path:
 # writing
 
 
+SEAL_RECORD_BYTES = 256   # a seal Metadata record (name, seq, two hex digests) and its index entry
+
+
+def seal_digest(prev: bytes, seq: int, topic: str, log_time_ns: int, publish_time_ns: int,
+                sequence: int, payload: bytes) -> bytes:
+    """H_n = SHA-256(H_{n-1} || seq || topic || times || MCAP sequence || payload bytes): covers
+    every field of the Message record that the reader uses (its channel through the topic)."""
+    h = hashlib.sha256(prev)
+    h.update(struct.pack("<Q", seq))
+    h.update(topic.encode("utf-8") + b"\0")
+    h.update(struct.pack("<QQI", log_time_ns, publish_time_ns, sequence))
+    h.update(payload)
+    return h.digest()
+
+
+def metadata_digest(prev: bytes, seq: int, name: str, values: Mapping[str, str]) -> bytes:
+    """The chain hash of a sealed Metadata record (the segment's opening metadata)."""
+    h = hashlib.sha256(prev)
+    h.update(struct.pack("<Q", seq))
+    h.update(b"metadata\0" + name.encode("utf-8") + b"\0")
+    h.update(json.dumps(dict(values), sort_keys=True, separators=(",", ":")).encode("utf-8"))
+    return h.digest()
+
+
+def default_reserve(fd: int) -> int:
+    """Free space kept for closing a segment: 1 % of the file system, at least 256 KiB (room for
+    the summary of a long segment) and at most 64 MiB (a big disk is not held back by gigabytes);
+    a fixed 4 MiB made a small disk unusable and a large one no safer. The floor when the file
+    system cannot say its size."""
+    try:
+        st = os.fstatvfs(fd)
+    except (OSError, AttributeError):
+        return RESERVE_FLOOR
+    size = st.f_blocks * st.f_frsize
+    return int(max(RESERVE_FLOOR, min(RESERVE_FRACTION * size, RESERVE_CEILING)))
+
+
 class _RecordSink:
     """The stream mcap's Writer writes to. It only collects: bytes reach the file when the
     SegmentWriter commits them. mcap's unchunked Writer hands over whole records per call
@@ -179,12 +284,14 @@ class _RecordSink:
         self.offset = 0            # bytes already committed to the file
         self.pieces: list[bytes] = []
         self.piece_messages: list[int] = []
+        self.piece_whole: list[bool] = []   # False: the piece needs the next one (a seal)
         self.nbytes = 0
 
     def write(self, data: bytes) -> int:
         if data:
             self.pieces.append(bytes(data))
             self.piece_messages.append(0)
+            self.piece_whole.append(True)
             self.nbytes += len(data)
         return len(data)
 
@@ -197,6 +304,11 @@ class _RecordSink:
     def mark_message(self) -> None:
         self.piece_messages[-1] += 1
 
+    def hold_with_next(self) -> None:
+        """The last piece (a seal) is kept or dropped with the next one (its message) when a
+        failed commit is cut back."""
+        self.piece_whole[-1] = False
+
     @property
     def messages(self) -> int:
         return sum(self.piece_messages)
@@ -204,6 +316,7 @@ class _RecordSink:
     def clear(self) -> None:
         self.pieces.clear()
         self.piece_messages.clear()
+        self.piece_whole.clear()
         self.nbytes = 0
 
 
@@ -232,9 +345,16 @@ class SegmentWriter:
     fsynced data survives a crash of the process, not of the machine; any later durable write
     fsyncs it too.
 
+    Integrity: a channel whose first message is durable is *sealed* (channel metadata
+    ``kincell.seal``): each of its messages is followed, in the same commit, by a Metadata record
+    ``kincell.seal`` with its sequence number ``seq`` (1, 2, ... per segment), the previous
+    record's hash ``prev`` and ``hash`` = SHA-256(prev, seq, topic, times, payload), a hash chain
+    that ``read_segment`` verifies record by record. Payloads and schemas stay as given.
+
     Free space: a write is refused with a *recoverable* LogWriteError (nothing touched) when the
-    file system's free space would fall below ``reserve_bytes``, which keeps room for the
-    summary so the segment can still be closed cleanly. A write the OS rejects (ENOSPC, EFBIG,
+    file system's free space would fall below ``reserve_bytes`` (default: ``default_reserve``
+    of the file system), which keeps room for the summary so the segment can still be closed
+    cleanly. A write the OS rejects (ENOSPC, EFBIG,
     EIO) kills the writer: the file is cut back to its last whole record (salvageable with
     ``recover_segment``) and LogWriteError is raised; so is every later call.
 
@@ -243,7 +363,7 @@ class SegmentWriter:
 
     def __init__(self, path: str | Path, *, flush_messages: int = 100,
                  flush_interval_s: float | None = 0.5, flush_bytes: int = 1 << 20,
-                 reserve_bytes: int = 4 << 20, profile: str = "",
+                 reserve_bytes: int | None = None, profile: str = "",
                  metadata: Mapping[str, Mapping[str, str]] | None = None) -> None:
         if flush_messages < 1 or flush_bytes < 1:
             raise ValueError("flush_messages and flush_bytes must be >= 1")
@@ -253,14 +373,17 @@ class SegmentWriter:
         self._flush_messages = flush_messages
         self._flush_interval_s = flush_interval_s
         self._flush_bytes = flush_bytes
-        self._reserve_bytes = reserve_bytes
+        self._reserve_bytes = 0 if reserve_bytes is None else reserve_bytes
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
         self._sink = _RecordSink()
         self._writer = Writer(self._sink, use_chunking=False, index_types=IndexType.ALL,
                               compression=CompressionType.NONE, enable_data_crcs=True)
         self._schemas: dict[tuple[str, bytes], int] = {}
-        self._channels: dict[str, tuple[int, str]] = {}   # topic -> (channel id, schema name)
+        # topic -> (channel id, schema name, sealed)
+        self._channels: dict[str, tuple[int, str, bool]] = {}
+        self._seal_seq = 0
+        self._seal_hash = SEAL_GENESIS
         self._counts: dict[str, int] = {}
         self._pending_since: float | None = None
         self._durable_bytes = 0
@@ -271,6 +394,8 @@ class SegmentWriter:
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL
                            | getattr(os, "O_CLOEXEC", 0), 0o644)
         try:
+            if reserve_bytes is None:
+                self._reserve_bytes = default_reserve(self._fd)
             if fcntl is not None:  # lets recover_segment see that this segment is live
                 try:
                     fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
@@ -278,7 +403,8 @@ class SegmentWriter:
                     pass  # no flock on this file system: the lock is only a safeguard
             with self._lock:
                 self._writer.start(profile=profile, library=WRITER_LIBRARY)
-                for name, data in (metadata or {}).items():
+                for name, data in (metadata or {}).items():   # sealed: resume trusts them
+                    self._seal(metadata_digest, name, dict(data))
                     self._writer.add_metadata(name, dict(data))
                 self._commit(fsync=True)
         except BaseException:
@@ -352,7 +478,8 @@ class SegmentWriter:
 
         The topic's channel is registered on first use with ``schema_name`` and a JSON-Schema
         ``schema`` (looked up in cell.record.foxglove.FOXGLOVE_SCHEMAS when omitted). With ``durable=True`` the
-        message and everything before it are fsynced when this returns.
+        message and everything before it are fsynced when this returns. A channel registered by
+        a durable write is sealed: this and every later message on it carry a seal.
         """
         if not isinstance(message, Mapping):
             raise TypeError("an MCAP JSON message must be a mapping")
@@ -372,13 +499,17 @@ class SegmentWriter:
             elif schema_name is not None and schema_name != known[1]:
                 raise ValueError(f"topic {topic!r} is registered with schema {known[1]!r}, "
                                  f"not {schema_name!r}")
-            self._check_space(len(payload) + len(schema_bytes) + 2 * len(topic) + 256)
+            sealed = durable if known is None else known[2]
+            self._check_space(len(payload) + len(schema_bytes) + 2 * len(topic) + 256
+                              + (SEAL_RECORD_BYTES if sealed else 0))
             # nothing below raises before the Writer has taken the message
             if known is None:
                 assert schema_name is not None
-                channel_id = self._register(topic, schema_name, schema_bytes)
+                channel_id = self._register(topic, schema_name, schema_bytes, sealed)
             else:
                 channel_id = known[0]
+            if sealed:    # the seal first: a cut between the two leaves no unsealed message
+                self._seal(seal_digest, topic, log_time_ns, publish, sequence, payload)
             self._writer.add_message(channel_id=channel_id, log_time=log_time_ns, data=payload,
                                      publish_time=publish, sequence=sequence)
             self._sink.mark_message()
@@ -395,8 +526,9 @@ class SegmentWriter:
             return index
 
     def add_channel(self, topic: str, schema_name: str,
-                    schema: Mapping[str, Any] | None = None) -> None:
-        """Register a topic ahead of its first message (optional; ``write`` does it lazily)."""
+                    schema: Mapping[str, Any] | None = None, *, sealed: bool = False) -> None:
+        """Register a topic ahead of its first message (optional; ``write`` does it lazily,
+        sealed when that first write is durable)."""
         with self._lock:
             self._check_usable()
             if topic in self._channels:
@@ -406,7 +538,7 @@ class SegmentWriter:
                 return
             name, data = self._resolve_schema(topic, schema_name, schema)
             self._check_space(len(data) + 2 * len(topic) + 256)
-            self._register(topic, name, data)
+            self._register(topic, name, data, sealed)
 
     def flush(self) -> None:
         """Hand everything buffered to the OS (survives a process crash, not a power cut)."""
@@ -469,14 +601,25 @@ class SegmentWriter:
                 raise ValueError(f"no JSON-Schema given for {schema_name!r} (topic {topic!r})")
         return schema_name, json.dumps(schema, separators=(",", ":")).encode()
 
-    def _register(self, topic: str, schema_name: str, schema_bytes: bytes) -> int:
+    def _seal(self, digest_of: Any, *fields: Any) -> None:
+        """Add the seal record of the record about to be added (``digest_of(prev, seq, *fields)``
+        is its hash) and advance the chain."""
+        seq = self._seal_seq + 1
+        digest = digest_of(self._seal_hash, seq, *fields)
+        self._writer.add_metadata(SEAL_RECORD, {"seq": str(seq), "prev": self._seal_hash.hex(),
+                                                "hash": digest.hex()})
+        self._sink.hold_with_next()
+        self._seal_seq, self._seal_hash = seq, digest
+
+    def _register(self, topic: str, schema_name: str, schema_bytes: bytes, sealed: bool) -> int:
         key = (schema_name, schema_bytes)
         schema_id = self._schemas.get(key)
         if schema_id is None:
             schema_id = self._writer.register_schema(schema_name, SCHEMA_ENCODING, schema_bytes)
             self._schemas[key] = schema_id
-        channel_id = self._writer.register_channel(topic, MESSAGE_ENCODING, schema_id)
-        self._channels[topic] = (channel_id, schema_name)
+        channel_id = self._writer.register_channel(
+            topic, MESSAGE_ENCODING, schema_id, {SEAL_CHANNEL_KEY: SEAL_SCHEME} if sealed else {})
+        self._channels[topic] = (channel_id, schema_name, sealed)
         return channel_id
 
     def _check_space(self, incoming: int) -> None:
@@ -504,15 +647,15 @@ class SegmentWriter:
         whole record and kill the writer. Then fsync if asked."""
         sink = self._sink
         if sink.pieces:
-            data = sink.pieces[0] if len(sink.pieces) == 1 else b"".join(sink.pieces)
-            view = memoryview(data)
-            done = 0
+            done = 0          # one os.write per record piece: a cut splits at most one record
             try:
-                while done < len(data):
-                    done += os.write(self._fd, view[done:])
+                for piece in sink.pieces:
+                    view, start = memoryview(piece), done
+                    while done - start < len(piece):
+                        done += os.write(self._fd, view[done - start:])
             except OSError as e:
                 self._fail_write(e, done)
-            sink.offset += len(data)
+            sink.offset += done
             sink.clear()
             self._pending_since = None
         if fsync:
@@ -525,12 +668,14 @@ class SegmentWriter:
 
     def _fail_write(self, err: OSError, written: int) -> None:
         sink = self._sink
-        keep, kept_messages, end = 0, 0, 0
-        for piece, n in zip(sink.pieces, sink.piece_messages):
+        keep, kept_messages, end, messages = 0, 0, 0, 0
+        for piece, n, whole in zip(sink.pieces, sink.piece_messages, sink.piece_whole):
             end += len(piece)
+            messages += n
             if end > written:
                 break
-            keep, kept_messages = end, kept_messages + n
+            if whole:        # a seal is kept only with its message
+                keep, kept_messages = end, messages
         lost = sink.messages - kept_messages
         good_size = sink.offset + keep
         try:
@@ -572,23 +717,19 @@ class SegmentWriter:
 # reading
 
 
-class _CountingReader:
-    """A plain read() wrapper that counts consumed bytes, so record boundaries are known
-    (mcap's StreamReader reads each record exactly, without read-ahead of its own)."""
+@dataclass
+class _Entry:
+    """A Message or Metadata record in file order, with the seal record that preceded it."""
 
-    def __init__(self, f: IO[bytes]) -> None:
-        self._f = f
-        self.count = 0
-
-    def read(self, n: int = -1) -> bytes:
-        data = self._f.read(n)
-        self.count += len(data)
-        return data
+    record: Message | Metadata
+    offset: int
+    decoded: Any = None                 # a Message's JSON object (None: not JSON-encoded)
+    seal: dict[str, str] | None = None
 
 
 @dataclass
 class _Scan:
-    """Raw records read from a segment, in file order (internal to reading and recovery)."""
+    """Records read from a segment, in file order (internal to reading and recovery)."""
 
     complete: bool
     file_size: int
@@ -596,140 +737,375 @@ class _Scan:
     header: Header | None = None
     schemas: dict[int, Schema] = field(default_factory=dict)
     channels: dict[int, Channel] = field(default_factory=dict)
-    messages: list[tuple[Message, Any]] = field(default_factory=list)
-    metadata: list[Metadata] = field(default_factory=list)
+    entries: list[_Entry] = field(default_factory=list)
+    damaged: list[DamagedRecord] = field(default_factory=list)
     error: str | None = None
+    sealed: bool = False
+    earlier: int = 0          # damaged[:earlier] were found by an earlier recovery
+
+    @property
+    def messages(self) -> list[_Entry]:
+        return [e for e in self.entries if isinstance(e.record, Message)]
+
+    @property
+    def metadata(self) -> list[Metadata]:
+        return [e.record for e in self.entries if isinstance(e.record, Metadata)]
 
 
-def _decode(channel: Channel, message: Message) -> Any:
-    """Decoded JSON object, or raise ValueError for a garbled payload."""
-    if channel.message_encoding != MESSAGE_ENCODING:
-        return None
-    return decode_object(message.data)
+_PARSERS = {Opcode.HEADER: Header.read, Opcode.SCHEMA: Schema.read, Opcode.CHANNEL: Channel.read,
+            Opcode.METADATA: Metadata.read, Opcode.CHUNK: Chunk.read, Opcode.DATA_END: DataEnd.read,
+            Opcode.MESSAGE_INDEX: MessageIndex.read, Opcode.STATISTICS: Statistics.read,
+            Opcode.CHUNK_INDEX: ChunkIndex.read, Opcode.METADATA_INDEX: MetadataIndex.read,
+            Opcode.ATTACHMENT_INDEX: AttachmentIndex.read, Opcode.SUMMARY_OFFSET: SummaryOffset.read,
+            Opcode.FOOTER: Footer.read}
+# what a kincell segment (or a recovered one) holds before and after its DataEnd record
+_DATA_OPCODES = frozenset({Opcode.HEADER, Opcode.SCHEMA, Opcode.CHANNEL, Opcode.MESSAGE, Opcode.METADATA,
+                           Opcode.CHUNK, Opcode.MESSAGE_INDEX, Opcode.DATA_END})
+_SUMMARY_OPCODES = frozenset({Opcode.SCHEMA, Opcode.CHANNEL, Opcode.STATISTICS, Opcode.CHUNK_INDEX,
+                              Opcode.METADATA_INDEX, Opcode.ATTACHMENT_INDEX, Opcode.SUMMARY_OFFSET,
+                              Opcode.FOOTER})
+_MESSAGE_HEAD = 2 + 4 + 8 + 8          # channel id, sequence, log and publish time
+_FIXED_LENGTHS = {Opcode.DATA_END: 4, Opcode.FOOTER: 20}
+_WHAT_RE = {name: re.compile(rb'"%s":\s*("?)([A-Za-z_0-9]+)\1' % name.encode())
+            for name in ("kind", "pose", "smr")}
 
 
-def _has_footer(path: Path, size: int) -> bool:
-    """Cheap check that the file ends with a footer record and the closing magic
-    (make_reader itself does not look at the trailing magic)."""
-    if size < 2 * len(MCAP_MAGIC) + FOOTER_RECORD_SIZE:
-        return False
-    with open(path, "rb") as f:
-        f.seek(size - len(MCAP_MAGIC) - FOOTER_RECORD_SIZE)
-        tail = f.read()
-    return tail[0] == FOOTER_OPCODE and tail[-len(MCAP_MAGIC):] == MCAP_MAGIC
-
-
-def _scan_complete(path: Path, size: int) -> _Scan | None:
-    """Read a cleanly closed segment with make_reader; None if it is not one."""
-    if not _has_footer(path, size):
-        return None
+def _parse(opcode: int, content: bytes) -> Any:
+    """The record of ``opcode`` in ``content``; ValueError unless it parses and uses every byte
+    (our writer never pads a record, so leftover bytes are damage)."""
+    expected = _FIXED_LENGTHS.get(opcode)
+    if expected is not None and len(content) != expected:
+        raise ValueError(f"a {Opcode(opcode).name} record is {expected} bytes, not {len(content)}")
+    stream = ReadDataStream(io.BytesIO(content))
     try:
-        with open(path, "rb") as f:
-            reader = make_reader(f, validate_crcs=True)
-            summary = reader.get_summary()
-            header = reader.get_header()
-            scan = _Scan(complete=True, file_size=size, readable_bytes=size, header=header)
-            for schema, channel, message in reader.iter_messages(log_time_order=False):
-                if schema is not None:
-                    scan.schemas[schema.id] = schema
-                scan.channels[channel.id] = channel
-                scan.messages.append((message, _decode(channel, message)))
-            scan.metadata.extend(reader.iter_metadata())
-    except (McapError, OSError, ValueError, KeyError, EOFError, IndexError, struct.error):
+        if opcode == Opcode.MESSAGE:
+            if len(content) < _MESSAGE_HEAD:
+                raise ValueError("too short for a message")
+            record = Message.read(stream, len(content))
+        else:
+            record = _PARSERS[opcode](stream)
+    except (McapError, struct.error, UnicodeDecodeError, KeyError, OverflowError, MemoryError) as e:
+        raise ValueError(f"does not parse ({type(e).__name__})") from None
+    if stream.count != len(content):
+        raise ValueError(f"{len(content) - stream.count} bytes left over after the record")
+    return record
+
+
+def _what(raw: bytes, decoded: Any) -> dict[str, Any]:
+    """kind / pose / smr of a damaged message, from its JSON if it still decodes, else from its bytes."""
+    out: dict[str, Any] = {}
+    for name, pattern in _WHAT_RE.items():
+        value = decoded.get(name) if isinstance(decoded, dict) else None
+        if value is None and (m := pattern.search(raw)):
+            value = m.group(2).decode("ascii")
+        if value is not None:
+            out[name] = str(value) if name == "kind" else _int_or_none(value)
+    return {k: v for k, v in out.items() if v is not None}
+
+
+def _int_or_none(value: Any) -> int | None:
+    try:
+        return int(value)
+    except (TypeError, ValueError):
         return None
-    if summary is not None:
-        scan.schemas.update(summary.schemas)
-        scan.channels.update(summary.channels)
-        stats = summary.statistics
-        if stats is not None:
-            counts: dict[int, int] = {}
-            for message, _ in scan.messages:
-                counts[message.channel_id] = counts.get(message.channel_id, 0) + 1
-            if stats.message_count != len(scan.messages) or any(
-                    stats.channel_message_counts.get(cid, 0) != n for cid, n in counts.items()):
-                return None  # footer fine, body not: treat as damaged
-    return scan
 
 
-def _scan_stream(path: Path, size: int) -> _Scan:
-    """Read a segment record by record up to the first record that is cut or garbled."""
-    scan = _Scan(complete=False, file_size=size, readable_bytes=0)
-    with open(path, "rb") as f:
-        head = f.read(len(MCAP_MAGIC))
-        if not MCAP_MAGIC.startswith(head):
-            raise SegmentFormatError(f"{path}: not an MCAP file (bad magic)")
-        if len(head) < len(MCAP_MAGIC):
+class _Walker:
+    """Reads an MCAP file record by record with its own framing, so every byte is accounted for:
+    a record that does not parse, an unknown opcode, a record out of place or a message on an
+    unknown channel is reported as damaged and skipped (mcap's readers skip unknown opcodes
+    silently, which would make a changed record vanish); only broken framing (a length running
+    past the end of the file) stops the reading, as a cut."""
+
+    def __init__(self, path: Path, data: bytes) -> None:
+        self.path, self.data = path, data
+        self.scan = _Scan(complete=False, file_size=len(data), readable_bytes=0)
+        self.pending_seal: tuple[dict[str, str], int] | None = None
+        self.crc_ok = True
+        self.footer_ok = False
+
+    def damage(self, offset: int, problem: str, *, message: Message | None = None, raw: bytes = b"",
+               decoded: Any = None, seq: int | None = None, durable: bool | None = None) -> None:
+        """Record a damaged record, with whatever it still tells (and its pending seal's seq)."""
+        topic = None
+        if message is not None:
+            channel = self.scan.channels.get(message.channel_id)
+            topic = channel.topic if channel else None
+            raw = raw or message.data
+            if durable is None and channel is not None:
+                durable = SEAL_CHANNEL_KEY in channel.metadata
+        if self.pending_seal is not None:
+            seal, _ = self.pending_seal
+            seq = seq if seq is not None else _int_or_none(seal.get("seq"))
+            durable = True
+            self.pending_seal = None
+        self.scan.damaged.append(DamagedRecord(
+            segment=self.path.name, offset=offset, problem=problem, seq=seq, topic=topic,
+            durable=True if durable is None else durable, **_what(raw, decoded)))
+
+    def run(self) -> _Scan:
+        data, scan = self.data, self.scan
+        if not data.startswith(MCAP_MAGIC):
+            if not MCAP_MAGIC.startswith(data):
+                raise SegmentFormatError(f"{self.path}: not an MCAP file (bad magic)")
             scan.error = "file ends inside the magic"
             return scan
-        scan.readable_bytes = len(MCAP_MAGIC)
-        f.seek(0)
-        counter = _CountingReader(f)
-        reader = StreamReader(counter, validate_crcs=True, record_size_limit=max(size, 1))
-        records: Iterator[Any] = iter(reader.records)
-        data_ended = False
-        while True:
+        pos = scan.readable_bytes = len(MCAP_MAGIC)
+        size = len(data)
+        data_end: int | None = None
+        while pos < size:
+            if size - pos < 9:
+                scan.error = f"cut inside the record at offset {pos}"
+                break
+            opcode, length = struct.unpack_from("<BQ", data, pos)
+            end = pos + 9 + length
+            if end > size:
+                scan.error = (f"record at offset {pos} (opcode 0x{opcode:02x}, {length} bytes) runs "
+                              f"{end - size} bytes past the end of the file")
+                break
+            content = data[pos + 9:end]
+            allowed = _DATA_OPCODES if data_end is None else _SUMMARY_OPCODES
             try:
-                record = next(records)
-            except StopIteration:
-                break
-            except Exception as e:  # noqa: BLE001 - any parse failure is the cut
-                scan.error = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-                break
-            end = counter.count
-            if isinstance(record, Header):
-                scan.header = record
-            elif isinstance(record, Schema):
-                scan.schemas[record.id] = record
-            elif isinstance(record, Channel):
-                if record.schema_id != 0 and record.schema_id not in scan.schemas:
-                    scan.error = f"channel {record.id} refers to unknown schema {record.schema_id}"
+                if opcode not in allowed:
+                    raise ValueError(f"unexpected record (opcode 0x{opcode:02x})"
+                                     + ("" if data_end is None else " after the data section"))
+                record = _parse(opcode, content)
+            except ValueError as e:
+                self._damaged_raw(pos, opcode, content, str(e))
+            else:
+                if isinstance(record, Footer):
+                    self._footer(record, pos, end)
+                    scan.readable_bytes = size if self.footer_ok else end
                     break
-                scan.channels[record.id] = record
-            elif isinstance(record, Message) and not data_ended:
-                channel = scan.channels.get(record.channel_id)
-                if channel is None:
-                    scan.error = f"message on unknown channel {record.channel_id}"
-                    break
+                if isinstance(record, DataEnd):
+                    data_end = pos
+                    if record.data_section_crc and zlib.crc32(data[:pos]) != record.data_section_crc:
+                        self.crc_ok = False
+                        scan.error = "data section CRC does not match"
+                self._record(record, pos)
+            pos = scan.readable_bytes = end
+        self.footer_ok = self.footer_ok and data_end is not None
+        return scan
+
+    def _footer(self, footer: Footer, pos: int, end: int) -> None:
+        data, scan = self.data, self.scan
+        if footer.summary_crc:
+            start = footer.summary_start or pos
+            if zlib.crc32(data[start:pos + 25]) != footer.summary_crc:
+                self.crc_ok = False
+                scan.error = "summary CRC does not match"
+        tail = data[end:]
+        if tail == MCAP_MAGIC:
+            self.footer_ok = True
+        elif MCAP_MAGIC.startswith(tail):
+            scan.error = "file ends inside the closing magic"
+        else:
+            scan.error = f"{len(tail)} bytes after the footer are not the closing magic"
+
+    def _record(self, record: Any, pos: int) -> None:
+        scan = self.scan
+        if isinstance(record, Metadata) and record.name == SEAL_RECORD:
+            if self.pending_seal is not None:
+                self.damage(self.pending_seal[1], "a seal is not followed by its record")
+            self.pending_seal = (dict(record.metadata), pos)
+            scan.sealed = True
+            return
+        if isinstance(record, Message):
+            self._message(record, pos)
+        elif isinstance(record, Metadata):
+            self._entry(_Entry(record, pos))
+        elif self.pending_seal is not None and not isinstance(record, (Schema, Channel)):
+            self.damage(self.pending_seal[1], f"a seal is followed by a {type(record).__name__} record")
+        if isinstance(record, Header):
+            scan.header = record
+        elif isinstance(record, Schema):
+            scan.schemas[record.id] = record
+        elif isinstance(record, Channel):
+            scan.channels[record.id] = record
+            scan.sealed = scan.sealed or SEAL_CHANNEL_KEY in record.metadata
+        elif isinstance(record, Chunk):      # a recovered segment of an older version
+            try:
+                inner = breakup_chunk(record, validate_crc=True)
+            except Exception as e:  # noqa: BLE001 - any failure damages the whole chunk
+                self.damage(pos, f"chunk does not read back ({type(e).__name__})")
+                return
+            for r in inner:
+                if isinstance(r, Message):
+                    self._message(r, pos)
+                elif isinstance(r, (Schema, Channel)):
+                    self._record(r, pos)
+
+    def _message(self, message: Message, pos: int) -> None:
+        channel = self.scan.channels.get(message.channel_id)
+        if channel is None:
+            self.damage(pos, f"message on unknown channel {message.channel_id}", message=message)
+            return
+        decoded = None
+        if channel.message_encoding == MESSAGE_ENCODING:
+            try:
+                decoded = decode_object(message.data)
+            except ValueError as e:
+                self.damage(pos, f"payload is not a JSON object ({type(e).__name__})", message=message)
+                return
+        self._entry(_Entry(message, pos, decoded))
+
+    def _entry(self, entry: _Entry) -> None:
+        if self.pending_seal is not None:
+            entry.seal = self.pending_seal[0]
+            self.pending_seal = None
+        self.scan.entries.append(entry)
+
+    def _damaged_raw(self, pos: int, opcode: int, content: bytes, problem: str) -> None:
+        """A record that does not parse: say what it was if it still reads as a message."""
+        message = decoded = None
+        if len(content) >= _MESSAGE_HEAD:
+            message = Message.read(ReadDataStream(io.BytesIO(content)), len(content))
+            try:
+                decoded = decode_object(message.data)
+            except ValueError:
+                decoded = None
+            if message.channel_id not in self.scan.channels:
+                message = None
+        durable = None
+        if message is not None and self.pending_seal is None and not (
+                SEAL_CHANNEL_KEY in self.scan.channels[message.channel_id].metadata):
+            durable = False            # a non-durable message (its channel is not sealed)
+        self.damage(pos, f"record does not read: {problem}", message=message, raw=content,
+                    decoded=decoded, durable=durable)
+
+
+def _recovered_damage(scan: _Scan) -> tuple[list[DamagedRecord], set[int]]:
+    """The damaged records and the seq numbers an earlier recovery dropped (its
+    kincell.recovery records)."""
+    found: dict[tuple, DamagedRecord] = {}
+    dropped: set[int] = set()
+    for md in scan.metadata:
+        if md.name != RECOVERY_RECORD:
+            continue
+        dropped.update(int(x) for x in md.metadata.get("dropped_seqs", "").split() if x.isdigit())
+        if not md.metadata.get("damaged"):
+            continue
+        try:
+            items = json.loads(md.metadata["damaged"])
+        except ValueError:
+            continue
+        for item in items if isinstance(items, list) else ():
+            if isinstance(item, dict):
                 try:
-                    decoded = _decode(channel, record)
-                except ValueError as e:
-                    scan.error = f"garbled message at offset {scan.readable_bytes}: {e}"
-                    break
-                scan.messages.append((record, decoded))
-            elif isinstance(record, Metadata) and not data_ended:
-                scan.metadata.append(record)
-            elif isinstance(record, DataEnd):
-                data_ended = True
-            scan.readable_bytes = end
-    return scan
+                    d = DamagedRecord.from_dict(item)
+                except TypeError:
+                    continue
+                found[(d.segment, d.offset, d.problem)] = d
+    return list(found.values()), dropped
+
+
+def _verify(scan: _Scan, name: str) -> None:
+    """Check every sealed record against its seal and the hash chain (the stored H_{n-1}, so one
+    damaged record does not condemn the next) and keep only what passes; the rest becomes
+    DamagedRecords. A record on a sealed channel without a seal fails; a gap in seq numbers
+    (records gone) is reported at the record after it; seqs an earlier recovery dropped are known."""
+    earlier, dropped = _recovered_damage(scan)
+    reported = dropped | {d.seq for d in scan.damaged + earlier if d.seq is not None}
+    expected, last_hash = 1, SEAL_GENESIS
+    kept: list[_Entry] = []
+    for entry in scan.entries:
+        record = entry.record
+        is_message = isinstance(record, Message)
+        channel = scan.channels.get(record.channel_id) if is_message else None
+        message = record if is_message else None
+        decoded = entry.decoded
+
+        def fail(problem: str, seq: int | None = None) -> None:
+            scan.damaged.append(DamagedRecord(
+                segment=name, offset=entry.offset, problem=problem, seq=seq,
+                topic=channel.topic if channel else (None if is_message else f"metadata {record.name}"),
+                **(_what(message.data, decoded) if message is not None else {})))
+            if seq is not None:
+                reported.add(seq)
+
+        if entry.seal is None:
+            if channel is not None and SEAL_CHANNEL_KEY in channel.metadata:
+                fail("no seal precedes it (its seal or the record itself was changed)")
+            else:
+                kept.append(entry)           # an unsealed channel's record, or an unsealed segment
+            continue
+        try:
+            seq = int(entry.seal["seq"])
+            prev, stored = bytes.fromhex(entry.seal["prev"]), bytes.fromhex(entry.seal["hash"])
+            if len(prev) != 32 or len(stored) != 32 or seq < 1:
+                raise ValueError
+        except (KeyError, ValueError):
+            fail("its seal is garbled", _int_or_none(entry.seal.get("seq")))
+            continue
+        if message is not None:
+            topic = channel.topic if channel else ""
+            digest = seal_digest(prev, seq, topic, message.log_time, message.publish_time,
+                                 message.sequence, message.data)
+        else:
+            digest = metadata_digest(prev, seq, record.name, record.metadata)
+        if digest != stored:
+            fail("its content does not match its seal", seq)
+            continue
+        if seq < expected:
+            fail(f"out of order: seq {seq} after seq {expected - 1}", seq)
+            continue
+        if seq > expected:
+            missing = [s for s in range(expected, seq) if s not in reported]
+            if missing:
+                span = f"{missing[0]}" if len(missing) == 1 else f"{missing[0]}..{missing[-1]}"
+                scan.damaged.append(DamagedRecord(
+                    segment=name, offset=entry.offset, seq=missing[0],
+                    problem=f"{len(missing)} sealed record(s) missing before this one (seq {span})"))
+                reported.update(missing)
+        elif prev != last_hash:
+            fail("does not follow the record before it in the hash chain", seq)
+            continue
+        kept.append(entry)
+        expected, last_hash = seq + 1, stored
+    scan.entries = kept
+    scan.damaged = earlier + scan.damaged
+    scan.earlier = len(earlier)
 
 
 def _scan(path: Path) -> _Scan:
-    size = path.stat().st_size
-    return _scan_complete(path, size) or _scan_stream(path, size)
+    """Walk and verify ``path``: the records that pass, the damage, and whether it is complete."""
+    data = path.read_bytes()
+    walker = _Walker(path, data)
+    scan = walker.run()
+    _verify(scan, path.name)
+    fresh = scan.damaged[scan.earlier:]
+    scan.complete = walker.footer_ok and walker.crc_ok and not fresh
+    if scan.complete:
+        scan.error = None
+    elif scan.error is None and fresh:
+        scan.error = f"{len(fresh)} damaged record(s), the first at offset {fresh[0].offset}"
+    return scan
 
 
 def read_segment(path: str | Path) -> SegmentContents:
-    """Every message of a segment in file order, whether it was closed cleanly or cut by a
-    crash (then: everything up to the last whole record before the cut)."""
+    """Every message of a segment that passes its integrity check, in file order, whether the
+    segment was closed cleanly or cut by a crash (then: up to the last whole record before the
+    cut), and every damaged record, located."""
     path = Path(path)
     scan = _scan(path)
     messages = []
-    for message, decoded in scan.messages:
+    for entry in scan.messages:
+        message = entry.record
         channel = scan.channels[message.channel_id]
-        if decoded is None:
+        if entry.decoded is None:
             raise SegmentFormatError(f"{path}: channel {channel.topic!r} uses encoding "
                                      f"{channel.message_encoding!r}; kincell segments are JSON")
         schema = scan.schemas.get(channel.schema_id)
         messages.append(SegmentMessage(
-            topic=channel.topic, schema_name=schema.name if schema else "", message=decoded,
+            topic=channel.topic, schema_name=schema.name if schema else "", message=entry.decoded,
             log_time_ns=message.log_time, publish_time_ns=message.publish_time,
             sequence=message.sequence))
     return SegmentContents(
         path=path, complete=scan.complete, messages=tuple(messages),
-        metadata=tuple((m.name, dict(m.metadata)) for m in scan.metadata),
+        metadata=tuple((m.name, dict(m.metadata)) for m in scan.metadata if m.name != RECOVERY_RECORD),
         file_size=scan.file_size, readable_bytes=scan.readable_bytes,
-        trailing_bytes=scan.file_size - scan.readable_bytes, error=scan.error)
+        trailing_bytes=scan.file_size - scan.readable_bytes, error=scan.error,
+        damaged=tuple(scan.damaged), sealed=scan.sealed)
 
 
 # --------------------------------------------------------------------------------------------
@@ -737,9 +1113,12 @@ def read_segment(path: str | Path) -> SegmentContents:
 
 
 def _write_recovered(scan: _Scan, out: IO[bytes], source: Path) -> None:
-    """Write the scanned records as a complete, chunked and indexed MCAP."""
-    writer = Writer(out, chunk_size=RECOVERY_CHUNK_SIZE, compression=CompressionType.ZSTD,
-                    index_types=IndexType.ALL, use_chunking=True, enable_data_crcs=True)
+    """Write the verified records as a complete MCAP, unchunked like a segment, each sealed
+    record with its original seal (so the copy verifies the same way), plus a
+    ``kincell.recovery`` record listing what was dropped."""
+    kept = [int(e.seal["seq"]) for e in scan.entries if e.seal is not None]
+    writer = Writer(out, use_chunking=False, index_types=IndexType.ALL,
+                    compression=CompressionType.NONE, enable_data_crcs=True)
     writer.start(profile=scan.header.profile if scan.header else "",
                  library=f"{WRITER_LIBRARY} (recovered)")
     schema_ids = {sid: writer.register_schema(s.name, s.encoding, s.data)
@@ -747,17 +1126,25 @@ def _write_recovered(scan: _Scan, out: IO[bytes], source: Path) -> None:
     channel_ids = {cid: writer.register_channel(c.topic, c.message_encoding,
                                                 schema_ids.get(c.schema_id, 0), dict(c.metadata))
                    for cid, c in sorted(scan.channels.items())}
-    for message, _ in scan.messages:
-        writer.add_message(channel_id=channel_ids[message.channel_id], log_time=message.log_time,
-                           data=message.data, publish_time=message.publish_time,
-                           sequence=message.sequence)
-    for md in scan.metadata:
-        writer.add_metadata(md.name, dict(md.metadata))
-    writer.add_metadata("kincell.recovery", {
+    for entry in scan.entries:
+        record = entry.record
+        if isinstance(record, Metadata) and record.name == RECOVERY_RECORD:
+            continue                       # folded into this recovery's record below
+        if entry.seal is not None:
+            writer.add_metadata(SEAL_RECORD, dict(entry.seal))
+        if isinstance(record, Message):
+            writer.add_message(channel_id=channel_ids[record.channel_id], log_time=record.log_time,
+                               data=record.data, publish_time=record.publish_time,
+                               sequence=record.sequence)
+        else:
+            writer.add_metadata(record.name, dict(record.metadata))
+    writer.add_metadata(RECOVERY_RECORD, {
         "source": source.name, "original_size": str(scan.file_size),
         "readable_bytes": str(scan.readable_bytes),
         "dropped_bytes": str(scan.file_size - scan.readable_bytes),
         "messages": str(len(scan.messages)), "reason": scan.error or "",
+        "damaged": json.dumps([d.to_dict() for d in scan.damaged], separators=(",", ":")),
+        "dropped_seqs": " ".join(map(str, sorted(set(range(1, max(kept, default=0) + 1)) - set(kept)))),
         "recovered_at_ns": str(time.time_ns())})
     writer.finish()
 
@@ -801,7 +1188,8 @@ def _check_not_live(path: Path) -> None:
 
 
 def recover_segment(path: str | Path) -> RecoveryReport:
-    """Rewrite a cut segment as a complete, indexed MCAP holding every readable message.
+    """Rewrite a cut or damaged segment as a complete, indexed MCAP holding every message that
+    passes the integrity check (damaged ones are dropped and listed in its kincell.recovery record).
     The damaged original is kept as ``NNNN.mcap.damaged``; a complete file is left alone;
     a segment still open in a live writer is refused (SegmentInUseError)."""
     path = Path(path)
@@ -818,8 +1206,8 @@ def recover_segment(path: str | Path) -> RecoveryReport:
             _write_recovered(scan, out, path)
             out.flush()
             os.fsync(out.fileno())
-        check = _scan_complete(tmp, tmp.stat().st_size)
-        if check is None or len(check.messages) != len(scan.messages):
+        check = _scan(tmp)
+        if not check.complete or len(check.messages) != len(scan.messages):
             raise McapError(f"recovered copy of {path} does not read back")
         damaged = _keep_damaged(path)
         os.replace(tmp, path)
@@ -829,11 +1217,11 @@ def recover_segment(path: str | Path) -> RecoveryReport:
     _fsync_dir(path.parent)
     return RecoveryReport(path=path, action="recovered", messages=len(scan.messages),
                           dropped_bytes=scan.file_size - scan.readable_bytes,
-                          damaged_path=damaged, error=scan.error)
+                          damaged_path=damaged, error=scan.error, damaged=tuple(scan.damaged))
 
 
 __all__ = [
-    "LogWriteError", "RecoveryReport", "SegmentContents", "SegmentFormatError", "SegmentInUseError",
+    "DamagedRecord", "LogWriteError", "RecoveryReport", "SegmentContents", "SegmentFormatError", "SegmentInUseError",
     "SegmentMessage", "SegmentWriter", "list_segments", "next_segment_path", "read_segment",
-    "recover_segment",
+    "recover_segment", "default_reserve",
 ]
