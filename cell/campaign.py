@@ -173,14 +173,29 @@ class CampaignStore:
         path = self.directory / "campaign.yaml"
         return (yaml.safe_load(path.read_text(encoding="utf-8")) or {}) if path.exists() else {}
 
-    def write_info(self, cell: str, state: str, **extra: object) -> None:
-        """Update campaign.yaml (what a person reads; keys written before are kept)."""
+    def write_info(self, cell: str, state: str, **extra: object) -> bool:
+        """Update campaign.yaml (what a person reads; keys written before are kept).
+
+        Best effort once the file exists: it is informational (resume reads the segments), and
+        the pause that a full disk causes must not fail for want of room to say so. A failed
+        update keeps the previous file whole (atomic write), is logged, and returns False. The
+        first write, when the campaign is created, must succeed: it holds the plan fingerprint
+        until the first segment does."""
+        path = self.directory / "campaign.yaml"
         segments = [p.name for p in list_segments(self.log_dir)] if self.log_dir.exists() else []
         info = {**self.info(), "id": self.id, "cell": cell, "state": state, "segments": segments,
                 "updated": dt.datetime.now().isoformat(timespec="seconds"), **extra}
-        write_text_atomic(self.directory / "campaign.yaml",
-                          "# informational; the MCAP segments in log/ are the record\n"
-                          + yaml.safe_dump(info, sort_keys=False))
+        text = "# informational; the MCAP segments in log/ are the record\n" + yaml.safe_dump(info, sort_keys=False)
+        if not path.exists():
+            write_text_atomic(path, text)
+            return True
+        try:
+            write_text_atomic(path, text)
+        except OSError as err:
+            log.error("cannot update %s to state %r (%s); it keeps the previous state, the "
+                      "segments in log/ are the record", path, state, err.strerror or err)
+            return False
+        return True
 
     def record(self, plan: Plan | None = None) -> CampaignRecord:
         """What the segments hold (``plan``: the campaign's, if already loaded)."""

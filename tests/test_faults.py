@@ -92,6 +92,93 @@ def test_disk_full_pauses_cleanly_and_resume_finishes(tmp_path: Path) -> None:
     assert (campaign / "measurements.csv").read_bytes() == (reference / "measurements.csv").read_bytes()
 
 
+@pytest.fixture
+def small_fs(tmp_path: Path):
+    """Mount a tmpfs of a given size (``small_fs("1m")``): a real small, fillable file system.
+    Needs root and mount(8); skipped otherwise (the RLIMIT_FSIZE test above still runs)."""
+    import os
+    import shutil
+    mounted: list[Path] = []
+
+    def mount(size: str) -> Path:
+        if os.geteuid() != 0 or shutil.which("mount") is None:
+            pytest.skip("mounting a small tmpfs needs root and mount(8)")
+        point = tmp_path / f"fs-{size}"
+        point.mkdir()
+        out = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(point)],
+                             capture_output=True, text=True)
+        if out.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here: {out.stderr.strip()}")
+        mounted.append(point)
+        return point
+
+    yield mount
+    for point in mounted:
+        subprocess.run(["umount", "-l", str(point)], capture_output=True)
+
+
+def test_the_free_space_reserve_scales_with_the_disk(tmp_path: Path, small_fs) -> None:
+    """1 % of the file system between 256 KiB and 64 MiB: a quick campaign runs on a 1 MiB disk
+    (the fixed 4 MiB reserve refused its first reading)."""
+    import os
+    from cell.record.segments import RESERVE_CEILING, RESERVE_FLOOR, default_reserve
+    disk = small_fs("1m")
+    fd = os.open(disk, os.O_RDONLY)
+    try:
+        assert default_reserve(fd) == RESERVE_FLOOR
+    finally:
+        os.close(fd)
+    fd = os.open(tmp_path, os.O_RDONLY)
+    try:
+        st = os.fstatvfs(fd)
+        assert default_reserve(fd) == max(RESERVE_FLOOR, min(st.f_blocks * st.f_frsize // 100, RESERVE_CEILING))
+    finally:
+        os.close(fd)
+    run = cell("run", str(QUICK), "--campaign", str(disk / "campaign"), "--no-solve")
+    assert run.returncode == 0, run.stderr
+    assert len(readings(disk / "campaign")) == 90
+
+
+def test_a_full_disk_pauses_and_the_pause_itself_never_fails(tmp_path: Path, small_fs) -> None:
+    """The disk fills up completely mid-campaign (another writer takes every byte, the reserve
+    too): the run still returns paused, campaign.yaml keeps its previous content whole, and once
+    there is room again resume finishes with the undisturbed run's measurements."""
+    reference = tmp_path / "reference"
+    assert cell("run", str(QUICK), "--campaign", str(reference), "--no-solve").returncode == 0
+    disk = small_fs("2m")
+    filler = disk / "filler"
+    config = load_config(None)
+    store = start_campaign(QUICK, disk / "campaign", config)
+
+    def fill_the_disk(progress) -> None:
+        if progress.done == 10 and not filler.exists():
+            with open(filler, "wb", buffering=0) as f:
+                try:
+                    while True:
+                        f.write(b"\0" * 4096)
+                except OSError:
+                    pass
+                try:                       # and the last partial block
+                    while True:
+                        f.write(b"\0")
+                except OSError:
+                    pass
+
+    from cell.runner import RunHooks, resume_store
+    result = run_campaign(store, config, RunOptions(solve=False), resumed=False,
+                          hooks=RunHooks(on_progress=fill_the_disk))
+    assert result.state == "paused" and "recorder_error" in result.detail, result.detail
+    info = yaml.safe_load((disk / "campaign" / "campaign.yaml").read_text())
+    assert info["state"] in ("running", "paused")           # whole, never half-written
+    partial = store.record()
+    assert 0 < len(partial.readings) < 90
+    filler.unlink()
+    resumed = run_campaign(resume_store(disk / "campaign"), config, RunOptions(solve=False), resumed=True)
+    assert resumed.state == "finished", resumed.detail
+    assert yaml.safe_load((disk / "campaign" / "campaign.yaml").read_text())["state"] == "finished"
+    assert (disk / "campaign" / "measurements.csv").read_bytes() == (reference / "measurements.csv").read_bytes()
+
+
 @pytest.mark.slow
 def test_daemon_sigkill_matrix_loses_nothing(tmp_path: Path) -> None:
     """The daemon SIGKILLed at >= 20 random instants — moving, measuring, writing a segment,
