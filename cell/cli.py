@@ -293,6 +293,8 @@ def _campaign(args: argparse.Namespace, console: Console, resumed: bool) -> int:
     if args.dwell is not None and args.dwell < 0:
         raise InputError(None, f"--dwell {args.dwell}: must be >= 0")
     store = resume_store(args.dir) if resumed else start_campaign(args.plan, args.campaign, config)
+    if resumed:
+        _print_damaged(console, store.record())
     options = RunOptions(dwell_s=args.dwell, time_scale=args.time_scale, seed=args.seed, solve=not args.no_solve)
     sequencers = []
 
@@ -335,6 +337,19 @@ def cmd_run(args: argparse.Namespace, console: Console) -> int:
     return _campaign(args, console, resumed=False)
 
 
+def _print_damaged(console: Console, record) -> None:
+    """What resume measures again because its record failed the integrity check, one line each
+    (on stderr with the rest of the run's messages)."""
+    if record.damaged:
+        console.print(f"[yellow]{len(record.damaged)} damaged record(s)[/yellow] left out of the record; "
+                      "measured again:", soft_wrap=True)
+        for d in record.damaged:
+            console.print(f"  {escape(d.describe())}", soft_wrap=True)
+    for name in record.unverified_segments:
+        console.print(f"[yellow]{name}[/yellow] has no seals (written before record integrity): read unverified",
+                      soft_wrap=True)
+
+
 def cmd_resume(args: argparse.Namespace, console: Console) -> int:
     return _campaign(args, console, resumed=True)
 
@@ -369,8 +384,11 @@ def cmd_mcap(args: argparse.Namespace, console: Console) -> int:
     if report.action == "none":
         console.print(f"{args.file}: complete, nothing to do ({report.messages} messages)", soft_wrap=True)
     else:
-        console.print(f"{args.file}: recovered {report.messages} messages, dropped {report.dropped_bytes} "
-                      f"trailing bytes; the original is kept as {report.damaged_path}", soft_wrap=True)
+        console.print(f"{args.file}: recovered {report.messages} verified messages, dropped {report.dropped_bytes} "
+                      f"trailing bytes and {len(report.damaged)} damaged record(s); the original is kept as "
+                      f"{report.damaged_path}", soft_wrap=True)
+        for d in report.damaged:
+            console.print(f"  {escape(d.describe())}", soft_wrap=True)
     return 0
 
 

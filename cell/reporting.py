@@ -14,7 +14,7 @@ import numpy as np
 
 from cell.record import messages as msg
 from cell.campaign import CampaignStore
-from cell.record.segments import list_segments, read_segment
+from cell.record.segments import DamagedRecord, list_segments, read_segment
 from cell.plan import Plan
 from solver.errors import InputError
 from solver.exports import load_calibration
@@ -73,7 +73,25 @@ def campaign_facts(store: CampaignStore, plan: Plan) -> CampaignFacts:
         skipped_smrs=dict(record.skipped_smrs), segments=list(record.segments),
         plan_ids=[int(p) for p in plan.ids], started_ns=first, ended_ns=last,
         recording_s=recording_ns / 1e9, tracker_s=float(sum(r.duration_s for r in readings)),
-        search_radius_mm=float(plan.spec.search.radius_mm), incidents=sorted(incidents), prediction=prediction)
+        search_radius_mm=float(plan.spec.search.radius_mm), incidents=sorted(incidents), prediction=prediction,
+        damaged=[(d.segment, d.offset, damaged_what(d), d.problem) for d in record.damaged],
+        unverified_segments=list(record.unverified_segments))
+
+
+def damaged_what(d: DamagedRecord) -> str:
+    """What a damaged record was, as far as its bytes still tell (its topic's last part, the
+    event kind, configuration and SMR)."""
+    parts = [d.topic.rsplit("/", 2)[-2] + "/" + d.topic.rsplit("/", 1)[-1] if d.topic and "/" in d.topic
+             else (d.topic or "record")]
+    if d.kind:
+        parts.append(d.kind)
+    if d.pose is not None:
+        parts.append(f"configuration {d.pose}")
+    if d.smr is not None:
+        parts.append(f"SMR {d.smr}")
+    if d.seq is not None:
+        parts.append(f"seq {d.seq}")
+    return " ".join(parts)
 
 
 def write_campaign_report(directory: Path) -> ReportFiles:

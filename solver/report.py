@@ -87,6 +87,10 @@ class CampaignFacts:
     search_radius_mm: float | None = None       # the plan's first search radius
     incidents: list[tuple[int, str, str]] = field(default_factory=list)   # (time ns, kind, detail)
     prediction: PredictionLog | None = None
+    # records that failed their integrity check, left out and measured again:
+    # (segment, byte offset, what it was, what failed)
+    damaged: list[tuple[str, int, str, str]] = field(default_factory=list)
+    unverified_segments: list[str] = field(default_factory=list)   # written before seals existed
 
 
 @dataclass(frozen=True)
@@ -513,7 +517,10 @@ def _facts_tables(f: CampaignFacts, data: Measurements, n_smrs: int) -> dict[str
         ["retries (failed attempts)", str(f.retries) + (" — " + ", ".join(f"{k}: {v}" for k, v in
                                                                           sorted(f.retry_reasons.items()))
                                                         if f.retry_reasons else "")],
+        ["damaged records (left out, measured again)", str(len(f.damaged))],
     ]
+    if f.unverified_segments:
+        rows.append(["segments without seals (read unverified)", ", ".join(f.unverified_segments)])
     return {
         "facts": _Table(["fact", "value"], rows, align="lw"),
         "skipped_poses": _Table(["configuration", "reason"], [[str(p), r] for p, r in sorted(f.skipped_poses.items())],
@@ -523,6 +530,9 @@ def _facts_tables(f: CampaignFacts, data: Measurements, n_smrs: int) -> dict[str
                                align="rrw") if f.skipped_smrs else None,
         "incidents": _Table(["time", "event", "detail"], [[_when(t), k, d] for t, k, d in f.incidents],
                             align="llw") if f.incidents else None,
+        "damaged": _Table(["segment", "offset", "record", "problem"],
+                          [[seg, str(off), what, problem] for seg, off, what, problem in f.damaged],
+                          align="lrlw") if f.damaged else None,
     }
 
 

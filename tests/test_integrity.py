@@ -273,3 +273,23 @@ def test_a_segment_without_seals_is_read_unverified(tmp_path: Path) -> None:
     from cell.campaign import read_record
     record = read_record(log, 3)
     assert record.unverified_segments == ["0001.mcap"] and (1, 1) in record.readings
+
+
+def test_cell_resume_and_the_report_list_a_damaged_reading(reference: Path, tmp_path: Path) -> None:
+    """One digit of a reading changed (1616.61 -> 1916.61 in the issue): `cell resume` says which
+    record it left out, measures it again, and the report lists it."""
+    campaign = tmp_path / "campaign"
+    shutil.copytree(reference, campaign, ignore=shutil.ignore_patterns("measurements.csv"))
+    segment = campaign / "log" / "0001.mcap"
+    data = segment.read_bytes()
+    at = data.index(b'"xyz_mm":[', len(data) // 2) + len(b'"xyz_mm":[') + 1
+    segment.write_bytes(change(random.Random(SEED), data, at))
+    [damaged] = CampaignStore(campaign).record().damaged
+    out = subprocess.run([sys.executable, "-m", "cell.cli", "resume", str(campaign)], cwd=REPO,
+                         capture_output=True, text=True, timeout=180)
+    assert out.returncode == 0, out.stderr
+    assert "1 damaged record(s)" in out.stderr and damaged.describe() in out.stderr, out.stderr
+    assert f"pose {damaged.pose} SMR {damaged.smr}" in damaged.describe()
+    assert measured(campaign) == measured(reference)
+    page = (campaign / "report" / "index.html").read_text()
+    assert "Damaged records" in page and f"configuration {damaged.pose} SMR {damaged.smr}" in page
