@@ -56,12 +56,16 @@ class CampaignRecord:
 def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
     """The record of the segments in ``log_dir`` for a robot with ``n_smrs`` SMRs."""
     record = CampaignRecord()
-    for path in list_segments(log_dir):
+    finished_in = damaged_in = -1            # the last segment with a finished event / damage
+    for index, path in enumerate(list_segments(log_dir)):
         contents = read_segment(path)
         record.segments.append(path.name)
         if not contents.complete:
             record.incomplete_segments.append(path.name)
-        record.damaged.extend(d for d in contents.damaged if d.durable)
+        damaged = [d for d in contents.damaged if d.durable]
+        if damaged:
+            record.damaged.extend(damaged)
+            damaged_in = index
         durable_topics = ("/" + msg.MEASUREMENT, "/" + msg.EVENT)
         if not contents.sealed and any(m.topic.endswith(durable_topics) for m in contents.messages):
             record.unverified_segments.append(path.name)
@@ -83,9 +87,9 @@ def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
                 if event.kind is msg.EventKind.SMR_FAILED:
                     record.retries += 1
                 if event.kind is msg.EventKind.FINISHED:
-                    record.finished = True
-    # a damaged record must be measured again: the campaign is not finished until it is
-    record.finished = record.finished and not record.damaged
+                    finished_in = index
+    # a damaged record must be measured again: the campaign is finished only by a later run
+    record.finished = finished_in > damaged_in
     # a configuration is done when each SMR was read or given up on; skipped if none was read
     poses = {p for p, _ in record.readings} | {p for p, _ in record.skipped_smrs}
     for pose in poses:

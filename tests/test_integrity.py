@@ -159,6 +159,7 @@ def check_one_change(reference: Path, scratch: Path, rng: random.Random, n: int)
     assert measured(campaign) == measured(reference), note
     remeasured = {k for p in list_segments(campaign / "log")[1:] for k in _readings(p)}
     assert remeasured == missing, note
+    assert store.record(plan).finished, note         # the damage listed still, measured again since
     shutil.rmtree(campaign)
     return target is not None
 

@@ -918,10 +918,10 @@ class _Walker:
             self.damage(self.pending_seal[1], f"a seal is followed by a {type(record).__name__} record")
         if isinstance(record, Header):
             scan.header = record
-        elif isinstance(record, Schema):
-            scan.schemas[record.id] = record
+        elif isinstance(record, Schema):         # the first wins: the summary repeats them
+            scan.schemas.setdefault(record.id, record)
         elif isinstance(record, Channel):
-            scan.channels[record.id] = record
+            scan.channels.setdefault(record.id, record)
             scan.sealed = scan.sealed or SEAL_CHANNEL_KEY in record.metadata
         elif isinstance(record, Chunk):      # a recovered segment of an older version
             try:
