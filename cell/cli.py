@@ -80,7 +80,7 @@ def _parser() -> argparse.ArgumentParser:
 
     mc = sub.add_parser("mcap", help="MCAP segment tools")
     mc_sub = mc.add_subparsers(dest="mcap_command", required=True)
-    mc_rec = mc_sub.add_parser("recover", help="rewrite a segment cut by a crash as a complete file")
+    mc_rec = mc_sub.add_parser("recover", help="rewrite a cut or damaged segment as a complete file of its verified records")
     mc_rec.add_argument("file", type=Path)
 
     pl = sub.add_parser("plan", help="plan a campaign for a robot")

@@ -294,3 +294,18 @@ def test_cell_resume_and_the_report_list_a_damaged_reading(reference: Path, tmp_
     assert measured(campaign) == measured(reference)
     page = (campaign / "report" / "index.html").read_text()
     assert "Damaged records" in page and f"configuration {damaged.pose} SMR {damaged.smr}" in page
+
+
+def test_cell_mcap_recover_keeps_verified_records_and_prints_the_damaged(tmp_path: Path) -> None:
+    path = tmp_path / "0001.mcap"
+    sealed_segment(path)
+    data = path.read_bytes()
+    at = data.index(b'"xyz_mm":[3.0') + len(b'"xyz_mm":[')
+    path.write_bytes(data[:at] + b"7" + data[at + 1:])            # pose 2's x: 3.0 -> 7.0
+    out = subprocess.run([sys.executable, "-m", "cell.cli", "mcap", "recover", str(path)], cwd=REPO,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "1 damaged record(s)" in out.stderr and "pose 2 SMR 1" in out.stderr, out.stderr
+    assert (tmp_path / "0001.mcap.damaged").read_bytes() != data         # the original, as found
+    poses = [m.message["pose"] for m in read_segment(path).messages if "pose" in m.message]
+    assert poses == [0, 1, 3, 4, 5]

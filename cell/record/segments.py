@@ -192,7 +192,8 @@ class SegmentContents:
 
 @dataclass(frozen=True)
 class RecoveryReport:
-    """What ``recover_segment`` did. ``action`` is "none" (file was complete) or "recovered"."""
+    """What ``recover_segment`` did. ``action`` is "none" (file was complete) or "recovered";
+    ``damaged``: the records it dropped for failing their integrity check."""
 
     path: Path
     action: str
