@@ -9,11 +9,14 @@
     <campaign>/report/            the report
 
 Progress is rebuilt from the segments alone: a measurement counts once it is in a segment,
-acknowledged or not (the recorder fsyncs before it acknowledges, so every acknowledged one is).
+acknowledged or not (the recorder fsyncs before it acknowledges, so every acknowledged one is),
+and passes its integrity check: a damaged record is left out, so resume measures it again, and
+is listed (``CampaignRecord.damaged``) for ``cell resume`` and the report.
 """
 from __future__ import annotations
 
 import datetime as dt
+import logging
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,16 +26,19 @@ import numpy as np
 import yaml
 
 from cell.record import messages as msg
-from cell.record.segments import list_segments, read_segment
+from cell.record.segments import DamagedRecord, list_segments, read_segment
 from cell.plan import Plan, load_plan
 from solver.errors import InputError
 from solver.fileio import write_text_atomic
 from solver.measurements import Measurements, measurements_csv
 
+log = logging.getLogger(__name__)
 
 @dataclass
 class CampaignRecord:
-    """What the segments hold: each (pose, smr) reading once, and the configurations finished."""
+    """What the segments hold: each (pose, smr) reading once, and the configurations finished.
+    ``damaged``: durable records that failed their integrity check (left out of everything else);
+    ``unverified_segments``: segments written before seals existed, read without a check."""
 
     readings: dict[tuple[int, int], msg.MeasurementMessage] = field(default_factory=dict)
     done_poses: set[int] = field(default_factory=set)         # every SMR read or given up on
@@ -43,16 +49,27 @@ class CampaignRecord:
     incomplete_segments: list[str] = field(default_factory=list)
     retries: int = 0
     finished: bool = False
+    damaged: list[DamagedRecord] = field(default_factory=list)
+    unverified_segments: list[str] = field(default_factory=list)
 
 
 def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
     """The record of the segments in ``log_dir`` for a robot with ``n_smrs`` SMRs."""
     record = CampaignRecord()
-    for path in list_segments(log_dir):
+    finished_in = damaged_in = -1            # the last segment with a finished event / damage
+    for index, path in enumerate(list_segments(log_dir)):
         contents = read_segment(path)
         record.segments.append(path.name)
         if not contents.complete:
             record.incomplete_segments.append(path.name)
+        damaged = [d for d in contents.damaged if d.durable]
+        if damaged:
+            record.damaged.extend(damaged)
+            damaged_in = index
+        durable_topics = ("/" + msg.MEASUREMENT, "/" + msg.EVENT)
+        if not contents.sealed and any(m.topic.endswith(durable_topics) for m in contents.messages):
+            record.unverified_segments.append(path.name)
+            log.warning("%s has no seals (written before record integrity): read unverified", path)
         # the segment's metadata (fsynced when it opened) names the plan even before any event
         for name, values in contents.metadata:
             if name == "campaign" and values.get("plan_fingerprint"):
@@ -70,7 +87,9 @@ def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
                 if event.kind is msg.EventKind.SMR_FAILED:
                     record.retries += 1
                 if event.kind is msg.EventKind.FINISHED:
-                    record.finished = True
+                    finished_in = index
+    # a damaged record must be measured again: the campaign is finished only by a later run
+    record.finished = finished_in > damaged_in
     # a configuration is done when each SMR was read or given up on; skipped if none was read
     poses = {p for p, _ in record.readings} | {p for p, _ in record.skipped_smrs}
     for pose in poses:
@@ -158,14 +177,29 @@ class CampaignStore:
         path = self.directory / "campaign.yaml"
         return (yaml.safe_load(path.read_text(encoding="utf-8")) or {}) if path.exists() else {}
 
-    def write_info(self, cell: str, state: str, **extra: object) -> None:
-        """Update campaign.yaml (what a person reads; keys written before are kept)."""
+    def write_info(self, cell: str, state: str, **extra: object) -> bool:
+        """Update campaign.yaml (what a person reads; keys written before are kept).
+
+        Best effort once the file exists: it is informational (resume reads the segments), and
+        the pause that a full disk causes must not fail for want of room to say so. A failed
+        update keeps the previous file whole (atomic write), is logged, and returns False. The
+        first write, when the campaign is created, must succeed: it holds the plan fingerprint
+        until the first segment does."""
+        path = self.directory / "campaign.yaml"
         segments = [p.name for p in list_segments(self.log_dir)] if self.log_dir.exists() else []
         info = {**self.info(), "id": self.id, "cell": cell, "state": state, "segments": segments,
                 "updated": dt.datetime.now().isoformat(timespec="seconds"), **extra}
-        write_text_atomic(self.directory / "campaign.yaml",
-                          "# informational; the MCAP segments in log/ are the record\n"
-                          + yaml.safe_dump(info, sort_keys=False))
+        text = "# informational; the MCAP segments in log/ are the record\n" + yaml.safe_dump(info, sort_keys=False)
+        if not path.exists():
+            write_text_atomic(path, text)
+            return True
+        try:
+            write_text_atomic(path, text)
+        except OSError as err:
+            log.error("cannot update %s to state %r (%s); it keeps the previous state, the "
+                      "segments in log/ are the record", path, state, err.strerror or err)
+            return False
+        return True
 
     def record(self, plan: Plan | None = None) -> CampaignRecord:
         """What the segments hold (``plan``: the campaign's, if already loaded)."""
