@@ -2,7 +2,10 @@
 
     <campaign>/plan.yaml          frozen copy of the plan (its robot model beside it)
     <campaign>/robot.yaml         the plan's robot model, frozen with it
+    <campaign>/run.yaml           the run options it was created with (cell.intent.RunOptions)
+    <campaign>/cell.yaml          the cell config it was created with (run.yaml has its fingerprint)
     <campaign>/campaign.yaml      id, cell, state, segments (informational; MCAP is the record)
+    <campaign>/campaign.lock      flock'ed by the one process driving it: {pid, host, since}
     <campaign>/log/NNNN.mcap      one segment per sequencer run
     <campaign>/measurements.csv   exported from the segments
     <campaign>/calibration.yaml   the solver's result
@@ -10,11 +13,21 @@
 
 Progress is rebuilt from the segments alone: a measurement counts once it is in a segment,
 acknowledged or not (the recorder fsyncs before it acknowledges, so every acknowledged one is).
+
+A campaign directory exists complete or not at all: it is built beside its final name and
+renamed into place, so a kill during creation leaves nothing ``cell run`` or ``cell resume``
+would trip over (at most a hidden ``.<name>.creating-*`` folder, which nothing reads).
 """
 from __future__ import annotations
 
 import datetime as dt
+import errno
+import fcntl
+import json
+import os
 import shutil
+import socket
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -28,6 +41,48 @@ from cell.plan import Plan, load_plan
 from solver.errors import InputError
 from solver.fileio import write_text_atomic
 from solver.measurements import Measurements, measurements_csv
+
+LOCK_FILE = "campaign.lock"
+FINISHED = "finished"
+
+
+class CampaignLock:
+    """The exclusive right to drive a campaign: ``flock`` on its lock file, held while the
+    process lives (the kernel drops it when the process dies, so a SIGKILL never wedges a
+    campaign); the file says who holds it, for the refusal of a second driver."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._fd: int | None = None
+
+    def acquire(self, directory_for_errors: Path) -> "CampaignLock":
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError as exc:
+            os.close(fd)
+            if exc.errno not in (errno.EWOULDBLOCK, errno.EACCES):
+                raise
+            raise InputError(directory_for_errors, f"is driven by another process ({self.holder()}); "
+                             "one campaign has one driver: stop that one first") from None
+        holder = {"pid": os.getpid(), "host": socket.gethostname(),
+                  "since": dt.datetime.now().isoformat(timespec="seconds")}
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, (json.dumps(holder) + "\n").encode(), 0)
+        self._fd = fd
+        return self
+
+    def holder(self) -> str:
+        try:
+            h = json.loads(self.path.read_text(encoding="utf-8"))
+            return f"pid {h['pid']} on {h['host']} since {h['since']}"
+        except (OSError, ValueError, KeyError, TypeError):
+            return "holder unknown"
+
+    def release(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)           # closing the descriptor drops the flock
+            self._fd = None
 
 
 @dataclass
@@ -101,6 +156,18 @@ def measured_holdout(plan: Plan, data: Measurements) -> list[int]:
 class CampaignStore:
     def __init__(self, directory: Path) -> None:
         self.directory = Path(directory)
+        self._lock: CampaignLock | None = None
+
+    def lock(self) -> None:
+        """Take the campaign's exclusive lock (InputError naming the holder if another process
+        has it); ``release()`` or the process's end gives it back."""
+        if self._lock is None:
+            self._lock = CampaignLock(self.directory / LOCK_FILE).acquire(self.directory)
+
+    def release(self) -> None:
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
     @property
     def log_dir(self) -> Path:
@@ -115,8 +182,12 @@ class CampaignStore:
         return self.directory.name
 
     @classmethod
-    def create(cls, plan: Plan, directory: Path | None, cell: str) -> "CampaignStore":
-        """A new campaign directory with the plan frozen in it. Refuses to reuse a campaign."""
+    def create(cls, plan: Plan, directory: Path | None, cell: str, run_options: str = "",
+               config_text: bytes = b"") -> "CampaignStore":
+        """A new campaign directory with the plan, its robot, the run options (``run_options``,
+        run.yaml's text) and the cell config (``config_text``) frozen in it, locked by this
+        process. Built beside its final name and renamed into place, so it exists complete or
+        not at all. Refuses to reuse a campaign or a directory holding anything."""
         if directory is None:
             stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
             directory = Path("campaigns") / f"{plan.path.stem}-{stamp}"
@@ -125,17 +196,35 @@ class CampaignStore:
             raise InputError(directory, "exists and is not a directory; name a new campaign directory")
         if (directory / "plan.yaml").exists() or (directory / "log").exists():
             raise InputError(directory, "already holds a campaign; continue it with `cell resume`")
-        directory.mkdir(parents=True, exist_ok=True)
-        (directory / "log").mkdir(exist_ok=True)
-        store = cls(directory)
-        # freeze the plan and its robot: the copy names the robot beside it
-        robot_src = (plan.path.parent / plan.spec.robot).resolve()
-        shutil.copyfile(robot_src, directory / "robot.yaml")
-        frozen = yaml.safe_load(plan.text)
-        frozen["robot"] = "robot.yaml"
-        write_text_atomic(store.plan_path, f"# frozen copy of {plan.path} for campaign {store.id}\n"
-                          + yaml.safe_dump(frozen, sort_keys=False))
-        store.write_info(cell, "created", plan_fingerprint=plan.fingerprint())
+        if directory.is_dir() and any(directory.iterdir()):
+            raise InputError(directory, "is not empty; name a new campaign directory")
+        directory.parent.mkdir(parents=True, exist_ok=True)
+        building = Path(tempfile.mkdtemp(prefix=f".{directory.name}.creating-", dir=directory.parent))
+        store = cls(building)
+        try:
+            store.lock()                       # the lock file's inode moves with the rename
+            (building / "log").mkdir()
+            robot_src = (plan.path.parent / plan.spec.robot).resolve()
+            shutil.copyfile(robot_src, building / "robot.yaml")
+            frozen = yaml.safe_load(plan.text)
+            frozen["robot"] = "robot.yaml"    # the copy names the robot beside it
+            write_text_atomic(building / "plan.yaml", f"# frozen copy of {plan.path} for campaign {directory.name}\n"
+                              + yaml.safe_dump(frozen, sort_keys=False))
+            if run_options:
+                write_text_atomic(building / "run.yaml", run_options)
+            if config_text:
+                (building / "cell.yaml").write_bytes(config_text)
+            store.directory = building
+            store.write_info(cell, "created", id_=directory.name, plan_fingerprint=plan.fingerprint())
+            os.chmod(building, 0o755)          # mkdtemp makes it private
+            _fsync_dir(building)
+            os.rename(building, directory)     # replaces an empty directory of that name, atomically
+            _fsync_dir(directory.parent)
+        except BaseException:
+            store.release()
+            shutil.rmtree(building, ignore_errors=True)
+            raise
+        store.directory = directory
         return store
 
     def check_plan(self, plan: Plan, record: CampaignRecord | None = None) -> None:
@@ -158,14 +247,22 @@ class CampaignStore:
         path = self.directory / "campaign.yaml"
         return (yaml.safe_load(path.read_text(encoding="utf-8")) or {}) if path.exists() else {}
 
-    def write_info(self, cell: str, state: str, **extra: object) -> None:
-        """Update campaign.yaml (what a person reads; keys written before are kept)."""
+    def write_info(self, cell: str, state: str, id_: str | None = None, **extra: object) -> None:
+        """Update campaign.yaml (what a person reads, and the state a finished campaign keeps;
+        keys written before are kept). A ``finished`` state is final: it is never overwritten."""
+        if self.info().get("state") == FINISHED and state != FINISHED:
+            return
         segments = [p.name for p in list_segments(self.log_dir)] if self.log_dir.exists() else []
-        info = {**self.info(), "id": self.id, "cell": cell, "state": state, "segments": segments,
+        info = {**self.info(), "id": id_ or self.id, "cell": cell, "state": state, "segments": segments,
                 "updated": dt.datetime.now().isoformat(timespec="seconds"), **extra}
         write_text_atomic(self.directory / "campaign.yaml",
                           "# informational; the MCAP segments in log/ are the record\n"
                           + yaml.safe_dump(info, sort_keys=False))
+
+    def finished(self, record: CampaignRecord) -> bool:
+        """Whether the campaign has finished, by its record or by campaign.yaml (written after
+        the finished event, and kept even if that event never reached a segment)."""
+        return record.finished or self.info().get("state") == FINISHED
 
     def record(self, plan: Plan | None = None) -> CampaignRecord:
         """What the segments hold (``plan``: the campaign's, if already loaded)."""
@@ -185,3 +282,12 @@ class CampaignStore:
                  "prediction_error_mm": np.array([r.prediction_error_mm for r in rows])}
         write_text_atomic(self.directory / "measurements.csv", measurements_csv(data, extra=extra))
         return data
+
+
+def _fsync_dir(path: Path) -> None:
+    """Make a directory's entries (a rename into it) durable."""
+    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)

@@ -1,4 +1,5 @@
-"""The ``cell`` command line (DESIGN.md, CLI). Exit codes: 0 success, 2 bad input, 1 anything else.
+"""The ``cell`` command line (DESIGN.md, CLI). Exit codes: 0 success, 2 bad input, 4 a campaign
+stopped by SIGTERM or Ctrl-C (resumable), 1 anything else (3: recalibrate's verdict).
 
 Module level imports only what every command needs (argparse, rich, the choice names of
 ``solver.methods``): ``cell --help`` and ``cell ctl`` must answer without loading numpy, scipy or
@@ -28,8 +29,14 @@ if TYPE_CHECKING:
     from solver.model import RobotModel
 
 
+EXIT_STOPPED = 4       # a campaign stopped on request (SIGTERM, Ctrl-C): `cell resume DIR` continues it
+EPILOG = ("exit codes: 0 success, 2 bad input (file:line: field: message; nothing created), "
+          "4 campaign stopped by SIGTERM or Ctrl-C (resumable with `cell resume DIR`), "
+          "3 recalibrate: baseline no longer holds, 1 anything else")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="cell", description="kincell: robot calibration measurement cell")
+    p = argparse.ArgumentParser(prog="cell", description="kincell: robot calibration measurement cell", epilog=EPILOG)
     sub = p.add_subparsers(dest="command", required=True)
 
     def data_source(sp: argparse.ArgumentParser) -> None:
@@ -64,16 +71,22 @@ def _parser() -> argparse.ArgumentParser:
     pr.add_argument("--measurements", type=Path, required=True)
     pr.add_argument("--out", type=Path, help="CSV to write (default: standard output)")
 
-    run = sub.add_parser("run", help="run a campaign: measure every configuration of PLAN, then solve")
+    run = sub.add_parser("run", help="run a campaign: measure every configuration of PLAN, then solve",
+                         epilog="the options are stored in the campaign (run.yaml, cell.yaml); "
+                                "`cell resume DIR` continues with them")
     run.add_argument("plan", type=Path)
     run.add_argument("--campaign", type=Path, help="campaign directory to create (default campaigns/<plan>-<time>)")
     _run_options(run)
-    run.add_argument("--no-solve", action="store_true", help="measure only")
+    _solve_options(run)
+    run.add_argument("--no-solve", action="store_true", default=None, help="measure only")
 
-    res = sub.add_parser("resume", help="continue a campaign from its MCAP record")
+    res = sub.add_parser("resume", help="continue a campaign from its MCAP record, with its stored options",
+                         epilog="options default to the campaign's stored ones; a different value is refused "
+                                "(exit 2), except --time-scale")
     res.add_argument("dir", type=Path)
     _run_options(res, with_config=True)
-    res.add_argument("--no-solve", action="store_true")
+    _solve_options(res)
+    res.add_argument("--no-solve", action="store_true", default=None)
 
     rec = sub.add_parser("record", help="run the recorder as its own process")
     rec.add_argument("--config", type=Path)
@@ -100,13 +113,15 @@ def _parser() -> argparse.ArgumentParser:
 
     ctl = sub.add_parser("ctl", help="command a running daemon")
     ctl.add_argument("action", choices=CTL_ACTIONS)
-    ctl.add_argument("plan", nargs="?", type=Path, help="the plan, for start")
+    ctl.add_argument("plan", nargs="?", help="for start: the plan's name in the daemon's plan directory")
     ctl.add_argument("--cell", help="cell id (default: the config's)")
     ctl.add_argument("--config", type=Path, help="cell config with the bus endpoint and credentials")
-    ctl.add_argument("--campaign", type=Path, help="campaign directory (start: to create; resume: to continue)")
+    ctl.add_argument("--campaign", help="campaign name under the daemon's campaign root (start: to create; "
+                                        "resume: to continue)")
     ctl.add_argument("--dwell", type=float)
     ctl.add_argument("--time-scale", type=float)
     ctl.add_argument("--seed", type=int)
+    _solve_options(ctl)
     ctl.add_argument("--no-solve", action="store_true")
     ctl.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the daemon")
 
@@ -147,6 +162,14 @@ def _run_options(p: argparse.ArgumentParser, with_config: bool = True) -> None:
     p.add_argument("--dwell", type=float, help="settling time per configuration, s (default: the plan's)")
     p.add_argument("--time-scale", type=float, help="simulated clock: 1 real time, 0 no waiting")
     p.add_argument("--seed", type=int, help="simulated world and noise seed (default: the config's)")
+
+
+def _solve_options(p: argparse.ArgumentParser) -> None:
+    """The solver's choices a campaign stores (no default here: a new campaign takes the
+    solver's, a resumed one its own)."""
+    p.add_argument("--method", choices=METHODS, help="calibration method at the end (default minimax)")
+    p.add_argument("--model", choices=MODELS, help="geometric (default) or compliance")
+    p.add_argument("--loss", choices=LOSSES, help="linear (default), huber or cauchy")
 
 
 def _load_data(args: argparse.Namespace) -> tuple[RobotModel, Measurements, Path]:
@@ -286,20 +309,33 @@ def _campaign(args: argparse.Namespace, console: Console, resumed: bool) -> int:
     import signal
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
     from cell.config import load_config
-    from cell.runner import RunHooks, RunOptions, resume_store, run_campaign, start_campaign
-    config = load_config(args.config)
-    if args.time_scale is not None and args.time_scale < 0:
-        raise InputError(None, f"--time-scale {args.time_scale}: must be >= 0")
-    if args.dwell is not None and args.dwell < 0:
-        raise InputError(None, f"--dwell {args.dwell}: must be >= 0")
-    store = resume_store(args.dir) if resumed else start_campaign(args.plan, args.campaign, config)
-    options = RunOptions(dwell_s=args.dwell, time_scale=args.time_scale, seed=args.seed, solve=not args.no_solve)
-    sequencers = []
+    from cell.intent import RunRequest
+    from cell.runner import RunHooks, resume_campaign, run_campaign, start_campaign
+    # every input is checked before the campaign directory exists (or, resuming, is touched)
+    request = RunRequest.of({"seed": args.seed, "dwell_s": args.dwell, "time_scale": args.time_scale,
+                             "method": args.method, "model": args.model, "loss": args.loss,
+                             "solve": False if args.no_solve else None})
+    if resumed:
+        store, config, options = resume_campaign(args.dir, request, config_path=args.config)
+    else:
+        config = load_config(args.config)
+        store = start_campaign(args.plan, args.campaign, config, request, args.config)
+        options = None                              # the ones just stored
+    sequencers: list = []
+    stop_requested: list[int] = []
 
-    def on_term(signum, frame):          # finish the reading in hand, close the segment, exit 0
+    def on_stop(signum, frame):      # SIGTERM or the first Ctrl-C: finish the reading in hand, exit 4
+        if stop_requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt          # a second Ctrl-C: now
+        stop_requested.append(signum)
         for s in sequencers:
             s.request_stop()
-    previous = signal.signal(signal.SIGTERM, on_term)
+
+    def on_sequencer(sequencer) -> None:
+        sequencers.append(sequencer)
+        if stop_requested:                   # a signal before the sequencer existed still counts
+            sequencer.request_stop()
+    previous = {sig: signal.signal(sig, on_stop) for sig in (signal.SIGTERM, signal.SIGINT)}
     progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
                         TextColumn("{task.fields[info]}"), TimeRemainingColumn(), console=console, transient=False)
     task = progress.add_task("configurations", total=None, info="")
@@ -312,12 +348,14 @@ def _campaign(args: argparse.Namespace, console: Console, resumed: bool) -> int:
     def on_progress(p):
         progress.update(task, completed=p.done, info=f"{p.measured} readings, {p.retries} retries, {p.skipped} skipped")
 
-    hooks = RunHooks(on_start=on_start, on_progress=on_progress, on_sequencer=sequencers.append)
+    hooks = RunHooks(on_start=on_start, on_progress=on_progress, on_sequencer=on_sequencer)
     try:
         with progress:
             result = run_campaign(store, config, options, resumed=resumed, hooks=hooks)
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        store.release()
     if result.state == "finished":
         console.print(f"finished in {result.wall_s:.1f} s: {store.directory / 'measurements.csv'}", soft_wrap=True)
         if result.calibration:
@@ -325,7 +363,7 @@ def _campaign(args: argparse.Namespace, console: Console, resumed: bool) -> int:
         return 0
     if result.state == "stopped":
         console.print(f"stopped; continue with: cell resume {store.directory}", soft_wrap=True)
-        return 0
+        return EXIT_STOPPED
     console.print(f"[yellow]paused[/yellow]: {escape(result.detail)}\nfix it, then: cell resume {store.directory}",
                   soft_wrap=True)
     return 1
@@ -414,7 +452,7 @@ def cmd_daemon(args: argparse.Namespace, console: Console) -> int:
     from cell.config import load_config
     from cell.daemon import Daemon
     config = load_config(args.config)
-    daemon = Daemon(config)
+    daemon = Daemon(config, args.config)
     console.print(f"kincell daemon for cell {config.cell!r} ready", soft_wrap=True)
     return daemon.run_forever()
 
@@ -427,12 +465,12 @@ def cmd_ctl(args: argparse.Namespace, console: Console) -> int:
     payload: dict = {}
     if args.action == "start":
         if args.plan is None:
-            raise InputError(None, "ctl start needs the PLAN")
-        if not args.plan.is_file():
-            raise InputError(args.plan, "no such file")
-        payload["plan"] = str(args.plan.resolve())
-    for key, value in (("campaign", args.campaign and str(args.campaign.resolve())), ("dwell", args.dwell),
-                       ("time_scale", args.time_scale), ("seed", args.seed)):
+            raise InputError(None, "ctl start needs the PLAN (its name in the daemon's plan directory)")
+        payload["plan"] = args.plan
+    elif args.plan is not None:
+        raise InputError(None, f"ctl {args.action} takes no PLAN (got {args.plan!r})")
+    for key, value in (("campaign", args.campaign), ("dwell", args.dwell), ("time_scale", args.time_scale),
+                       ("seed", args.seed), ("method", args.method), ("model", args.model), ("loss", args.loss)):
         if value is not None:
             payload[key] = value
     if args.no_solve:
@@ -453,9 +491,9 @@ def cmd_ctl(args: argparse.Namespace, console: Console) -> int:
                       f"(is it running, and may you command it?); start one with `{escape(start)}`",
                       highlight=False, soft_wrap=True)
         return 1
-    except BusError as err:
-        console.print(f"[red]failed:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)
-        return 1
+    except BusError as err:          # an error reply: the daemon refused the request, and says why
+        console.print(f"[red]refused:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)
+        return 2
     print(json.dumps(reply, indent=2))
     return 0
 
@@ -473,16 +511,12 @@ def cmd_recalibrate(args: argparse.Namespace, console: Console) -> int:
     import json
     from cell.config import load_config
     from cell.recalibrate import CampaignIncomplete, RecalibrateOptions, recalibrate
-    from cell.runner import RunOptions
-    if args.time_scale is not None and args.time_scale < 0:
-        raise InputError(None, f"--time-scale {args.time_scale}: must be >= 0")
-    if args.dwell is not None and args.dwell < 0:
-        raise InputError(None, f"--dwell {args.dwell}: must be >= 0")
+    from cell.intent import RunOptions, RunRequest
+    request = RunRequest.of({"seed": args.seed, "dwell_s": args.dwell, "time_scale": args.time_scale})
     config = load_config(args.config)
-    options = RecalibrateOptions(args.tolerance_mm, RunOptions(dwell_s=args.dwell, time_scale=args.time_scale,
-                                                               seed=args.seed, solve=False))
+    options = RecalibrateOptions(args.tolerance_mm, RunOptions(**request.model_dump(exclude_none=True), solve=False))
     try:
-        rec = recalibrate(args.plan, args.baseline, config, args.campaign, options)
+        rec = recalibrate(args.plan, args.baseline, config, args.campaign, options, args.config)
     except CampaignIncomplete as err:
         console.print(f"[red]failed:[/red] {escape(str(err))}", soft_wrap=True)
         return 1

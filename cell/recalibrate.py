@@ -18,7 +18,8 @@ import yaml
 from cell.campaign import measured_holdout
 from cell.config import CellConfig
 from cell.plan import load_plan
-from cell.runner import RunOptions, run_campaign, start_campaign
+from cell.intent import RunOptions
+from cell.runner import run_campaign, start_campaign
 from solver.drift import SIGNIFICANCE_K, Baseline, Comparison, compare_with_baseline, load_baseline
 from solver.errors import InputError
 from solver.fileio import plain, write_text_atomic
@@ -103,7 +104,7 @@ class CampaignIncomplete(RuntimeError):
 
 
 def recalibrate(plan_path: Path, baseline_path: Path, config: CellConfig, campaign: Path | None,
-                options: RecalibrateOptions) -> Recalibration:
+                options: RecalibrateOptions, config_path: Path | None = None) -> Recalibration:
     """Measure ``plan_path`` (measure-only), compare with the baseline, write recalibration.yaml
     and, when the baseline no longer holds, calibration.yaml into the campaign directory."""
     if not (math.isfinite(options.tolerance_mm) and options.tolerance_mm > 0):
@@ -114,9 +115,11 @@ def recalibrate(plan_path: Path, baseline_path: Path, config: CellConfig, campai
     unknown = set(config.simulation.drift) - set(plan.robot.parameter_names())
     if config.simulated and unknown:
         raise InputError(None, f"simulation.drift: unknown parameter {sorted(unknown)[0]!r}")
-    store = start_campaign(plan_path, campaign, config)
-    run = run_campaign(store, config, RunOptions(dwell_s=options.run.dwell_s, time_scale=options.run.time_scale,
-                                                 seed=options.run.seed, solve=False), resumed=False)
+    store = start_campaign(plan_path, campaign, config, options.run.model_copy(update={"solve": False}), config_path)
+    try:
+        run = run_campaign(store, config, None, resumed=False)        # the options just stored
+    finally:
+        store.release()
     if run.state != "finished":
         raise CampaignIncomplete(f"campaign {store.directory} {run.state}: {run.detail or 'not finished'}; "
                                  f"`cell resume {store.directory} --no-solve`, then recalibrate again")

@@ -1,8 +1,15 @@
 """A whole campaign run: bus, recorder, devices, sequencer, then export, solve and report.
 
 ``cell run`` and ``cell resume`` call ``run_campaign``; the daemon calls it on a worker thread.
-Outcomes: ``finished`` (everything measured and solved), ``stopped`` (SIGTERM / abort after the
-reading in hand; resume continues), ``paused`` (a fault a person must clear; resume continues).
+Outcomes: ``finished`` (everything measured and solved), ``stopped`` (SIGTERM / Ctrl-C / abort
+after the reading in hand; resume continues), ``paused`` (a fault a person must clear; resume
+continues).
+
+``start_campaign`` checks everything it can before the directory exists (plan, config against
+the plan's robot, the run options) and stores the run options and the config in it;
+``resume_campaign`` takes the campaign's lock, refuses a finished campaign or a changed plan or
+option, and hands back the stored config and options. Both leave the store locked by this
+process until ``store.release()`` (or the process's end).
 """
 from __future__ import annotations
 
@@ -17,7 +24,9 @@ from cell.record import messages as msg
 from cell.record.bus import Bus
 from cell.record.logbridge import publish_logs
 from cell.campaign import CampaignRecord, CampaignStore, measured_holdout
-from cell.config import CellConfig
+from cell.config import CellConfig, check_for_robot, load_config
+from cell.intent import (CONFIG_FILE, RUN_FILE, RunOptions, RunRequest, config_identity, config_text,
+                         continue_with, load_options, resolve)
 from cell.devices import open_devices
 from cell.record.segments import SegmentInUseError, recover_segment
 from cell.plan import Plan, load_plan
@@ -26,15 +35,6 @@ from cell.sequencer import CampaignPaused, CampaignStopped, Sequencer
 from solver.errors import InputError
 
 log = logging.getLogger(__name__)
-
-
-@dataclass
-class RunOptions:
-    dwell_s: float | None = None
-    time_scale: float | None = None
-    seed: int | None = None
-    solve: bool = True
-    method: str = "minimax"
 
 
 @dataclass
@@ -58,16 +58,49 @@ class RunHooks:
     on_sequencer: Callable[[Sequencer], None] | None = None         # to call request_stop()
 
 
-def start_campaign(plan_path: Path, directory: Path | None, config: CellConfig) -> CampaignStore:
+def start_campaign(plan_path: Path, directory: Path | None, config: CellConfig,
+                   request: RunRequest | RunOptions | None = None, config_path: Path | None = None) -> CampaignStore:
+    """A new campaign of ``plan_path``, locked by this process, with its run options resolved
+    (``request``'s, else the config's and the plan's) and stored with the config (the file at
+    ``config_path``, or the embedded default). Everything is checked before the directory exists."""
     plan = load_plan(plan_path)
-    return CampaignStore.create(plan, directory, config.cell)
+    check_for_robot(config, plan.robot, config_path)
+    asked = RunRequest.of(request.model_dump(exclude={"config_fingerprint"}) if request is not None else {})
+    options = resolve(asked, config.seed, config.time_scale, plan.spec.dwell_s, config_identity(config))
+    return CampaignStore.create(plan, directory, config.cell, options.to_yaml(), config_text(config_path))
 
 
-def run_campaign(store: CampaignStore, config: CellConfig, options: RunOptions, resumed: bool,
+def resume_campaign(directory: Path, request: RunRequest | None = None,
+                    config: CellConfig | None = None, config_path: Path | None = None
+                    ) -> tuple[CampaignStore, CellConfig, RunOptions]:
+    """The campaign in ``directory``, locked by this process and ready to continue, with the
+    options it was created with (``request`` may change the time scale only) and its frozen
+    config, or the one at ``config_path`` (or ``config``, the daemon's own) if it has the same
+    identity (``cell.intent.config_identity``)."""
+    store = resume_store(directory)
+    try:
+        stored = load_options(store.directory)
+        frozen = store.directory / CONFIG_FILE
+        source = config_path if config is None else None
+        if config is None:
+            source = config_path or (frozen if frozen.is_file() else None)
+            config = load_config(source)
+        asked = (request or RunRequest()).model_copy(update={"config_fingerprint": config_identity(config)})
+        options = continue_with(stored, asked, store.directory / RUN_FILE)
+        check_for_robot(config, store.plan().robot, source)
+    except BaseException:
+        store.release()
+        raise
+    return store, config, options
+
+
+def run_campaign(store: CampaignStore, config: CellConfig, options: RunOptions | None, resumed: bool,
                  hooks: RunHooks | None = None, bus: Bus | None = None) -> RunResult:
-    """Run (or resume) the campaign in ``store`` to its end or until it must stop. Without
-    ``bus`` it opens the process's own and publishes the cell's logging on it for the run."""
+    """Run (or resume) the campaign in ``store`` to its end or until it must stop, with
+    ``options`` (None: the stored ones). Without ``bus`` it opens the process's own and
+    publishes the cell's logging on it for the run."""
     hooks = hooks or RunHooks()
+    options = options or load_options(store.directory)
     plan = store.plan()
     record = store.record(plan)
     store.check_plan(plan, record)             # refuse a changed plan before anything starts
@@ -97,9 +130,10 @@ def _run(store: CampaignStore, plan: Plan, record: CampaignRecord, config: CellC
         try:
             stats = sequencer.run(resumed=resumed, record=record)
         except CampaignStopped:
-            sequencer.event(msg.EventKind.STOPPED,
-                            "stopped on request after the reading in hand; `cell resume` continues")
             store.write_info(config.cell, "stopped")
+            if not sequencer.event(msg.EventKind.STOPPED,
+                                   "stopped on request after the reading in hand; `cell resume` continues"):
+                log.warning("the recorder did not confirm the stopped event; campaign.yaml says stopped")
             return RunResult("stopped", store, "stopped on request", overhead_s=sequencer.stats.overhead_s,
                              wall_s=time.monotonic() - started, simulated_s=devices.clock.simulated_s)
         except CampaignPaused as paused:
@@ -117,9 +151,12 @@ def _run(store: CampaignStore, plan: Plan, record: CampaignRecord, config: CellC
         if options.solve:
             result.calibration, result.report = _solve_and_report(store, plan, data, record, options)
             sequencer.event(msg.EventKind.SOLVED, f"{options.method}: wrote {result.calibration}")
-        sequencer.event(msg.EventKind.FINISHED, f"{len(record.readings)} readings at {len(record.done_poses)} "
-                                                f"configurations, {len(record.skipped)} skipped")
+        # campaign.yaml first: a finished campaign is final even if its event never reaches a segment
         store.write_info(config.cell, "finished")
+        if not sequencer.event(msg.EventKind.FINISHED, f"{len(record.readings)} readings at "
+                               f"{len(record.done_poses)} configurations, {len(record.skipped)} skipped"):
+            raise RuntimeError("the recorder did not confirm the finished event; the campaign's data is complete "
+                               "and campaign.yaml says finished, but its record lacks the event")
         result.wall_s = time.monotonic() - started
         return result
     finally:
@@ -131,7 +168,8 @@ def _solve_and_report(store: CampaignStore, plan: Plan, data, record, options: R
     from cell.reporting import write_campaign_report
     from solver.calibrate import calibrate
     from solver.result import write_result
-    result = calibrate(plan.robot, data, options.method, holdout=measured_holdout(plan, data))
+    result = calibrate(plan.robot, data, options.method, holdout=measured_holdout(plan, data),
+                       loss=options.loss, model=options.model)
     path = store.directory / "calibration.yaml"
     write_result(result, path)
     # the same code as `cell report DIR`: exports and report/ from the files just written
@@ -140,18 +178,27 @@ def _solve_and_report(store: CampaignStore, plan: Plan, data, record, options: R
 
 
 def resume_store(directory: Path) -> CampaignStore:
-    """The campaign in ``directory``, ready to continue: segments cut by a crash are salvaged
-    first (rewritten complete, the original kept as .damaged), so the whole log opens in Foxglove."""
+    """The campaign in ``directory``, locked by this process and ready to continue: segments cut
+    by a crash are salvaged first (rewritten complete, the original kept as .damaged), so the
+    whole log opens in Foxglove. A finished campaign is refused, by its record or campaign.yaml."""
+    directory = Path(directory)
     store = CampaignStore(directory)
+    if not directory.is_dir():
+        raise InputError(directory, "no such campaign directory")
     if not store.plan_path.exists():
         raise InputError(directory, "is not a campaign directory (no plan.yaml)")
-    record = store.record()
-    if record.finished:
-        raise InputError(directory, "this campaign has finished; `cell solve` or `cell report` work on it")
-    store.check_plan(store.plan(), record)           # refuse before touching anything
-    for name in record.incomplete_segments:
-        try:
-            recover_segment(store.log_dir / name)
-        except SegmentInUseError:
-            log.info("%s is still being written by a live recorder; left as it is", name)
+    store.lock()                                     # one driver: before reading or repairing anything
+    try:
+        record = store.record()
+        if store.finished(record):
+            raise InputError(directory, "this campaign has finished; `cell solve` or `cell report` work on it")
+        store.check_plan(store.plan(), record)       # refuse before touching anything
+        for name in record.incomplete_segments:
+            try:
+                recover_segment(store.log_dir / name)
+            except SegmentInUseError:
+                log.info("%s is still being written by a live recorder; left as it is", name)
+    except BaseException:
+        store.release()
+        raise
     return store

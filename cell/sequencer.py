@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 REFIT_EVERY = 10          # poses between quick sum calibrations; before that, rigid registrations
 REGISTER_READINGS = 3     # readings that fix the base frame (three points not on a line)
 ACK_TIMEOUT_S = 2.0       # then the sequencer repeats the announcement and the message
+CLOSING_ACK_TIMEOUT_S = 30.0   # a closing event (finished, stopped) is durable before the run ends
 
 
 class CampaignPaused(Exception):
@@ -355,15 +356,17 @@ class Sequencer:
             if self._stop.is_set() and self._acks.recorder_error:
                 raise CampaignStopped()
 
-    def event(self, kind: msg.EventKind, detail: str, **fields) -> None:
+    def event(self, kind: msg.EventKind, detail: str, **fields) -> bool:
         """Publish a campaign event and log it (a warning for ``WARNING_EVENTS``, else info);
         also for events from outside the loop (paused, solved, finished, ...).
 
         ``DURABLE_EVENTS`` wait for the recorder's ack as readings do. A closing event (the
         recorder closes its segment on it, and ``cell run`` its recorder right after) waits for
-        its ack up to ``ACK_TIMEOUT_S``, and is logged first, so the record tells how the run
-        ended and holds that line too; other events are logged after they are published (an
-        opening one tells the recorder where to write).
+        its ack up to ``CLOSING_ACK_TIMEOUT_S`` (a loaded machine's fsync can take seconds; a
+        shorter wait let the recorder close before the event arrived), and is logged first, so
+        the record tells how the run ended and holds that line too; other events are logged
+        after they are published (an opening one tells the recorder where to write).
+        Returns whether the event is known durable (always True for the others).
         """
         event = msg.EventMessage(campaign=self.store.id, kind=kind, detail=detail, timestamp_ns=time.time_ns(),
                                  **fields)
@@ -376,9 +379,9 @@ class Sequencer:
         else:
             self.bus.publish(msg.EVENT, msg.to_dict(event))
         if closing:
-            self._acks.wait(event.key, ACK_TIMEOUT_S, pause_on_error=False)
-        else:
-            log.log(level, "%s: %s", event.kind.value, detail)
+            return self._acks.wait(event.key, CLOSING_ACK_TIMEOUT_S, pause_on_error=False)
+        log.log(level, "%s: %s", event.kind.value, detail)
+        return True
 
     def _progress(self, state: str) -> None:
         total = len(self.plan.ids)
