@@ -131,6 +131,22 @@ class RecorderConfig(StrictModel):
     in_process: Flag = True                  # False: a separate `cell record` process records
 
 
+class DaemonConfig(StrictModel):
+    """Where ``cell daemon`` reads plans and writes campaigns: a remote request names a plan in
+    ``plans`` and a campaign in ``campaigns``, never a path. Relative to the daemon's working
+    directory (the systemd unit's is /var/lib/kincell)."""
+
+    plans: Path = Path("plans")
+    campaigns: Path = Path("campaigns")
+
+    @field_validator("plans", "campaigns", mode="before")
+    @classmethod
+    def _text(cls, value: Any) -> Any:
+        if not isinstance(value, str) or not value:
+            raise ValueError("must be a directory path (text)")
+        return value
+
+
 class CellConfig(StrictModel):
     cell: Annotated[Text, Field(pattern=r"^[A-Za-z0-9_-]+$")] = "sim"   # the <cell> of the Zenoh keys
     seed: Annotated[Int, Ge(0)] = 0          # the simulated world and its noise
@@ -142,6 +158,7 @@ class CellConfig(StrictModel):
     simulation: SimulationConfig = SimulationConfig()
     bus: BusConfig = BusConfig()
     recorder: RecorderConfig = RecorderConfig()
+    daemon: DaemonConfig = DaemonConfig()
 
     @property
     def simulated(self) -> bool:

@@ -2,9 +2,16 @@
 
 Queryables ``kincell/<cell>/cmd/{start,pause,resume,abort,status}`` (``cell ctl`` is the client),
 a liveliness token ``kincell/<cell>/alive``, progress on ``campaign/progress``. One campaign runs
-at a time, on a worker thread. SIGTERM finishes the reading in hand, lets the recorder close its
-segment and exits 0; under systemd it reports READY, STOPPING and pets the watchdog while the
-worker is healthy.
+at a time, on a worker thread, holding the campaign's lock. SIGTERM finishes the reading in hand,
+lets the recorder close its segment and exits 0; under systemd it reports READY, STOPPING and
+pets the watchdog while its service loop is alive (a failed campaign is a status, not a reason
+for systemd to restart the daemon and lose it).
+
+A request is confined to the daemon's directories (``daemon:`` in the cell config): ``start``
+names a plan in ``daemon.plans`` and optionally a campaign in ``daemon.campaigns``, ``resume`` a
+campaign there; names that escape them (``..``, absolute paths, symlinks out) are refused. The
+options are validated by the CLI's own model (``cell.intent.RunRequest``), and everything a start
+needs is checked before the reply, so a bad request is refused in the reply and creates nothing.
 
 Without listen/connect endpoints in the config the daemon listens on
 ``cell.record.bus.DEFAULT_ENDPOINT`` (loopback) so that ``cell ctl`` on the same machine finds
@@ -14,7 +21,9 @@ log; a refused command (wrong state, bad plan) is one warning line there, not a 
 """
 from __future__ import annotations
 
+import datetime as dt
 import logging
+import re
 import signal
 import threading
 from contextlib import ExitStack
@@ -26,7 +35,8 @@ from cell.record import messages as msg
 from cell.record.bus import Bus, RequestRefused, daemon_bus_config
 from cell.record.logbridge import publish_logs
 from cell.config import CellConfig
-from cell.runner import RunHooks, RunOptions, RunResult, resume_store, run_campaign, start_campaign
+from cell.intent import RunOptions, RunRequest
+from cell.runner import RunHooks, RunResult, resume_campaign, run_campaign, start_campaign
 from cell.sequencer import Sequencer
 from cell.systemd import Watchdog, notify
 from solver.errors import InputError
@@ -36,6 +46,10 @@ log = logging.getLogger(__name__)
 COMMANDS = msg.COMMANDS
 # what a command's refusal looks like: the operator's mistake or the campaign's state, not a fault
 REFUSALS = (InputError, ValueError, TypeError, RuntimeError, OSError)
+CAMPAIGN_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")   # one path component, not hidden
+REQUEST = "request"           # what a refused request's errors name instead of a file
+START_KEYS = frozenset({"plan", "campaign", "dwell", "time_scale", "seed", "no_solve", "method", "model", "loss"})
+RESUME_KEYS = START_KEYS - {"plan"}
 
 
 @dataclass
@@ -50,12 +64,13 @@ class _Job:
 
 
 class Daemon:
-    def __init__(self, config: CellConfig) -> None:
-        self.config = config
+    def __init__(self, config: CellConfig, config_path: Path | None = None) -> None:
+        self.config, self.config_path = config, config_path
         self._lock = threading.Lock()
         self._job: _Job | None = None
         self._last_campaign: Path | None = None
         self._terminate = threading.Event()
+        self._closed = False
         self.bus = Bus(config.cell, daemon_bus_config(config.bus))
         self._logs = ExitStack()
         try:
@@ -70,25 +85,31 @@ class Daemon:
 
     # ------------------------------------------------------------------------ commands
     def _cmd_start(self, payload: dict | None) -> dict:
-        payload = payload or {}
+        payload = _checked(payload, START_KEYS)
         if "plan" not in payload:
-            raise ValueError("start needs {plan: PATH}")
+            raise ValueError(f"start needs {{plan: NAME}}, a plan in {self.config.daemon.plans}")
+        plan = self._plan(payload["plan"])
+        request = self._request(payload)
         with self._lock:
             self._require_idle()
-            store = start_campaign(Path(payload["plan"]), Path(payload["campaign"]) if payload.get("campaign") else None,
-                                   self.config)
-            self._launch(store, self._options(payload), resumed=False)
+            name = payload.get("campaign") or f"{plan.stem}-{dt.datetime.now().strftime('%Y%m%d-%H%M%S')}"
+            store = start_campaign(plan, self._campaign(name), self.config, request, self.config_path)
+            self._launch(store, None, resumed=False)
         return {"campaign": str(store.directory.resolve()), "state": "running"}
 
     def _cmd_resume(self, payload: dict | None) -> dict:
-        payload = payload or {}
+        payload = _checked(payload, RESUME_KEYS)
+        request = self._request(payload)
         with self._lock:
             self._require_idle()
-            directory = Path(payload["campaign"]) if payload.get("campaign") else self._last_campaign
-            if directory is None:
-                raise ValueError("resume needs {campaign: DIR}: no campaign has run in this daemon")
-            store = resume_store(directory)
-            self._launch(store, self._options(payload), resumed=True)
+            if payload.get("campaign"):
+                directory = self._campaign(payload["campaign"])
+            elif self._last_campaign is not None:
+                directory = self._last_campaign
+            else:
+                raise ValueError("resume needs {campaign: NAME}: no campaign has run in this daemon")
+            store, _, options = resume_campaign(directory, request, config=self.config)
+            self._launch(store, options, resumed=True)
         return {"campaign": str(store.directory.resolve()), "state": "running"}
 
     def _cmd_pause(self, payload: dict | None) -> dict:
@@ -113,21 +134,45 @@ class Daemon:
                     "calibration": str(job.result.calibration) if job.result and job.result.calibration else None}
 
     # ------------------------------------------------------------------------ jobs
-    def _options(self, payload: dict) -> RunOptions:
-        return RunOptions(dwell_s=payload.get("dwell"), time_scale=payload.get("time_scale"),
-                          seed=payload.get("seed"), solve=not payload.get("no_solve", False))
+    def _request(self, payload: dict) -> RunRequest:
+        """The run options of a request, validated as the CLI's are (refused in the reply)."""
+        no_solve = payload.get("no_solve")
+        if no_solve is not None and not isinstance(no_solve, bool):
+            raise InputError(REQUEST, f"must be true or false, got {no_solve!r}", field="no_solve")
+        return RunRequest.of({"dwell_s": payload.get("dwell"), "time_scale": payload.get("time_scale"),
+                              "seed": payload.get("seed"), "method": payload.get("method"),
+                              "model": payload.get("model"), "loss": payload.get("loss"),
+                              "solve": False if no_solve else None}, source=REQUEST)
+
+    def _plan(self, name: Any) -> Path:
+        """The plan ``name`` names in the daemon's plan directory; anything else is refused."""
+        root = self.config.daemon.plans.resolve()
+        path = _inside(root, name, "plan")
+        if not path.is_file():
+            raise InputError(REQUEST, f"no plan {name!r} in {root}", field="plan")
+        return path
+
+    def _campaign(self, name: Any) -> Path:
+        """The campaign directory ``name`` names under the campaign root (which is made if
+        missing); a name that is not one plain path component is refused."""
+        root = self.config.daemon.campaigns
+        if not isinstance(name, str) or not CAMPAIGN_NAME.match(name):
+            raise InputError(REQUEST, f"{name!r} is not a campaign name (letters, digits, . _ -; no path)",
+                             field="campaign")
+        root.mkdir(parents=True, exist_ok=True)
+        return _inside(root.resolve(), name, "campaign")
 
     def _require_idle(self) -> None:
         if self._job is not None and self._job.thread.is_alive():
             raise RuntimeError(f"a campaign is running: {self._job.store.directory}")
 
-    def _launch(self, store, options: RunOptions, resumed: bool) -> None:
+    def _launch(self, store, options: RunOptions | None, resumed: bool) -> None:
         job = _Job(store, threading.Thread(target=lambda: self._work(job, options, resumed),
                                            name="campaign", daemon=True))
         self._job, self._last_campaign = job, store.directory.resolve()
         job.thread.start()
 
-    def _work(self, job: _Job, options: RunOptions, resumed: bool) -> None:
+    def _work(self, job: _Job, options: RunOptions | None, resumed: bool) -> None:
         def on_sequencer(sequencer: Sequencer) -> None:
             job.sequencer = sequencer
             if job.stop_as or self._terminate.is_set():
@@ -141,6 +186,8 @@ class Daemon:
         except Exception as err:    # reported in status; the daemon itself goes on
             log.exception("campaign failed")
             job.error = f"{type(err).__name__}: {err}"
+        finally:
+            job.store.release()     # the campaign's lock: another driver may take it now
 
     def _stop_job(self, as_state: str) -> dict:
         with self._lock:
@@ -166,8 +213,17 @@ class Daemon:
         return 0
 
     def _healthy(self) -> bool:
-        job = self._job
-        return job is None or job.error is None
+        """Whether the service loop is alive: its state lock is free within a few seconds (a
+        command handler that hangs holds it). A campaign that failed is a status to report, not
+        a sick daemon: systemd restarting it would lose that status."""
+        if not self._lock.acquire(timeout=5.0):
+            return False
+        self._lock.release()
+        return not self.bus_closed
+
+    @property
+    def bus_closed(self) -> bool:
+        return self._closed
 
     def shutdown(self) -> None:
         self._terminate.set()
@@ -178,7 +234,32 @@ class Daemon:
         if job is not None:
             job.thread.join()
         self._logs.close()
+        self._closed = True
         self.bus.close()
+
+
+def _checked(payload: dict | None, keys: frozenset[str]) -> dict:
+    """``payload`` if it holds only ``keys`` (a misspelt option is refused, not ignored)."""
+    payload = payload or {}
+    unknown = sorted(set(payload) - keys)
+    if unknown:
+        raise InputError(REQUEST, f"unknown field {unknown[0]!r}; known: {', '.join(sorted(keys))}",
+                         field=unknown[0])
+    return payload
+
+
+def _inside(root: Path, name: Any, what: str) -> Path:
+    """``root / name`` resolved, refused unless it stays inside ``root`` (no absolute path, no
+    ``..``, no symlink out)."""
+    if not isinstance(name, str) or not name or "\0" in name:
+        raise InputError(REQUEST, f"must be a {what} name under {root}, got {name!r}", field=what)
+    relative = Path(name)
+    if relative.is_absolute() or ".." in relative.parts:
+        raise InputError(REQUEST, f"{name!r}: a {what} is named relative to {root}, without '..'", field=what)
+    path = (root / relative).resolve()
+    if not path.is_relative_to(root):
+        raise InputError(REQUEST, f"{name!r} leads out of {root} (a symlink?); refused", field=what)
+    return path
 
 
 def _refusing(command: Callable[[dict | None], dict]) -> Callable[[dict | None], dict]:

@@ -25,6 +25,7 @@ from conftest import free_port, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 QUICK = REPO / "plans" / "irb2600-quick.yaml"
+PLANS = QUICK.parent                  # the daemon's plan directory: requests name a plan in it
 
 
 def write_yaml(path: Path, data: dict) -> Path:
@@ -100,7 +101,8 @@ class Status:
 def local_daemon(tmp_path: Path) -> Iterator[tuple[DaemonProcess, Path, Bus]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = write_yaml(tmp_path / "cell.yaml", {"cell": "dtest", "time_scale": 0.004,
-                                                 "bus": {"listen": [endpoint]}})
+                                                 "bus": {"listen": [endpoint]},
+                                                 "daemon": {"plans": str(PLANS), "campaigns": str(tmp_path)}})
     daemon = DaemonProcess(config, tmp_path / "daemon.log")
     try:
         assert wait_for(lambda: command(config, "status") is not None, 20), daemon.log.read_text()
@@ -115,11 +117,11 @@ def test_daemon_runs_pauses_resumes_and_finishes(local_daemon, tmp_path: Path) -
     status = Status(bus)
     campaign = tmp_path / "campaign"
     # ~15 s of campaign at this time scale: room to pause it mid-way
-    code, reply, err = ctl(config, "start", str(QUICK), "--campaign", str(campaign), "--time-scale", "0.03")
+    code, reply, err = ctl(config, "start", QUICK.name, "--campaign", campaign.name, "--time-scale", "0.03")
     assert code == 0, err
     assert reply["state"] == "running" and Path(reply["campaign"]) == campaign.resolve()
     with pytest.raises(BusError, match="a campaign is running"):          # one campaign at a time
-        bus.request("cmd/start", {"plan": str(QUICK)}, timeout_s=3.0)
+        bus.request("cmd/start", {"plan": QUICK.name}, timeout_s=3.0)
     assert wait_for(lambda: status().get("progress") is not None, 20)
     reply = ask(bus, "pause")
     assert reply is not None and reply["state"] == "pausing"
@@ -146,7 +148,7 @@ def test_sigterm_finishes_the_reading_in_hand_and_exits_0(local_daemon, tmp_path
     daemon, config, bus = local_daemon
     status = Status(bus)
     campaign = tmp_path / "campaign"
-    assert ask(bus, "start", {"plan": str(QUICK), "campaign": str(campaign), "time_scale": 0.03}) is not None
+    assert ask(bus, "start", {"plan": QUICK.name, "campaign": campaign.name, "time_scale": 0.03}) is not None
     assert wait_for(lambda: status.done() >= 2, 20)
     assert daemon.stop() == 0, daemon.log.read_text()[-3000:]
     segments = list_segments(campaign / "log")
@@ -183,7 +185,7 @@ def exposed(tmp_path: Path) -> Iterator[tuple[Path, dict[str, Path]]]:
     (tmp_path / "wrong.pw").write_text("guess\n")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = write_yaml(tmp_path / "daemon.yaml", {
-        "cell": "secure", "time_scale": 0.0,
+        "cell": "secure", "time_scale": 0.0, "daemon": {"plans": str(PLANS), "campaigns": str(tmp_path)},
         "bus": {"mode": "router", "listen": [endpoint], "users_file": str(tmp_path / "users"),
                 "acl": {"operators": ["op"], "observers": ["obs"]}}})
     clients = {}
@@ -206,7 +208,7 @@ def test_exposed_daemon_refuses_wrong_and_missing_credentials(exposed) -> None:
     tmp, clients = exposed
     for who in ("wrong", "anonymous"):
         campaign = tmp / f"campaign-{who}"
-        assert command(clients[who], "start", {"plan": str(QUICK), "campaign": str(campaign)}) is None, who
+        assert command(clients[who], "start", {"plan": QUICK.name, "campaign": campaign.name}) is None, who
         assert not campaign.exists()
     code, reply, err = ctl(clients["wrong"], "status")              # and the command line says so
     assert code == 1 and reply is None and err.count("\n") == 1, err
@@ -216,8 +218,8 @@ def test_exposed_daemon_refuses_wrong_and_missing_credentials(exposed) -> None:
 def test_observer_reads_but_cannot_start(exposed) -> None:
     tmp, clients = exposed
     campaign = tmp / "campaign-observer"
-    assert command(clients["observer"], "start", {"plan": str(QUICK), "campaign": str(campaign)}) is None
+    assert command(clients["observer"], "start", {"plan": QUICK.name, "campaign": campaign.name}) is None
     assert not campaign.exists()
     assert command(clients["observer"], "status") is None        # cmd/* is the operators' alone
-    reply = command(clients["operator"], "start", {"plan": str(QUICK), "campaign": str(tmp / "campaign-op")})
+    reply = command(clients["operator"], "start", {"plan": QUICK.name, "campaign": "campaign-op"})
     assert reply is not None and reply["state"] == "running"
