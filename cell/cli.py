@@ -44,8 +44,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="campaign or data directory (measurements.csv + robot.yaml)")
         sp.add_argument("--measurements", type=Path, help="measurements CSV")
         sp.add_argument("--robot", type=Path, help="robot model YAML")
-        sp.add_argument("--holdout", type=int, default=0, metavar="K",
-                        help="keep K poses spread over the data out of the fit, for validation")
+        sp.add_argument("--holdout", type=int, metavar="K",
+                        help="keep K poses spread over the data out of the fit, for validation "
+                             "(default: a campaign's plan's held-out configurations, else 0)")
 
     s = sub.add_parser("solve", help="calibrate a robot from SMR measurements")
     data_source(s)
@@ -172,10 +173,13 @@ def _solve_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loss", choices=LOSSES, help="linear (default), huber or cauchy")
 
 
-def _load_data(args: argparse.Namespace) -> tuple[RobotModel, Measurements, Path]:
-    """Robot and readings from DIR or --measurements/--robot; returns the folder outputs go to."""
+def _load_data(args: argparse.Namespace) -> tuple[RobotModel, Measurements, Path, int | list[int]]:
+    """Robot and readings from DIR or --measurements/--robot; returns the folder outputs go to
+    and the holdout: --holdout K, or on a campaign its plan's held-out configurations (what the
+    run validated on), so a campaign's figures are the same whichever command made them."""
     from solver.measurements import read_measurements
     from solver.robotfile import load_robot
+    plan = None
     if args.dir is not None:
         if args.measurements or args.robot:
             raise InputError(None, "give either a directory or --measurements with --robot, not both")
@@ -183,6 +187,8 @@ def _load_data(args: argparse.Namespace) -> tuple[RobotModel, Measurements, Path
             raise InputError(args.dir, "no such directory")
         robot_path, csv_path = args.dir / "robot.yaml", args.dir / "measurements.csv"
         out_dir = args.dir
+        if (args.dir / "plan.yaml").exists():
+            plan = _finished_campaign_plan(args.dir)
     else:
         if not (args.measurements and args.robot):
             raise InputError(None, "give a directory, or both --measurements CSV and --robot ROBOT.yaml")
@@ -191,14 +197,33 @@ def _load_data(args: argparse.Namespace) -> tuple[RobotModel, Measurements, Path
     robot = load_robot(robot_path)
     data = read_measurements(csv_path, robot)
     n_poses = len(data.pose_ids())
-    if args.holdout < 0 or args.holdout >= n_poses:
-        raise InputError(csv_path, f"--holdout {args.holdout}: must be 0 to {n_poses - 1} for {n_poses} poses")
+    holdout: int | list[int]
+    if args.holdout is None and plan is not None:
+        from cell.campaign import measured_holdout
+        holdout = measured_holdout(plan, data)
+        n_held = len(holdout)
+    else:
+        holdout = n_held = 0 if args.holdout is None else args.holdout
+        if holdout < 0 or holdout >= n_poses:
+            raise InputError(csv_path, f"--holdout {holdout}: must be 0 to {n_poses - 1} for {n_poses} poses")
     # fewer coordinates than parameters cannot calibrate anything (and hides behind "converged")
-    fit_readings = len(data) * (n_poses - args.holdout) / n_poses
+    fit_readings = len(data) * (n_poses - n_held) / n_poses
     if 3 * fit_readings <= len(robot.parameter_names()):
-        raise InputError(csv_path, f"{n_poses - args.holdout} poses to fit ({int(fit_readings)} readings) are too few "
+        raise InputError(csv_path, f"{n_poses - n_held} poses to fit ({int(fit_readings)} readings) are too few "
                                    f"for the {len(robot.parameter_names())} parameters of {robot.name}")
-    return robot, data, out_dir
+    return robot, data, out_dir, holdout
+
+
+def _finished_campaign_plan(directory: Path):
+    """The plan of the campaign in ``directory`` if it has finished measuring; an interrupted
+    one is bad input that says how to continue it."""
+    from cell.campaign import CampaignStore
+    store = CampaignStore(directory)
+    if not store.finished(store.record()):
+        state = store.info().get("state", "interrupted")
+        raise InputError(directory, f"the campaign has not finished measuring (state: {state}); "
+                                    f"continue it with `cell resume {directory}`")
+    return store.plan()
 
 
 def _summary(result: CalibrationResult, out: Path, console: Console) -> None:
@@ -226,8 +251,8 @@ def _summary(result: CalibrationResult, out: Path, console: Console) -> None:
 def cmd_solve(args: argparse.Namespace, console: Console) -> int:
     from solver.calibrate import calibrate
     from solver.result import write_result
-    robot, data, out_dir = _load_data(args)
-    result = calibrate(robot, data, args.method, holdout=args.holdout, qp=args.qp, loss=args.loss, model=args.model)
+    robot, data, out_dir, holdout = _load_data(args)
+    result = calibrate(robot, data, args.method, holdout=holdout, qp=args.qp, loss=args.loss, model=args.model)
     out = args.out or out_dir / "calibration.yaml"
     write_result(result, out)
     if args.urdf:
@@ -242,12 +267,12 @@ def cmd_compare(args: argparse.Namespace, console: Console) -> int:
     from rich.progress import Progress
     from solver.compare import compare, plot_comparison
     from solver.fileio import write_text_atomic
-    robot, data, out_dir = _load_data(args)
+    robot, data, out_dir, holdout = _load_data(args)
     out_dir = args.out or out_dir
     n_methods = 6 if robot.n_smrs == 3 else 1 + robot.n_smrs
     with Progress(console=console, transient=True) as progress:
         task = progress.add_task("fitting the conditions", total=n_methods)
-        table = compare(robot, data, holdout=args.holdout,
+        table = compare(robot, data, holdout=holdout,
                         on_condition=lambda m: progress.advance(task))
     shown = Table(title="Sum of squared errors per condition (Mao et al. 2019, Table 3)")
     shown.add_column("quantity", no_wrap=True)

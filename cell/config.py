@@ -142,6 +142,8 @@ class DaemonConfig(StrictModel):
     @field_validator("plans", "campaigns", mode="before")
     @classmethod
     def _text(cls, value: Any) -> Any:
+        if isinstance(value, Path):          # built in code
+            return value
         if not isinstance(value, str) or not value:
             raise ValueError("must be a directory path (text)")
         return value

@@ -71,6 +71,7 @@ class Daemon:
         self._last_campaign: Path | None = None
         self._terminate = threading.Event()
         self._closed = False
+        self.health_timeout_s = 5.0          # a handler holding the state longer is hung
         self.bus = Bus(config.cell, daemon_bus_config(config.bus))
         self._logs = ExitStack()
         try:
@@ -216,7 +217,7 @@ class Daemon:
         """Whether the service loop is alive: its state lock is free within a few seconds (a
         command handler that hangs holds it). A campaign that failed is a status to report, not
         a sick daemon: systemd restarting it would lose that status."""
-        if not self._lock.acquire(timeout=5.0):
+        if not self._lock.acquire(timeout=self.health_timeout_s):
             return False
         self._lock.release()
         return not self.bus_closed

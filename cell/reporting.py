@@ -76,9 +76,11 @@ def campaign_facts(store: CampaignStore, plan: Plan) -> CampaignFacts:
         search_radius_mm=float(plan.spec.search.radius_mm), incidents=sorted(incidents), prediction=prediction)
 
 
-def write_campaign_report(directory: Path) -> ReportFiles:
+def write_campaign_report(directory: Path, measured: bool = False) -> ReportFiles:
     """Write ``directory``'s exports (calibration.urdf, parameters.csv) and ``report/`` from its
-    files. A directory that is not a finished, solved campaign is bad input (InputError)."""
+    files. A directory that is not a finished, solved campaign is bad input (InputError);
+    ``measured``: the caller knows it has finished measuring (the run itself, before its
+    ``finished`` event)."""
     directory = Path(directory)
     if not directory.is_dir():
         raise InputError(directory, "no such directory")
@@ -87,6 +89,10 @@ def write_campaign_report(directory: Path) -> ReportFiles:
         raise InputError(directory, "is not a campaign directory (no plan.yaml)")
     if not list_segments(store.log_dir):
         raise InputError(store.log_dir, "no MCAP segments: the campaign has recorded nothing")
+    if not measured and not store.finished(store.record()):
+        state = store.info().get("state", "interrupted")
+        raise InputError(directory, f"the campaign has not finished measuring (state: {state}); "
+                                    f"continue it with `cell resume {directory}`")
     calibration_path = directory / "calibration.yaml"
     if not calibration_path.exists():
         raise InputError(calibration_path, "no such file; `cell solve DIR` calibrates a campaign measured "

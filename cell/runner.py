@@ -76,8 +76,8 @@ def resume_campaign(directory: Path, request: RunRequest | None = None,
     """The campaign in ``directory``, locked by this process and ready to continue, with the
     options it was created with (``request`` may change the time scale only) and its frozen
     config, or the one at ``config_path`` (or ``config``, the daemon's own) if it has the same
-    identity (``cell.intent.config_identity``)."""
-    store = resume_store(directory)
+    identity (``cell.intent.config_identity``). Every check comes before anything is touched."""
+    store, record = _locked_for_resume(directory)
     try:
         stored = load_options(store.directory)
         frozen = store.directory / CONFIG_FILE
@@ -88,6 +88,7 @@ def resume_campaign(directory: Path, request: RunRequest | None = None,
         asked = (request or RunRequest()).model_copy(update={"config_fingerprint": config_identity(config)})
         options = continue_with(stored, asked, store.directory / RUN_FILE)
         check_for_robot(config, store.plan().robot, source)
+        _salvage(store, record)
     except BaseException:
         store.release()
         raise
@@ -173,14 +174,25 @@ def _solve_and_report(store: CampaignStore, plan: Plan, data, record, options: R
     path = store.directory / "calibration.yaml"
     write_result(result, path)
     # the same code as `cell report DIR`: exports and report/ from the files just written
-    report = write_campaign_report(store.directory).page
+    report = write_campaign_report(store.directory, measured=True).page
     return path, report
 
 
 def resume_store(directory: Path) -> CampaignStore:
-    """The campaign in ``directory``, locked by this process and ready to continue: segments cut
-    by a crash are salvaged first (rewritten complete, the original kept as .damaged), so the
-    whole log opens in Foxglove. A finished campaign is refused, by its record or campaign.yaml."""
+    """The campaign in ``directory``, locked by this process and ready to continue (its options
+    unchecked: ``resume_campaign`` checks them)."""
+    store, record = _locked_for_resume(directory)
+    try:
+        _salvage(store, record)
+    except BaseException:
+        store.release()
+        raise
+    return store
+
+
+def _locked_for_resume(directory: Path) -> tuple[CampaignStore, CampaignRecord]:
+    """The campaign in ``directory`` and its record, locked by this process; a finished
+    campaign (by its record or campaign.yaml) or a changed plan is refused."""
     directory = Path(directory)
     store = CampaignStore(directory)
     if not directory.is_dir():
@@ -193,12 +205,17 @@ def resume_store(directory: Path) -> CampaignStore:
         if store.finished(record):
             raise InputError(directory, "this campaign has finished; `cell solve` or `cell report` work on it")
         store.check_plan(store.plan(), record)       # refuse before touching anything
-        for name in record.incomplete_segments:
-            try:
-                recover_segment(store.log_dir / name)
-            except SegmentInUseError:
-                log.info("%s is still being written by a live recorder; left as it is", name)
     except BaseException:
         store.release()
         raise
-    return store
+    return store, record
+
+
+def _salvage(store: CampaignStore, record: CampaignRecord) -> None:
+    """Segments cut by a crash rewritten complete (the original kept as .damaged), so the
+    whole log opens in Foxglove."""
+    for name in record.incomplete_segments:
+        try:
+            recover_segment(store.log_dir / name)
+        except SegmentInUseError:
+            log.info("%s is still being written by a live recorder; left as it is", name)

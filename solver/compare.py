@@ -9,7 +9,7 @@ from __future__ import annotations
 import csv
 import io
 from dataclasses import dataclass
-from typing import Callable
+from typing import Callable, Sequence
 
 from solver.calibrate import CalibrationResult, calibrate
 from solver.measurements import Measurements
@@ -48,7 +48,7 @@ def _fmt(v: float | None) -> str:
     return f"{v:.4g}" if abs(v) >= 1e-3 or v == 0 else f"{v:.3e}"
 
 
-def compare(nominal: RobotModel, data: Measurements, holdout: int = 0,
+def compare(nominal: RobotModel, data: Measurements, holdout: int | Sequence[int] = 0,
             on_condition: Callable[[str], None] | None = None) -> ComparisonTable:
     """Fit every condition the robot's SMR count allows and tabulate them."""
     results: dict[str, CalibrationResult] = {}

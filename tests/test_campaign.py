@@ -242,14 +242,15 @@ class KillLog:
 
 
 def kill_resume_until_finished(procs: Procs, plan: Path, campaign: Path, reference: Timed,
-                               kills: int, rng: random.Random) -> KillLog:
+                               kills: int, rng: random.Random, run_extra: tuple = ()) -> KillLog:
     """``cell run`` then ``cell resume`` (both --no-solve), SIGKILLing the first ``kills`` runs at
-    random instants of the campaign (module docstring); then one resume runs to the end."""
+    random instants of the campaign (module docstring); then one resume runs to the end.
+    ``run_extra``: options given to ``cell run`` only (resume must take them from the campaign)."""
     total = len(plan_keys(plan)) // N_SMRS
     span = reference.measuring_s
     points = sorted(rng.uniform(0.0, 0.85 * span) for _ in range(kills))
     history = KillLog()
-    args: tuple = ("run", plan, "--campaign", campaign)
+    args: tuple = ("run", plan, "--campaign", campaign, *run_extra)
     while True:
         before = segment_names(campaign)
         done = len(set(recorded_measurements(campaign))) / N_SMRS     # poses' worth measured

@@ -223,3 +223,68 @@ def test_observer_reads_but_cannot_start(exposed) -> None:
     assert command(clients["observer"], "status") is None        # cmd/* is the operators' alone
     reply = command(clients["operator"], "start", {"plan": QUICK.name, "campaign": "campaign-op"})
     assert reply is not None and reply["state"] == "running"
+
+
+def test_exposed_daemon_confines_plans_and_campaigns(exposed) -> None:
+    """Over the authenticating router: a campaign name that escapes the root, or a plan that is
+    a path outside the plan directory, is refused in the reply and creates nothing."""
+    tmp, clients = exposed
+    outside = tmp / "outside"
+    outside.mkdir()
+    (tmp / "link-out").symlink_to(outside)                 # a symlink in the root leading out of it
+    (outside / "plan.yaml").write_text(QUICK.read_text())
+    before = sorted(p.name for p in tmp.iterdir())
+    refused = [({"plan": QUICK.name, "campaign": "../escaped"}, "campaign"),
+               ({"plan": QUICK.name, "campaign": str(outside / "abs")}, "campaign"),
+               ({"plan": QUICK.name, "campaign": "link-out"}, "campaign"),
+               ({"plan": QUICK.name, "campaign": "a/b"}, "campaign"),
+               ({"plan": str(outside / "plan.yaml")}, "plan"),
+               ({"plan": "../" + QUICK.name}, "plan"),
+               ({"plan": QUICK.name, "time_scale": -1}, "--time-scale"),
+               ({"plan": QUICK.name, "dwell": 1e9}, "--dwell"),
+               ({"plan": QUICK.name, "speed": 3}, "speed")]
+    with client(clients["operator"]) as bus:
+        for payload, field in refused:
+            with pytest.raises(BusError, match=field):
+                bus.request("cmd/start", payload, timeout_s=5.0)
+        assert ask(bus, "status")["state"] == "idle"
+    assert sorted(p.name for p in tmp.iterdir()) == before, "a refused start created something"
+    assert list(outside.iterdir()) == [outside / "plan.yaml"]
+    log = (tmp / "daemon.log").read_text()
+    assert "Traceback" not in log and log.count("refused") >= len(refused), log
+
+
+def test_ctl_refusal_exits_2_with_the_daemons_message(local_daemon, tmp_path: Path) -> None:
+    daemon, config, bus = local_daemon
+    code, reply, err = ctl(config, "start", QUICK.name, "--time-scale", "-1")
+    assert code == 2 and reply is None and "--time-scale" in err and err.count("\n") == 1, err
+    assert ask(bus, "status")["state"] == "idle"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith("irb2600")], "a refused start created a campaign"
+
+
+def test_watchdog_health_is_the_service_loop_not_the_last_campaign(tmp_path: Path) -> None:
+    """A campaign that failed is reported in status; the daemon stays healthy (systemd would
+    otherwise restart it and lose that status)."""
+    import threading
+
+    from cell.campaign import CampaignStore
+    from cell.config import CellConfig, DaemonConfig
+    from cell.daemon import Daemon, _Job
+    from cell.record.bus import BusConfig
+    d = Daemon(CellConfig(cell="wd", bus=BusConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)),
+                          daemon=DaemonConfig(plans=PLANS, campaigns=tmp_path)))
+    try:
+        assert d._healthy()
+        failed = _Job(CampaignStore(tmp_path / "failed"), threading.Thread(target=lambda: None),
+                      error="RuntimeError: the tracker link dropped")
+        failed.thread.start()
+        failed.thread.join()
+        d._job = failed                         # what _work leaves after a campaign raised
+        assert d._cmd_status(None)["state"] == "error"
+        assert d._healthy(), "a failed campaign made the daemon unhealthy"
+        d.health_timeout_s = 0.2
+        with d._lock:                           # a command handler stuck holding the state
+            assert not d._healthy()
+    finally:
+        d.shutdown()
+    assert not d._healthy(), "a daemon whose bus is closed is not alive"

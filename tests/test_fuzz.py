@@ -129,14 +129,17 @@ def test_cli_never_shows_a_traceback(tmp_path_factory, capsys, text: str) -> Non
 
 
 @pytest.fixture(scope="module")
-def daemon():
+def daemon(tmp_path_factory):
     from cell.record.bus import Bus, BusConfig
-    from cell.config import CellConfig
+    from cell.config import CellConfig, DaemonConfig
     from cell.daemon import Daemon
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    d = Daemon(CellConfig(cell="fuzz", bus=BusConfig(listen=(endpoint,))))
+    root = tmp_path_factory.mktemp("daemon")
+    (root / "plans").mkdir()
+    d = Daemon(CellConfig(cell="fuzz", bus=BusConfig(listen=(endpoint,)),
+                          daemon=DaemonConfig(plans=root / "plans", campaigns=root / "campaigns")))
     client = Bus("fuzz", BusConfig(mode="client", connect=(endpoint,)))
-    yield client
+    yield client, root
     client.close()
     d.shutdown()
 
@@ -152,15 +155,16 @@ payloads = st.one_of(st.none(), st.dictionaries(st.sampled_from(["plan", "campai
 
 @settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(command=st.sampled_from(["start", "resume", "pause", "abort", "status"]), payload=payloads)
-def test_daemon_survives_any_command_payload(daemon, tmp_path_factory, command: str, payload) -> None:
+def test_daemon_survives_any_command_payload(daemon, command: str, payload) -> None:
+    """No plan exists in the daemon's plan directory and no campaign under its root, so every
+    start and resume must be refused in the reply, and nothing created; the daemon stays idle."""
     from cell.record.bus import BusError
-    if isinstance(payload, dict) and isinstance(payload.get("campaign"), str):
-        payload["campaign"] = str(tmp_path_factory.mktemp("d") / "campaign")   # never outside tmp
-    if isinstance(payload, dict) and isinstance(payload.get("plan"), str):
-        payload["plan"] = str(tmp_path_factory.mktemp("d") / "missing.yaml")
-    try:
-        daemon.request(f"cmd/{command}", payload, timeout_s=5.0)
-    except BusError:
-        pass
-    assert daemon.request("cmd/status", None, timeout_s=5.0)["state"] in ("idle", "error", "running",
-                                                                          "finished", "paused", "stopped")
+    bus, root = daemon
+    if command in ("start", "resume", "pause", "abort"):
+        with pytest.raises(BusError):
+            bus.request(f"cmd/{command}", payload, timeout_s=5.0)
+    else:
+        bus.request(f"cmd/{command}", payload, timeout_s=5.0)
+    assert bus.request("cmd/status", None, timeout_s=5.0)["state"] == "idle"
+    assert {p.name for p in root.iterdir()} <= {"plans", "campaigns"}
+    assert not (root / "campaigns").exists() or not list((root / "campaigns").iterdir())
