@@ -86,8 +86,8 @@ class RunOptions(StrictModel):
     # None only in options built in code (tests, benchmarks): the config's, the plan's value;
     # a stored run.yaml always holds them resolved
     seed: Seed | None = None                      # the simulated world and its noise
-    dwell_s: Dwell | None = None                  # settling per configuration
-    time_scale: TimeScale | None = None           # the simulated clock (1 real time, 0 no waiting)
+    dwell_s: NonNegative | None = None            # settling per configuration (the plan's may be long)
+    time_scale: NonNegative | None = None         # the simulated clock (1 real time, 0 no waiting)
     method: Method = "minimax"
     model: Model = "geometric"
     loss: Loss = "linear"

@@ -25,6 +25,7 @@ What this proves:
 from __future__ import annotations
 
 import random
+import shutil
 import signal
 import subprocess
 import time
@@ -105,16 +106,28 @@ def test_resume_without_options_keeps_the_runs_seed_20_kills(procs, tmp_path, se
     check_seed_kept(procs, tmp_path, seed7_reference, kills=20)
 
 
-@pytest.fixture
-def stopped_campaign(procs, tmp_path) -> Path:
-    """A seed-7 campaign stopped by SIGTERM after a few readings (exit 4)."""
-    campaign = tmp_path / "S"
-    proc = procs.start("run", "run", QUICK, "--campaign", campaign, "--no-solve", "--seed", SEED,
+@pytest.fixture(scope="module")
+def stopped_template(tmp_path_factory) -> Path:
+    """A seed-7 campaign stopped by SIGTERM after a few readings (exit 4), made once."""
+    base = tmp_path_factory.mktemp("stopped")
+    p = Procs(base / "proc-logs")
+    campaign = base / "S"
+    try:
+        proc = p.start("run", "run", QUICK, "--campaign", campaign, "--no-solve", "--seed", SEED,
                        "--method", "sum", "--time-scale", 0.02)
-    assert wait_until(lambda: len(recorded_measurements(campaign)) >= 2 * N_SMRS, RUN_TIMEOUT_S, proc), stderr_of(proc)
-    proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=60) == 4, stderr_of(proc)
+        assert wait_until(lambda: len(recorded_measurements(campaign)) >= 2 * N_SMRS, RUN_TIMEOUT_S, proc), \
+            stderr_of(proc)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=60) == 4, stderr_of(proc)
+    finally:
+        p.close()
     return campaign
+
+
+@pytest.fixture
+def stopped_campaign(stopped_template, tmp_path) -> Path:
+    """A copy of the stopped campaign for one test to change."""
+    return Path(shutil.copytree(stopped_template, tmp_path / "S"))
 
 
 @pytest.mark.parametrize("option, value, stored_as", [("--seed", "8", "seed 7"), ("--dwell", "3", "dwell_s 10.0"),
