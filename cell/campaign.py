@@ -26,8 +26,8 @@ import fcntl
 import json
 import os
 import shutil
+import secrets
 import socket
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Sequence
@@ -182,8 +182,8 @@ class CampaignStore:
         return self.directory.name
 
     @classmethod
-    def create(cls, plan: Plan, directory: Path | None, cell: str, run_options: str = "",
-               config_text: bytes = b"") -> "CampaignStore":
+    def create(cls, plan: Plan, directory: Path | None, cell: str, run_options: str,
+               config_text: bytes) -> "CampaignStore":
         """A new campaign directory with the plan, its robot, the run options (``run_options``,
         run.yaml's text) and the cell config (``config_text``) frozen in it, locked by this
         process. Built beside its final name and renamed into place, so it exists complete or
@@ -199,7 +199,8 @@ class CampaignStore:
         if directory.is_dir() and any(directory.iterdir()):
             raise InputError(directory, "is not empty; name a new campaign directory")
         directory.parent.mkdir(parents=True, exist_ok=True)
-        building = Path(tempfile.mkdtemp(prefix=f".{directory.name}.creating-", dir=directory.parent))
+        building = directory.parent / f".{directory.name}.creating-{os.getpid()}-{secrets.token_hex(4)}"
+        building.mkdir()                       # (the umask applies, as to the final directory)
         store = cls(building)
         try:
             store.lock()                       # the lock file's inode moves with the rename
@@ -210,13 +211,13 @@ class CampaignStore:
             frozen["robot"] = "robot.yaml"    # the copy names the robot beside it
             write_text_atomic(building / "plan.yaml", f"# frozen copy of {plan.path} for campaign {directory.name}\n"
                               + yaml.safe_dump(frozen, sort_keys=False))
-            if run_options:
-                write_text_atomic(building / "run.yaml", run_options)
-            if config_text:
-                (building / "cell.yaml").write_bytes(config_text)
+            write_text_atomic(building / "run.yaml", run_options)
+            with open(building / "cell.yaml", "wb") as f:     # the config's own bytes
+                f.write(config_text)
+                f.flush()
+                os.fsync(f.fileno())
             store.directory = building
             store.write_info(cell, "created", id_=directory.name, plan_fingerprint=plan.fingerprint())
-            os.chmod(building, 0o755)          # mkdtemp makes it private
             _fsync_dir(building)
             os.rename(building, directory)     # replaces an empty directory of that name, atomically
             _fsync_dir(directory.parent)
