@@ -25,6 +25,7 @@ from conftest import free_port, wait_for
 
 REPO = Path(__file__).resolve().parents[1]
 QUICK = REPO / "plans" / "irb2600-quick.yaml"
+PLANS = QUICK.parent                  # the daemon's plan directory: requests name a plan in it
 
 
 def write_yaml(path: Path, data: dict) -> Path:
@@ -100,7 +101,8 @@ class Status:
 def local_daemon(tmp_path: Path) -> Iterator[tuple[DaemonProcess, Path, Bus]]:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = write_yaml(tmp_path / "cell.yaml", {"cell": "dtest", "time_scale": 0.004,
-                                                 "bus": {"listen": [endpoint]}})
+                                                 "bus": {"listen": [endpoint]},
+                                                 "daemon": {"plans": str(PLANS), "campaigns": str(tmp_path)}})
     daemon = DaemonProcess(config, tmp_path / "daemon.log")
     try:
         assert wait_for(lambda: command(config, "status") is not None, 20), daemon.log.read_text()
@@ -115,11 +117,11 @@ def test_daemon_runs_pauses_resumes_and_finishes(local_daemon, tmp_path: Path) -
     status = Status(bus)
     campaign = tmp_path / "campaign"
     # ~15 s of campaign at this time scale: room to pause it mid-way
-    code, reply, err = ctl(config, "start", str(QUICK), "--campaign", str(campaign), "--time-scale", "0.03")
+    code, reply, err = ctl(config, "start", QUICK.name, "--campaign", campaign.name, "--time-scale", "0.03")
     assert code == 0, err
     assert reply["state"] == "running" and Path(reply["campaign"]) == campaign.resolve()
     with pytest.raises(BusError, match="a campaign is running"):          # one campaign at a time
-        bus.request("cmd/start", {"plan": str(QUICK)}, timeout_s=3.0)
+        bus.request("cmd/start", {"plan": QUICK.name}, timeout_s=3.0)
     assert wait_for(lambda: status().get("progress") is not None, 20)
     reply = ask(bus, "pause")
     assert reply is not None and reply["state"] == "pausing"
@@ -146,7 +148,7 @@ def test_sigterm_finishes_the_reading_in_hand_and_exits_0(local_daemon, tmp_path
     daemon, config, bus = local_daemon
     status = Status(bus)
     campaign = tmp_path / "campaign"
-    assert ask(bus, "start", {"plan": str(QUICK), "campaign": str(campaign), "time_scale": 0.03}) is not None
+    assert ask(bus, "start", {"plan": QUICK.name, "campaign": campaign.name, "time_scale": 0.03}) is not None
     assert wait_for(lambda: status.done() >= 2, 20)
     assert daemon.stop() == 0, daemon.log.read_text()[-3000:]
     segments = list_segments(campaign / "log")
@@ -183,7 +185,7 @@ def exposed(tmp_path: Path) -> Iterator[tuple[Path, dict[str, Path]]]:
     (tmp_path / "wrong.pw").write_text("guess\n")
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     config = write_yaml(tmp_path / "daemon.yaml", {
-        "cell": "secure", "time_scale": 0.0,
+        "cell": "secure", "time_scale": 0.0, "daemon": {"plans": str(PLANS), "campaigns": str(tmp_path)},
         "bus": {"mode": "router", "listen": [endpoint], "users_file": str(tmp_path / "users"),
                 "acl": {"operators": ["op"], "observers": ["obs"]}}})
     clients = {}
@@ -206,7 +208,7 @@ def test_exposed_daemon_refuses_wrong_and_missing_credentials(exposed) -> None:
     tmp, clients = exposed
     for who in ("wrong", "anonymous"):
         campaign = tmp / f"campaign-{who}"
-        assert command(clients[who], "start", {"plan": str(QUICK), "campaign": str(campaign)}) is None, who
+        assert command(clients[who], "start", {"plan": QUICK.name, "campaign": campaign.name}) is None, who
         assert not campaign.exists()
     code, reply, err = ctl(clients["wrong"], "status")              # and the command line says so
     assert code == 1 and reply is None and err.count("\n") == 1, err
@@ -216,8 +218,73 @@ def test_exposed_daemon_refuses_wrong_and_missing_credentials(exposed) -> None:
 def test_observer_reads_but_cannot_start(exposed) -> None:
     tmp, clients = exposed
     campaign = tmp / "campaign-observer"
-    assert command(clients["observer"], "start", {"plan": str(QUICK), "campaign": str(campaign)}) is None
+    assert command(clients["observer"], "start", {"plan": QUICK.name, "campaign": campaign.name}) is None
     assert not campaign.exists()
     assert command(clients["observer"], "status") is None        # cmd/* is the operators' alone
-    reply = command(clients["operator"], "start", {"plan": str(QUICK), "campaign": str(tmp / "campaign-op")})
+    reply = command(clients["operator"], "start", {"plan": QUICK.name, "campaign": "campaign-op"})
     assert reply is not None and reply["state"] == "running"
+
+
+def test_exposed_daemon_confines_plans_and_campaigns(exposed) -> None:
+    """Over the authenticating router: a campaign name that escapes the root, or a plan that is
+    a path outside the plan directory, is refused in the reply and creates nothing."""
+    tmp, clients = exposed
+    outside = tmp / "outside"
+    outside.mkdir()
+    (tmp / "link-out").symlink_to(outside)                 # a symlink in the root leading out of it
+    (outside / "plan.yaml").write_text(QUICK.read_text())
+    before = sorted(p.name for p in tmp.iterdir())
+    refused = [({"plan": QUICK.name, "campaign": "../escaped"}, "campaign"),
+               ({"plan": QUICK.name, "campaign": str(outside / "abs")}, "campaign"),
+               ({"plan": QUICK.name, "campaign": "link-out"}, "campaign"),
+               ({"plan": QUICK.name, "campaign": "a/b"}, "campaign"),
+               ({"plan": str(outside / "plan.yaml")}, "plan"),
+               ({"plan": "../" + QUICK.name}, "plan"),
+               ({"plan": QUICK.name, "time_scale": -1}, "--time-scale"),
+               ({"plan": QUICK.name, "dwell": 1e9}, "--dwell"),
+               ({"plan": QUICK.name, "speed": 3}, "speed")]
+    with client(clients["operator"]) as bus:
+        for payload, field in refused:
+            with pytest.raises(BusError, match=field):
+                bus.request("cmd/start", payload, timeout_s=5.0)
+        assert ask(bus, "status")["state"] == "idle"
+    assert sorted(p.name for p in tmp.iterdir()) == before, "a refused start created something"
+    assert list(outside.iterdir()) == [outside / "plan.yaml"]
+    log = (tmp / "daemon.log").read_text()
+    assert "Traceback" not in log and log.count("refused") >= len(refused), log
+
+
+def test_ctl_refusal_exits_2_with_the_daemons_message(local_daemon, tmp_path: Path) -> None:
+    daemon, config, bus = local_daemon
+    code, reply, err = ctl(config, "start", QUICK.name, "--time-scale", "-1")
+    assert code == 2 and reply is None and "--time-scale" in err and err.count("\n") == 1, err
+    assert ask(bus, "status")["state"] == "idle"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith("irb2600")], "a refused start created a campaign"
+
+
+def test_watchdog_health_is_the_service_loop_not_the_last_campaign(tmp_path: Path) -> None:
+    """A campaign that failed is reported in status; the daemon stays healthy (systemd would
+    otherwise restart it and lose that status)."""
+    import threading
+
+    from cell.campaign import CampaignStore
+    from cell.config import CellConfig, DaemonConfig
+    from cell.daemon import Daemon, _Job
+    from cell.record.bus import BusConfig
+    d = Daemon(CellConfig(cell="wd", bus=BusConfig(listen=(f"tcp/127.0.0.1:{free_port()}",)),
+                          daemon=DaemonConfig(plans=PLANS, campaigns=tmp_path)))
+    try:
+        assert d._healthy()
+        failed = _Job(CampaignStore(tmp_path / "failed"), threading.Thread(target=lambda: None),
+                      error="RuntimeError: the tracker link dropped")
+        failed.thread.start()
+        failed.thread.join()
+        d._job = failed                         # what _work leaves after a campaign raised
+        assert d._cmd_status(None)["state"] == "error"
+        assert d._healthy(), "a failed campaign made the daemon unhealthy"
+        d.health_timeout_s = 0.2
+        with d._lock:                           # a command handler stuck holding the state
+            assert not d._healthy()
+    finally:
+        d.shutdown()
+    assert not d._healthy(), "a daemon whose bus is closed is not alive"
