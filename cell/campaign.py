@@ -296,9 +296,14 @@ class CampaignStore:
         return True
 
     def finished(self, record: CampaignRecord) -> bool:
-        """Whether the campaign has finished, by its record or by campaign.yaml (written after
-        the finished event, and kept even if that event never reached a segment)."""
-        return record.finished or self.info().get("state") == FINISHED
+        """Whether the campaign has finished: by its record, or by campaign.yaml (written before
+        the finished event is sent, and kept even if that event never reached a segment) while
+        the record is intact. A record found damaged since, or cut short, is missing readings: the
+        campaign is then not finished, and resume measures them again."""
+        if record.finished:
+            return True
+        intact = not record.damaged and not record.incomplete_segments
+        return intact and self.info().get("state") == FINISHED
 
     def record(self, plan: Plan | None = None) -> CampaignRecord:
         """What the segments hold (``plan``: the campaign's, if already loaded)."""

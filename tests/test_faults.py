@@ -173,6 +173,7 @@ def test_a_full_disk_pauses_and_the_pause_itself_never_fails(tmp_path: Path, sma
     partial = store.record()
     assert 0 < len(partial.readings) < 90
     filler.unlink()
+    store.release()                        # this process drove it; now it resumes it
     resumed = run_campaign(resume_store(disk / "campaign"), config, RunOptions(solve=False), resumed=True)
     assert resumed.state == "finished", resumed.detail
     assert yaml.safe_load((disk / "campaign" / "campaign.yaml").read_text())["state"] == "finished"

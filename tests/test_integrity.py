@@ -292,6 +292,11 @@ def test_cell_resume_and_the_report_list_a_damaged_reading(reference: Path, tmp_
     assert "1 damaged record(s)" in out.stderr and damaged.describe() in out.stderr, out.stderr
     assert f"pose {damaged.pose} SMR {damaged.smr}" in damaged.describe()
     assert measured(campaign) == measured(reference)
+    # the campaign keeps its intent (--no-solve): solve it, then its report lists the damage
+    for command in ("solve", "report"):
+        done = subprocess.run([sys.executable, "-m", "cell.cli", command, str(campaign)], cwd=REPO,
+                              capture_output=True, text=True, timeout=180)
+        assert done.returncode == 0, done.stderr
     page = (campaign / "report" / "index.html").read_text()
     assert "Damaged records" in page and f"configuration {damaged.pose} SMR {damaged.smr}" in page
 

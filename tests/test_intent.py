@@ -28,7 +28,6 @@ import random
 import shutil
 import signal
 import subprocess
-import time
 from pathlib import Path
 
 import pytest
@@ -37,7 +36,7 @@ import yaml
 from cell.campaign import read_record
 from cell.cli import main
 from cell.record.segments import list_segments, read_segment
-from test_campaign import (KILL_TIME_SCALE, N_SMRS, QUICK, REPO, RUN_TIMEOUT_S, Procs, _test_seed, kill,
+from test_campaign import (N_SMRS, QUICK, REPO, RUN_TIMEOUT_S, Procs, _test_seed, kill,
                            kill_resume_until_finished, recorded_measurements, segment_names, snapshot,
                            stderr_of, timed_run, wait_until)
 
