@@ -46,9 +46,9 @@ from conftest import free_port, wait_for
 REPO = Path(__file__).resolve().parents[1]
 CELL = "t"
 PASSWORDS = {"op": "op-secret", "viewer": "viewer-secret", "robotd": "robotd-secret",
-             "recorder": "recorder-secret"}
-ACL = AclConfig(operators=["op"], observers=["viewer"], drivers={"robotd": ["robot/**"]},
-                services=["recorder"])
+             "trackerd": "trackerd-secret", "recorder": "recorder-secret"}
+ACL = AclConfig(operators=["op"], observers=["viewer"],
+                drivers={"robotd": ["robot/**"], "trackerd": ["tracker/**"]}, services=["recorder"])
 
 
 def publish_until(bus: Bus, suffix: str, message: dict[str, Any], seen: Callable[[], bool],
@@ -335,6 +335,30 @@ def test_driver_publishes_only_its_keys(secured: Secured) -> None:
     assert secured.calls == []
 
 
+def test_a_tracker_driver_cannot_put_the_durable_record(secured: Secured) -> None:
+    """A driver granted ``tracker/**`` publishes its status there, but a measurement, an event or
+    an ack is the sequencer's and its recorder's alone: a separate recorder takes those off the
+    bus, so a driver's identity must not be able to put one."""
+    seen = secured.seen
+    with secured.login("trackerd") as trackerd:
+        def attempt() -> None:
+            for suffix in ("tracker/measurement", "campaign/event", "recorder/ack"):
+                trackerd.publish(suffix, {"from": "trackerd"})
+            trackerd.publish("tracker/status", {"from": "trackerd"})
+
+        deadline = time.monotonic() + 3.0
+        while not seen.has(f"kincell/{CELL}/tracker/status", **{"from": "trackerd"}):
+            assert time.monotonic() < deadline, "the driver's tracker/status never arrived"
+            attempt()
+            time.sleep(0.02)
+        time.sleep(0.1)
+        for suffix in ("tracker/measurement", "campaign/event", "recorder/ack"):
+            assert not seen.has(f"kincell/{CELL}/{suffix}", **{"from": "trackerd"}), suffix
+    with secured.login("recorder") as service:             # the cell's own identity still may
+        assert publish_until(service, "recorder/ack", {"from": "service"},
+                             lambda: seen.has(f"kincell/{CELL}/recorder/ack", **{"from": "service"}))
+
+
 def test_service_has_the_whole_cell(secured: Secured) -> None:
     with secured.login("recorder") as recorder, secured.login("op") as op:
         recorder.serve("campaign/status", lambda _req: {"poses": 7})
@@ -597,3 +621,46 @@ def test_zenoh_logs_only_when_rust_log_asks(rust_log: str | None) -> None:
         assert "zenoh" in proc.stdout + proc.stderr and "INFO" in proc.stdout + proc.stderr
     else:
         assert proc.stdout == proc.stderr == ""
+
+
+def _raw_request(bus: Bus, suffix: str, payload: bytes, timeout_s: float = 2.0) -> str:
+    """The error text of a query carrying ``payload`` as it is (not a JSON object we made)."""
+    replies = bus._session.get(bus.key(suffix), payload=payload, timeout=timeout_s)
+    for reply in replies:
+        assert reply.ok is None, "a bad request was answered as if it were good"
+        return reply.err.payload.to_bytes().decode()
+    raise AssertionError("no reply")
+
+
+def test_command_payloads_are_bounded_before_parsing(router: tuple[Bus, str],
+                                                    caplog: pytest.LogCaptureFixture) -> None:
+    """A 10 MB value is refused by its size, unparsed; a deeply nested one by its depth (json
+    would recurse); a refusal quoting the caller's value quotes only a prefix of it; and a
+    burst of bad requests is a few log lines, not one per request."""
+    _, endpoint = router
+    calls: list[Any] = []
+
+    def start(request: dict[str, Any] | None) -> dict[str, Any]:
+        calls.append(request)
+        raise RequestRefused(f"{(request or {}).get('plan')}: no such plan")
+
+    with client(endpoint) as daemon, client(endpoint) as ctl:
+        daemon.serve("cmd/start", start)
+        assert wait_for(lambda: "no such plan" in _reply_error(ctl, "cmd/start"))   # served now
+        calls.clear()
+        huge = b'{"plan": "' + b"p" * 10_000_000 + b'"}'
+        error = _raw_request(ctl, "cmd/start", huge, timeout_s=10.0)
+        assert "at most" in error and len(error) < 300, error[:300]
+        deep = b'{"plan": ' + b"[" * 20_000 + b"]" * 20_000 + b"}"
+        error = _raw_request(ctl, "cmd/start", deep)
+        assert "nested deeper" in error and len(error) < 300, error[:300]
+        assert calls == [], "an oversized request reached the handler"
+        long_path = "q" * 50_000                          # under the size bound: the handler sees it
+        error = _raw_request(ctl, "cmd/start", json.dumps({"plan": long_path}).encode())
+        assert calls and "characters)" in error and len(error) < 600, error[:600]
+        caplog.clear()
+        for _ in range(200):
+            _raw_request(ctl, "cmd/start", b"[not json")
+    text = "\n".join(r.getMessage() for r in caplog.records)
+    assert len(caplog.records) <= 3 and len(text) < 2000, text[:2000]
+    assert all(len(r.getMessage()) < 600 for r in caplog.records)

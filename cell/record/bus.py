@@ -31,6 +31,7 @@ import logging
 import os
 import re
 import threading
+import time
 from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
@@ -56,6 +57,13 @@ READ_MESSAGES = ("declare_subscriber", "query", "declare_liveliness_subscriber",
 WRITE_MESSAGES = ("put", "delete", "declare_queryable", "reply", "liveliness_token")
 EXPOSED = "exposed beyond loopback without authentication"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"     # the daemon's, when its config names no endpoint
+# Topics whose loss is not acceptable (the durable record and its acknowledgements): put with
+# congestion control BLOCK. Everything else is telemetry, put with DROP, so a flooded link costs
+# a viewer some frames and never holds up the publishing thread (the campaign's).
+BLOCKING_TOPICS = frozenset({"tracker/measurement", "campaign/event", "recorder/ack"})
+MAX_REQUEST_BYTES = 64 * 1024     # a command request larger than this is refused before decoding
+MAX_REQUEST_DEPTH = 8             # nesting of a command request's JSON (commands are flat)
+REPLY_PREFIX = 80                 # characters of a bad value quoted back in a reply or a log line
 _ZENOH_SOURCE = re.compile(r"\s+at \S+\.rs:\d+\.?\s*$")   # Zenoh's errors end with a Rust source path
 
 _log = logging.getLogger(__name__)
@@ -246,10 +254,13 @@ def acl_config(acl: AclConfig, cell: str) -> dict[str, Any]:
     in-process session is not filtered. Ingress is what a remote sends, egress what it receives.
     Every role receives anything of the cell (``egress``) and may read it (``read``); observers
     and drivers are denied every command message, both ways (``no-cmd``, ``no-cmd-reply``; an
-    explicit deny beats an allow); drivers may write their own suffixes; services anything.
+    explicit deny beats an allow); drivers may write their own suffixes but never the durable
+    record's keys (``no-record``: a ``tracker/**`` driver still cannot put a measurement, an
+    event or an ack: those are the sequencer's and its recorder's alone); services anything.
     """
     prefix = f"{KEY_ROOT}/{cell}"
     everything, commands = [f"{prefix}/**"], [f"{prefix}/{CMD}/**"]
+    record = [f"{prefix}/{topic}" for topic in sorted(BLOCKING_TOPICS)]
 
     def rule(rid: str, permission: str, flow: str, messages: tuple[str, ...],
              keys: list[str]) -> dict[str, Any]:
@@ -260,6 +271,7 @@ def acl_config(acl: AclConfig, cell: str) -> dict[str, Any]:
              rule("read", "allow", "ingress", READ_MESSAGES, everything),
              rule("no-cmd", "deny", "ingress", READ_MESSAGES + WRITE_MESSAGES, commands),
              rule("no-cmd-reply", "deny", "egress", ("reply",), commands),
+             rule("no-record", "deny", "ingress", WRITE_MESSAGES, record),
              rule("service", "allow", "ingress", ACL_MESSAGES, everything)]
     subjects: list[dict[str, Any]] = []
     policies: list[dict[str, Any]] = []
@@ -276,7 +288,7 @@ def acl_config(acl: AclConfig, cell: str) -> dict[str, Any]:
         rid = f"driver-{user}"
         rules.append(rule(rid, "allow", "ingress", WRITE_MESSAGES,
                           [f"{prefix}/{s}" for s in suffixes]))
-        grant(rid, [user], ["egress", "read", "no-cmd", "no-cmd-reply", rid])
+        grant(rid, [user], ["egress", "read", "no-cmd", "no-cmd-reply", "no-record", rid])
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
 
@@ -376,6 +388,66 @@ def _error_text(payload: zenoh.ZBytes) -> str:
     return str(message)
 
 
+class Throttle:
+    """Log lines rate-limited per kind: one line per ``period_s`` and kind, then a count of
+    those suppressed; a flood of bad messages must not grow a log by megabytes."""
+
+    def __init__(self, logger: logging.Logger, period_s: float) -> None:
+        self._logger, self._period = logger, period_s
+        self._lock = threading.Lock()
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+
+    def warning(self, kind: str, text: str, *args: Any) -> bool:
+        """Log ``text % args`` unless ``kind`` was logged less than ``period_s`` ago; whether it
+        was logged."""
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(kind, -self._period) < self._period:
+                self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+                return False
+            self._last[kind] = now
+            suppressed = self._suppressed.pop(kind, 0)
+        if suppressed:
+            text += f" ({suppressed} more like it in the last {self._period:g} s not logged)"
+        self._logger.warning(text, *args)
+        return True
+
+
+def short(value: Any, limit: int = REPLY_PREFIX) -> str:
+    """At most ``limit`` characters of ``value`` (its length said when cut): what a reply or a
+    log line may quote of a caller's input."""
+    text = value if isinstance(value, str) else repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
+def decode_request(raw: bytes) -> dict[str, Any]:
+    """A command request: size and nesting bounded before ``json`` parses it (a deep or huge
+    payload costs the server nothing), then a JSON object. ValueError with a short reason."""
+    if len(raw) > MAX_REQUEST_BYTES:
+        raise ValueError(f"request of {len(raw)} bytes; at most {MAX_REQUEST_BYTES}")
+    depth = deepest = 0
+    in_string = escaped = False
+    for byte in raw:                       # bytes, not text: no decoding before the bound holds
+        if in_string:
+            if escaped:
+                escaped = False
+            elif byte == 0x5C:             # backslash
+                escaped = True
+            elif byte == 0x22:
+                in_string = False
+        elif byte == 0x22:
+            in_string = True
+        elif byte in (0x5B, 0x7B):         # [ {
+            depth += 1
+            deepest = max(deepest, depth)
+            if deepest > MAX_REQUEST_DEPTH:
+                raise ValueError(f"request nested deeper than {MAX_REQUEST_DEPTH} levels")
+        elif byte in (0x5D, 0x7D):
+            depth -= 1
+    return decode_object(raw)
+
+
 class Bus:
     """The process's Zenoh session on one cell; every key is ``kincell/<cell>/<suffix>``.
 
@@ -440,7 +512,9 @@ class Bus:
         return entity
 
     def publish(self, suffix: str, message: dict[str, Any]) -> None:
-        """Put ``message`` as JSON, reliably; blocks rather than drop when the link is congested.
+        """Put ``message`` as JSON, reliably. On a congested link a ``BLOCKING_TOPICS`` message
+        waits for room (Zenoh closes a link that never drains, so the wait ends); any other is
+        dropped, so a flood never holds up the publisher.
 
         A subscriber that is unreachable at this instant does not get it (Zenoh keeps no queue):
         what must not be lost is acknowledged by its consumer, not assumed.
@@ -453,7 +527,8 @@ class Bus:
             publisher = self._publishers.get(key)
             if publisher is None:
                 publisher = self._session.declare_publisher(
-                    key, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK,
+                    key, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK
+                    if suffix in BLOCKING_TOPICS else zenoh.CongestionControl.DROP,
                     reliability=zenoh.Reliability.RELIABLE)
                 self._publishers[key] = publisher
         try:
@@ -494,11 +569,14 @@ class Bus:
         error reply carrying its message; a ``RequestRefused`` is logged as one warning line, any
         other exception with its traceback (a fault of the handler). Queries on a wildcard that
         merely matches the key are answered with an error and never reach the handler: the ACL
-        cannot stop those.
+        cannot stop those. A payload over ``MAX_REQUEST_BYTES`` or nested deeper than
+        ``MAX_REQUEST_DEPTH`` is refused before it is parsed, and no reply or log line quotes
+        more than ``REPLY_PREFIX`` characters of what the requester sent.
         """
         if any(c in suffix for c in "*$"):
             raise ValueError(f"{suffix!r}: serve a concrete key, not a pattern")
         key = self.key(suffix)
+        throttle = Throttle(_log, 10.0)
 
         def on_query(query: zenoh.Query) -> None:
             with query, _running_callback():
@@ -506,19 +584,23 @@ class Bus:
                     query.reply_err(encode_json({"error": f"ask for {key} itself, not a pattern"}))
                     return
                 try:
-                    request = None if query.payload is None else _decode_object(query.payload)
+                    request = None if query.payload is None else decode_request(query.payload.to_bytes())
                 except ValueError as exc:
-                    query.reply_err(encode_json({"error": f"request is not a JSON object: {exc}"}))
+                    reason = short(str(exc))
+                    throttle.warning("bad-request", "refused %s: not a request: %s", key, reason)
+                    query.reply_err(encode_json({"error": f"request is not a JSON object: {reason}"}))
                     return
                 try:
                     response = encode_json(handler(request))
                 except RequestRefused as exc:
-                    _log.warning("refused %s: %s", key, exc)
-                    query.reply_err(encode_json({"error": str(exc) or type(exc).__name__}))
+                    reason = short(str(exc) or type(exc).__name__, 4 * REPLY_PREFIX)
+                    _log.warning("refused %s: %s", key, reason)
+                    query.reply_err(encode_json({"error": reason}))
                     return
                 except Exception as exc:
-                    _log.warning("handler for %s failed: %s", key, exc, exc_info=True)
-                    query.reply_err(encode_json({"error": str(exc) or type(exc).__name__}))
+                    reason = short(str(exc) or type(exc).__name__, 4 * REPLY_PREFIX)
+                    _log.warning("handler for %s failed: %s", key, reason, exc_info=True)
+                    query.reply_err(encode_json({"error": reason}))
                     return
                 query.reply(key, response, encoding=JSON)
 
