@@ -347,12 +347,20 @@ def cmd_record(args: argparse.Namespace, console: Console) -> int:
     from cell.record.logbridge import publish_logs
     from cell.record.recorder import Recorder
     config = load_config(args.config)
+    root = None if config.recorder.root is None else args.config.parent / config.recorder.root
+    if root is None:
+        raise InputError(args.config, "a separate recorder needs recorder.root: the directory its "
+                                      "campaigns live in (announcements name a campaign there)",
+                         field="recorder.root")
+    if not Path(root).is_dir():
+        raise InputError(args.config, f"recorder.root {root}: no such directory", field="recorder.root")
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     with Bus(config.cell, config.bus) as bus, publish_logs(bus):
-        recorder = Recorder(bus)
-        console.print(f"recording kincell/{config.cell}/** (SIGTERM or Ctrl-C ends cleanly)", soft_wrap=True)
+        recorder = Recorder(bus, root=root)
+        console.print(f"recording kincell/{config.cell}/** under {root} (SIGTERM or Ctrl-C ends cleanly)",
+                      soft_wrap=True)
         done.wait()
         recorder.close()
     return 0

@@ -129,6 +129,9 @@ class SimulationConfig(StrictModel):
 
 class RecorderConfig(StrictModel):
     in_process: Flag = True                  # False: a separate `cell record` process records
+    # a separate recorder writes only under this directory, in the campaign an announcement
+    # names (a plain name, never a path): no message chooses where the record goes
+    root: Text | None = None
 
 
 class CellConfig(StrictModel):

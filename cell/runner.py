@@ -75,20 +75,22 @@ def run_campaign(store: CampaignStore, config: CellConfig, options: RunOptions, 
         if bus is None:                        # our own bus: its log topic carries our logging
             bus = stack.enter_context(Bus(config.cell, config.bus))
             stack.enter_context(publish_logs(bus))
-        if config.recorder.in_process:
-            stack.callback(Recorder(bus).close)
-        return _run(store, plan, record, config, options, resumed, hooks, bus)
+        recorder = None
+        if config.recorder.in_process:         # its segment is this campaign's, fixed here
+            recorder = Recorder.for_campaign(bus, store, plan)
+            stack.callback(recorder.close)
+        return _run(store, plan, record, config, options, resumed, hooks, bus, recorder)
 
 
 def _run(store: CampaignStore, plan: Plan, record: CampaignRecord, config: CellConfig, options: RunOptions,
-         resumed: bool, hooks: RunHooks, bus: Bus) -> RunResult:
+         resumed: bool, hooks: RunHooks, bus: Bus, recorder: Recorder | None) -> RunResult:
     """The run itself, on the bus (and recorder) ``run_campaign`` set up."""
     started = time.monotonic()
     devices = None
     try:
         devices = open_devices(config, plan, time_scale=options.time_scale, seed=options.seed)
         sequencer = Sequencer(plan, store, devices.robot, devices.tracker, bus, devices.clock,
-                              dwell_s=options.dwell_s, on_progress=hooks.on_progress)
+                              dwell_s=options.dwell_s, on_progress=hooks.on_progress, recorder=recorder)
         if hooks.on_sequencer:
             hooks.on_sequencer(sequencer)
         if hooks.on_start:

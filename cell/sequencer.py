@@ -30,6 +30,8 @@ from scipy.spatial.transform import Rotation
 from cell.record import messages as msg
 from cell.campaign import CampaignRecord, CampaignStore, measurements_of
 from cell.record.foxglove import frame_transform, frame_transforms, scene_update, smr_sphere
+from cell.record.recorder import Recorder
+from cell.record.segments import LogWriteError
 from cell.plan import Plan
 from drivers.base import (LimitError, RobotDriver, RobotFault, TrackerDriver, TrackerFailure,
                           TrackerFailureKind, TrackerReading)
@@ -74,7 +76,12 @@ class SequencerStats:
 
 
 class AckWaiter:
-    """Durable acknowledgements from the recorder, matched by key."""
+    """Durable acknowledgements of a separate recorder (``cell record``), matched by key.
+
+    Only used without an in-process recorder: on a cell where anyone local may publish, an ack or
+    a ``recorder_error`` off the bus proves nothing, so the in-process hand-off needs neither. A
+    separate recorder's cell is secured: only the cell's own identities may put on these keys.
+    """
 
     def __init__(self, bus) -> None:
         self._cond = threading.Condition()
@@ -117,7 +124,9 @@ class Sequencer:
     def __init__(self, plan: Plan, store: CampaignStore, robot: RobotDriver, tracker: TrackerDriver,
                  bus, clock: Clock, dwell_s: float | None = None,
                  on_progress: Callable[[msg.ProgressMessage], None] | None = None,
-                 move_timeout_s: float = 120.0) -> None:
+                 move_timeout_s: float = 120.0, recorder: Recorder | None = None) -> None:
+        """``recorder``: the in-process recorder, handed every measurement and event directly
+        (its return is the durable ack); without it a separate recorder acks over the bus."""
         self.plan, self.store, self.robot, self.tracker, self.bus = plan, store, robot, tracker, bus
         self.clock = clock
         self.dwell_s = plan.spec.dwell_s if dwell_s is None else dwell_s
@@ -127,7 +136,8 @@ class Sequencer:
         self._stop = threading.Event()
         self._device_s = 0.0
         self._last_radius = plan.spec.search.radius_mm   # of the attempt that found the SMR
-        self._acks = AckWaiter(bus)
+        self.recorder = recorder
+        self._acks = AckWaiter(bus) if recorder is None else None
         self._model_key: tuple | None = None
         self._model: RobotModel = plan.robot.with_base(plan.base_guess)
         self._fingerprint = plan.fingerprint()
@@ -343,8 +353,15 @@ class Sequencer:
 
     # ------------------------------------------------------------------------ publishing
     def _publish_durable(self, topic: str, message: dict, key: str) -> None:
-        """Publish and wait for the recorder's durable ack; while it is missing (recorder away,
-        sample dropped) repeat the announcement and the message. Never gives up on its own."""
+        """Make ``message`` durable, then go on. In-process: the recorder writes and fsyncs it
+        before it returns, and it is published for viewers after. Separate recorder: publish and
+        wait for its ack; while it is missing (recorder away, sample dropped) repeat the
+        announcement and the message. Never gives up on its own."""
+        if self.recorder is not None:
+            self._hand_over(topic, message, durable=True)
+            self.bus.publish(topic, message)
+            return
+        assert self._acks is not None
         while True:
             self.bus.publish(topic, message)
             if self._acks.wait(key, ACK_TIMEOUT_S):
@@ -374,11 +391,29 @@ class Sequencer:
         if event.kind in msg.DURABLE_EVENTS:
             self._publish_durable(msg.EVENT, msg.to_dict(event), event.key)
         else:
+            self._hand_over(msg.EVENT, msg.to_dict(event), durable=False)
             self.bus.publish(msg.EVENT, msg.to_dict(event))
-        if closing:
+        if closing and self._acks is not None:
             self._acks.wait(event.key, ACK_TIMEOUT_S, pause_on_error=False)
         else:
             log.log(level, "%s: %s", event.kind.value, detail)
+
+    def _hand_over(self, topic: str, message: dict, durable: bool) -> None:
+        """Give ``message`` to the in-process recorder (nothing without one). A durable message
+        it cannot write pauses the campaign; a failed non-durable one is only logged (the pause
+        that follows a failure is itself an event the disk will not take)."""
+        if self.recorder is None:
+            return
+        try:
+            self.recorder.record(topic, message, durable)
+        except LogWriteError as err:
+            if not durable:
+                log.warning("not recorded (%s): %s %s", err, topic, message.get("kind", ""))
+                return
+            detail = f"cannot write {self.store.directory}: {err}"
+            self.event(msg.EventKind.RECORDER_ERROR, detail,
+                       reason="disk_full" if err.errno in (28, 27) else "write_failed")
+            raise CampaignPaused("recorder_error", detail) from err
 
     def _progress(self, state: str) -> None:
         total = len(self.plan.ids)

@@ -440,7 +440,7 @@ def test_separate_recorder_killed_and_restarted_loses_nothing(procs, tmp_path, q
     cell_yaml, rec_yaml = tmp_path / "cell.yaml", tmp_path / "rec.yaml"
     cell_yaml.write_text(yaml.safe_dump({"cell": cell, "recorder": {"in_process": False},
                                          "bus": {"mode": "peer", "listen": [f"tcp/127.0.0.1:{port}"]}}))
-    rec_yaml.write_text(yaml.safe_dump({"cell": cell,
+    rec_yaml.write_text(yaml.safe_dump({"cell": cell, "recorder": {"root": str(tmp_path)},
                                         "bus": {"mode": "peer", "connect": [f"tcp/127.0.0.1:{port}"]}}))
     campaign = tmp_path / "D"
     total_readings = len(plan_keys(QUICK))

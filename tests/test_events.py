@@ -106,7 +106,7 @@ def test_the_closing_event_is_recorded_before_the_run_returns(tmp_path: Path) ->
     config = default_config().model_copy(update={"recorder": RecorderConfig(in_process=False)})
     store = start_campaign(QUICK, tmp_path / "campaign", config)
     with Bus(config.cell, config.bus) as bus, publish_logs(bus):
-        recorder = SlowRecorder(bus)
+        recorder = SlowRecorder(bus, root=tmp_path)
         result = run_campaign(store, config, RunOptions(solve=False), resumed=False, bus=bus)
         recorder.close()                       # what run_campaign does with its own recorder
     assert result.state == "finished"

@@ -21,6 +21,8 @@ from typing import Any, Iterator
 import jsonschema
 import pytest
 
+from cell.campaign import CampaignStore
+from cell.plan import load_plan
 from cell.record import messages as msg
 from cell.record.bus import Bus, BusConfig
 from cell.record.foxglove import FOXGLOVE_SCHEMAS
@@ -57,8 +59,18 @@ def bus() -> Iterator[Bus]:
 
 
 def event(kind: msg.EventKind, directory: Path | None = None) -> dict[str, Any]:
+    """An event of campaign ``c`` (``directory``'s, made by ``campaign_in``), as its sequencer
+    announces it to a separate recorder: by name, with its plan's fingerprint."""
+    fingerprint = None if directory is None else load_plan(directory / "plan.yaml").fingerprint()
     return msg.to_dict(msg.EventMessage(campaign="c", kind=kind, detail="", timestamp_ns=time.time_ns(),
-                                        directory=None if directory is None else str(directory)))
+                                        directory=None if directory is None else str(directory),
+                                        plan_fingerprint=fingerprint))
+
+
+def campaign_in(tmp_path: Path) -> Path:
+    """A campaign ``c`` under ``tmp_path``: what a separate recorder (root ``tmp_path``) writes."""
+    return CampaignStore.create(load_plan(REPO / "plans" / "irb2600-quick.yaml"), tmp_path / "c",
+                                "logtest").directory
 
 
 def recorded_logs(log_dir: Path) -> list[dict[str, Any]]:
@@ -98,15 +110,16 @@ def test_the_recorders_own_log_reaches_its_segment(bus: Bus, tmp_path: Path) -> 
     """The recorder logs "recording ..." inside its Zenoh callback, holding its lock: that record
     is published from the handler's worker thread and recorded like any other message."""
     logs = Logs(bus)
+    campaign = campaign_in(tmp_path)
     with publish_logs(bus):
-        recorder = Recorder(bus)
-        bus.publish(msg.EVENT, event(msg.EventKind.STARTED, tmp_path))
+        recorder = Recorder(bus, root=tmp_path)
+        bus.publish(msg.EVENT, event(msg.EventKind.STARTED, campaign))
         assert wait_for(lambda: logs.matching("recording"))
-        assert wait_for(lambda: any("recording" in m["message"] for m in recorded_logs(tmp_path / "log")))
+        assert wait_for(lambda: any("recording" in m["message"] for m in recorded_logs(campaign / "log")))
         bus.publish(msg.EVENT, event(msg.EventKind.FINISHED))
         assert wait_for(lambda: recorder.segment is None)
         recorder.close()
-    [record] = [m for m in recorded_logs(tmp_path / "log") if "recording" in m["message"]]
+    [record] = [m for m in recorded_logs(campaign / "log") if "recording" in m["message"]]
     assert record["name"] == "cell.record.recorder" and record["level"] == 2
 
 
@@ -125,15 +138,16 @@ def test_a_can_emcy_warning_reaches_the_mcap_record(bus: Bus, tmp_path: Path) ->
     logs = Logs(bus)
     with publish_logs(bus), SimulatedDrives.matching(options, scene) as drives, \
             open_robot(DriverSpec("can", options), DriverContext(model, scene)) as robot:
-        recorder = Recorder(bus)
-        bus.publish(msg.EVENT, event(msg.EventKind.STARTED, tmp_path))
+        campaign = campaign_in(tmp_path)
+        recorder = Recorder(bus, root=tmp_path)
+        bus.publish(msg.EVENT, event(msg.EventKind.STARTED, campaign))
         assert wait_for(lambda: recorder.segment is not None)
         drives.inject_fault(2, 0x2310)
         assert wait_for(lambda: robot.status().state == RobotState.FAULT)
         assert wait_for(lambda: logs.matching("EMCY"))
-        assert wait_for(lambda: any("EMCY" in m["message"] for m in recorded_logs(tmp_path / "log")))
+        assert wait_for(lambda: any("EMCY" in m["message"] for m in recorded_logs(campaign / "log")))
         recorder.close()
-    [record] = [m for m in recorded_logs(tmp_path / "log") if "EMCY" in m["message"]]
+    [record] = [m for m in recorded_logs(campaign / "log") if "EMCY" in m["message"]]
     assert record["name"] == "drivers.can.robot" and record["level"] == 3 and "0x2310" in record["message"]
     assert record["file"].endswith("drivers/can/robot.py") and record["line"] > 0
 

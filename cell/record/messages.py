@@ -169,3 +169,66 @@ def _schema_text(cls: type) -> str:
 def schema_of(cls: type) -> dict:
     """JSON Schema of a message dataclass, as its MCAP channel stores it (a fresh copy)."""
     return json.loads(_schema_text(cls))
+
+
+# ---------------------------------------------------------------------------- validation
+@dataclass(frozen=True)
+class CampaignScope:
+    """What a recorder accepts: messages of one campaign, about its plan's configurations and
+    SMRs. Anything else (another campaign's, pose 9999, SMR 0) is refused before it is written."""
+
+    campaign: str
+    poses: frozenset[int]
+    n_smrs: int
+
+    def check(self, message: Any) -> None:
+        """Raise ``Refused`` unless ``message`` (a parsed dataclass) belongs to this campaign."""
+        if getattr(message, "campaign", self.campaign) != self.campaign:
+            raise Refused("foreign", f"campaign {_prefix(message.campaign)} is not {self.campaign}")
+        pose, smr = getattr(message, "pose", None), getattr(message, "smr", None)
+        if pose is not None and pose not in self.poses:
+            raise Refused("unknown_pose", f"configuration {pose} is not in the plan")
+        if smr is not None and not 1 <= smr <= self.n_smrs:
+            raise Refused("unknown_smr", f"SMR {smr} is not one of 1..{self.n_smrs}")
+        for name in ("xyz_mm", "predicted_mm"):
+            if len(getattr(message, name, (0, 0, 0))) != 3:
+                raise Refused("schema", f"{name} needs 3 coordinates")
+
+
+class Refused(ValueError):
+    """A message the recorder will not write; ``kind`` groups refusals for rate-limited logging
+    (``schema``, ``foreign``, ``unknown_pose``, ...), the text says what was wrong."""
+
+    def __init__(self, kind: str, text: str) -> None:
+        self.kind = kind
+        super().__init__(text)
+
+
+def _prefix(value: Any, limit: int = 60) -> str:
+    """A short, printable prefix of ``value`` for a log line or a reply: a hostile payload must
+    not be echoed whole."""
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + f"... ({len(text)} chars)"
+
+
+@lru_cache(maxsize=None)
+def _adapter(cls: type) -> Any:
+    from pydantic import TypeAdapter     # here: importing the messages must stay cheap (cell ctl)
+    return TypeAdapter(cls)
+
+
+def parse_strict(topic: str, message: dict) -> Any:
+    """The dataclass of ``topic`` from ``message``, in pydantic's strict JSON mode (``"smr": "x"``,
+    ``true`` for an int, a missing field: all refused, as ``Refused("schema", ...)``). Unknown
+    fields (newer writers) are ignored, as ``from_dict`` does."""
+    from pydantic import ValidationError
+    from cell.record.codec import encode_json
+    cls = MESSAGE_TYPES[topic]
+    try:
+        return _adapter(cls).validate_json(encode_json(message), strict=True)
+    except ValidationError as err:
+        first = err.errors()[0]
+        where = ".".join(str(p) for p in first["loc"]) or "message"
+        raise Refused("schema", f"{schema_name(cls)}.{where}: {first['msg']}") from None
+    except ValueError as err:         # not encodable back (NaN): not a message of ours
+        raise Refused("schema", f"{schema_name(cls)}: {_prefix(str(err))}") from None

@@ -1,24 +1,44 @@
-"""The recorder: everything on ``kincell/<cell>/**`` into the campaign's MCAP segments.
+"""The recorder: the campaign's messages into its MCAP segments, trusting nobody on the bus.
 
-Measurements and campaign events are the durable record: each is flushed and fsynced before the
-recorder publishes its acknowledgement on ``recorder/ack``; the sequencer moves on only then.
-Everything else (joints, progress, tf, scene, log) is written without waiting for the disk.
+Measurements and campaign events are the durable record (measurements.csv and resume are rebuilt
+from them); everything else (joints, progress, tf, scene, log) is telemetry, written without
+waiting for the disk. Two ways to run, one class:
 
-The recorder learns where to write from the sequencer's ``started`` / ``resumed`` / ``announce``
-events (they carry the campaign directory), so it runs the same in the cell's process (the
-default) or as its own process (``cell record``), and a recorder restarted mid-campaign picks up
-at the next announcement — the sequencer repeats it while acknowledgements are missing.
+* **in the cell's process** (the default, ``Recorder.for_campaign``): the runner gives it the
+  campaign, so the segment is fixed when the recorder is created. The sequencer hands it every
+  measurement and event by a method call (``record``), which returns once the message is written
+  (and fsynced, when durable): the acknowledgement is the return. Measurements and events that
+  arrive *from the bus* are ignored — any local process can put on those keys, only the
+  sequencer's own count;
+* **as its own process** (``cell record``, ``Recorder(bus, root=...)``): it takes everything from
+  the bus, which is why only the cell's sequencer identity may put on the durable keys there
+  (``cell.record.bus.acl_config``). A ``started`` / ``resumed`` / ``announce`` event names the
+  campaign, and the recorder writes only under ``root/<that name>`` when that directory holds a
+  campaign with the announced plan; it acknowledges each durable message on ``recorder/ack``
+  after the fsync, and the sequencer repeats what is not acknowledged.
+
+Every message is parsed with its schema (strict) and checked against the campaign and its plan
+(``messages.CampaignScope``) before it is written; a refusal is logged, at most once per kind per
+``REFUSAL_LOG_S``. Zenoh callbacks only enqueue: one writer thread writes (and acks), so no Zenoh
+thread ever waits for a disk or publishes while holding a lock. The queue is bounded: telemetry
+beyond ``TELEMETRY_BACKLOG`` is dropped and counted; a separate recorder's durable messages
+beyond ``QUEUE_SIZE`` are dropped unacknowledged, which the sequencer's repeat makes good. The
+in-process durable path has no queue at all, so it cannot lose anything.
 Each recorder run on a campaign writes a new segment; resume reads them all.
 """
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
 from cell.record import messages as msg
+from cell.record.bus import CELL_RE, Throttle
+from cell.record.codec import encode_json
 from cell.record.foxglove import FOXGLOVE_SCHEMAS
 from cell.record.segments import LogWriteError, SegmentWriter
 
@@ -27,77 +47,209 @@ log = logging.getLogger(__name__)
 FOXGLOVE_TOPICS = {msg.TF: "foxglove.FrameTransforms", msg.SCENE: "foxglove.SceneUpdate",
                    msg.LOG: "foxglove.Log"}
 DURABLE_TOPICS = (msg.MEASUREMENT, msg.EVENT)
+QUEUE_SIZE = 4096            # samples waiting for the writer thread, all kinds
+TELEMETRY_BACKLOG = 2048     # telemetry is dropped once this many wait: durable ones keep room
+REFUSAL_LOG_S = 10.0         # one log line per refusal kind (and per drop) in this many seconds
+OWN_ECHOES = 64              # the sequencer's last messages, recognised when they come back on the bus
+_STOP = object()
 
 
 class Recorder:
-    """Subscribes on ``bus`` and records; ``close()`` ends the open segment cleanly."""
+    """Records the campaign's messages; ``close()`` writes what is queued and ends the segment.
 
-    def __init__(self, bus: Any, segment_options: dict | None = None) -> None:
+    ``root``: a separate recorder, writing under ``root/<campaign name>`` as announced.
+    Use ``for_campaign`` for the in-process recorder of one campaign.
+    """
+
+    def __init__(self, bus: Any, root: Path | None = None, segment_options: dict | None = None,
+                 *, _campaign: Any = None) -> None:
+        if (root is None) == (_campaign is None):
+            raise ValueError("a recorder needs either a root (separate) or a campaign (in-process)")
         self._bus = bus
         self._prefix = bus.prefix + "/"
+        self._root = None if root is None else Path(root).resolve()
         self._options = segment_options or {}
-        self._lock = threading.Lock()
+        self._write_lock = threading.Lock()       # the writer thread and the sequencer's calls
         self._writer: SegmentWriter | None = None
         self._directory: Path | None = None
+        self._scope: msg.CampaignScope | None = None
         self._durable_keys: set[str] = set()
         self._error: LogWriteError | None = None
+        self._in_process = _campaign is not None
+        self._queue: queue.Queue[Any] = queue.Queue(QUEUE_SIZE)
+        self._throttle = Throttle(log, REFUSAL_LOG_S)
+        self.dropped = 0                          # telemetry dropped because the queue was full
+        self.refused = 0                          # messages refused by validation
+        self._own: deque[bytes] = deque(maxlen=OWN_ECHOES)   # what record() took, as on the wire
+        if _campaign is not None:
+            self._open(*_campaign)
+        self._thread = threading.Thread(target=self._drain, name="recorder", daemon=True)
+        self._thread.start()
         self._subscription = bus.subscribe("**", self._on_sample)
+
+    @classmethod
+    def for_campaign(cls, bus: Any, store: Any, plan: Any,
+                     segment_options: dict | None = None) -> Recorder:
+        """The in-process recorder of ``store``'s campaign (a ``CampaignStore``) run on ``plan``:
+        its segment is opened now, under the campaign's own ``log/``, and never moves."""
+        scope = msg.CampaignScope(store.id, frozenset(int(p) for p in plan.ids), plan.robot.n_smrs)
+        return cls(bus, segment_options=segment_options,
+                   _campaign=(store.directory.resolve(), scope, plan.fingerprint()))
 
     @property
     def segment(self) -> Path | None:
         return None if self._writer is None else self._writer.path
 
     def close(self) -> None:
-        with self._lock:
-            self._close_segment()
+        """Stop listening, write what is queued, close the segment."""
         undeclare = getattr(self._subscription, "undeclare", None)
         if undeclare:
-            undeclare()
+            try:
+                undeclare()
+            except Exception:             # the bus may be closed already
+                pass
+        self._queue.put(_STOP)
+        self._thread.join()
+        with self._write_lock:
+            self._close_segment()
 
-    # ------------------------------------------------------------------------ receiving
+    # ------------------------------------------------------------------------ the sequencer's path
+    def record(self, topic: str, message: dict, durable: bool) -> str:
+        """Write the sequencer's own ``message`` on ``topic`` (fsynced first when ``durable``) and
+        return the segment's name: the acknowledgement. Raises ``LogWriteError`` when the disk
+        refuses (the campaign must pause) and ``messages.Refused`` for a message outside the
+        campaign (a bug of the caller)."""
+        parsed = msg.parse_strict(topic, message)
+        assert self._scope is not None, "record() is the in-process recorder's"
+        self._scope.check(parsed)
+        self._own.append(encode_json(message))   # its echo from the bus is no forgery
+        with self._write_lock:
+            if self._error is not None:
+                raise self._error
+            writer = self._writer
+            if writer is None:
+                raise LogWriteError(f"{self._directory}: the recorder is closed")
+            self._write(self._prefix + topic, topic, message, durable=durable)
+            if self._error is not None:
+                raise self._error
+            return writer.path.name
+
+    # ------------------------------------------------------------------------ the bus's path
     def _on_sample(self, key: str, message: dict) -> None:
+        """On a Zenoh thread: sort out what is not ours, enqueue the rest, never wait."""
         topic = key[len(self._prefix):] if key.startswith(self._prefix) else key
         if topic == msg.ACK or topic.startswith(msg.CMD + "/"):
-            return                                    # our own acks; commands are not data
+            return                                    # acks are not data; commands are not data
+        durable = topic in DURABLE_TOPICS
+        if durable and self._in_process:              # only the sequencer's own count, by record()
+            if encode_json(message) not in self._own:
+                self.refused += 1
+                self._throttle.warning("not-ours", "refused a message on %s that the sequencer did "
+                                       "not hand over (%d refused so far)", topic, self.refused)
+            return
+        if not durable and self._queue.qsize() >= TELEMETRY_BACKLOG:
+            self._dropped(topic)
+            return
+        try:
+            self._queue.put_nowait((key, topic, message))
+        except queue.Full:                            # durable: unacknowledged, so repeated
+            self._dropped(topic)
+
+    def _dropped(self, topic: str) -> None:
+        self.dropped += 1
+        self._throttle.warning("queue-full", "recorder queue full: dropped a message on %s "
+                               "(%d dropped so far)", topic, self.dropped)
+
+    def _drain(self) -> None:
+        while True:
+            item = self._queue.get()
+            if item is _STOP:
+                return
+            try:
+                self._handle(*item)
+            except Exception:
+                log.exception("recorder failed on a message on %s", item[1])
+
+    def _handle(self, key: str, topic: str, message: dict) -> None:
+        """On the writer thread: validate, open/close as announced, write, acknowledge."""
         kind = message.get("kind") if topic == msg.EVENT else None
-        kind = kind if isinstance(kind, str) else None   # a stray payload's list is no kind
-        with self._lock:
-            if kind in msg.OPENING_EVENTS:
-                self._open_for(message)
-            if self._writer is None:
+        ack: tuple[str, str, str] | None = None
+        failure: dict | None = None
+        with self._write_lock:
+            if kind in msg.OPENING_EVENTS and not self._in_process:
+                self._open_announced(message)
+            if self._writer is None or self._scope is None:
                 return                                # nothing announced yet: not a campaign's data
+            try:
+                parsed = self._validate(topic, message)
+            except msg.Refused as refusal:
+                self.refused += 1
+                self._throttle.warning(refusal.kind, "refused a message on %s: %s", topic, refusal)
+                return
             if topic in DURABLE_TOPICS:
-                self._write_durable(key, topic, message)
-            else:
-                self._write(key, topic, message, durable=False)
+                ack_key = parsed.key
+                if ack_key in self._durable_keys or self._write(key, topic, message, durable=True):
+                    self._durable_keys.add(ack_key)   # a repeat after a lost ack: just ack again
+                    ack = (parsed.campaign, ack_key, self._writer.path.name)
+                elif self._error is not None:
+                    failure = self._failure(parsed.campaign)
+            elif not self._write(key, topic, message, durable=False) and self._error is not None:
+                failure = self._failure(self._scope.campaign)
             if kind in msg.CLOSING_EVENTS:
                 self._close_segment()
+        # published without the lock: a publish may wait on the network, nothing may wait on us
+        if ack is not None:
+            self._bus.publish(msg.ACK, msg.to_dict(msg.AckMessage(*ack)))
+        if failure is not None:
+            self._bus.publish(msg.EVENT, failure)
 
-    def _open_for(self, event: dict) -> None:
-        directory = event.get("directory")
-        if not directory:
+    def _validate(self, topic: str, message: dict) -> Any:
+        """The parsed message, or ``Refused``: wrong schema, another campaign, not in the plan."""
+        assert self._scope is not None
+        if topic in msg.MESSAGE_TYPES:
+            parsed = msg.parse_strict(topic, message)
+            self._scope.check(parsed)
+            return parsed
+        if topic in FOXGLOVE_TOPICS:
+            return message       # viewers' data: its shape is the viewer's business, not the record's
+        raise msg.Refused("unknown_topic", f"{topic[:60]!r} is not a topic of the cell")
+
+    def _open_announced(self, event: dict) -> None:
+        """Open ``root/<campaign>`` when ``event`` names a campaign there with its plan."""
+        name = event.get("campaign")
+        try:
+            if not isinstance(name, str) or not CELL_RE.match(name):
+                raise msg.Refused("announce", f"campaign {msg._prefix(name)} is not a plain name")
+            directory = self._root / name
+            if self._writer is not None and self._directory == directory:
+                return
+            from cell.campaign import CampaignStore
+            store = CampaignStore(directory)
+            if not store.plan_path.is_file():
+                raise msg.Refused("announce", f"{directory} holds no campaign")
+            plan = store.plan()
+            if event.get("plan_fingerprint") != plan.fingerprint():
+                raise msg.Refused("announce", f"{directory}: the announced plan is not the campaign's")
+        except msg.Refused as refusal:
+            self.refused += 1
+            self._throttle.warning("announce", "refused an announcement: %s", refusal)
             return
-        directory = Path(directory)
-        if self._writer is not None and self._directory == directory:
+        except Exception as err:                  # a damaged plan.yaml: not a campaign to write
+            self.refused += 1
+            self._throttle.warning("announce", "refused an announcement of %s: %s", name, err)
             return
         self._close_segment()
+        self._open(directory, msg.CampaignScope(name, frozenset(int(p) for p in plan.ids),
+                                                plan.robot.n_smrs), plan.fingerprint())
+
+    def _open(self, directory: Path, scope: msg.CampaignScope, fingerprint: str) -> None:
         self._writer = SegmentWriter.create_next(
-            directory / "log", metadata={"campaign": {"campaign": str(event.get("campaign", "")),
-                                                       "plan_fingerprint": str(event.get("plan_fingerprint", ""))}},
+            directory / "log", metadata={"campaign": {"campaign": scope.campaign, "plan_fingerprint": fingerprint}},
             **self._options)
-        self._directory = directory
+        self._directory, self._scope = directory, scope
         self._durable_keys.clear()
         self._error = None
         log.info("recording %s", self._writer.path)
-
-    def _write_durable(self, key: str, topic: str, message: dict) -> None:
-        ack_key = _ack_key(topic, message)
-        if ack_key in self._durable_keys:            # a repeat after a lost ack: just ack again
-            self._ack(message, ack_key)
-            return
-        if self._write(key, topic, message, durable=True):
-            self._durable_keys.add(ack_key)
-            self._ack(message, ack_key)
 
     def _write(self, key: str, topic: str, message: dict, durable: bool) -> bool:
         assert self._writer is not None
@@ -105,11 +257,9 @@ class Recorder:
             return False
         if topic in FOXGLOVE_TOPICS:
             schema_name, schema = FOXGLOVE_TOPICS[topic], FOXGLOVE_SCHEMAS[FOXGLOVE_TOPICS[topic]]
-        elif topic in msg.MESSAGE_TYPES:
+        else:
             cls = msg.MESSAGE_TYPES[topic]
             schema_name, schema = msg.schema_name(cls), msg.schema_of(cls)
-        else:
-            schema_name, schema = "kincell.Any", {"type": "object"}
         try:
             self._writer.write(key, message, time.time_ns(), durable=durable,
                                schema_name=schema_name, schema=schema)
@@ -118,16 +268,16 @@ class Recorder:
             # A full disk must pause the campaign, not corrupt it: stop acknowledging and say why.
             self._error = err
             log.error("recording failed: %s", err)
-            self._bus.publish(msg.EVENT, msg.to_dict(msg.EventMessage(
-                campaign=str(message.get("campaign", "")), kind=msg.EventKind.RECORDER_ERROR,
-                detail=f"cannot write {self._writer.path}: {err}", timestamp_ns=time.time_ns(),
-                reason="disk_full" if err.errno in (28, 27) else "write_failed")))
             return False
 
-    def _ack(self, message: dict, ack_key: str) -> None:
-        assert self._writer is not None
-        self._bus.publish(msg.ACK, msg.to_dict(msg.AckMessage(
-            campaign=str(message.get("campaign", "")), key=ack_key, segment=self._writer.path.name)))
+    def _failure(self, campaign: str) -> dict:
+        """The ``recorder_error`` event a separate recorder publishes when it cannot write."""
+        assert self._error is not None
+        err = self._error
+        return msg.to_dict(msg.EventMessage(
+            campaign=campaign, kind=msg.EventKind.RECORDER_ERROR,
+            detail=f"cannot write {self._directory}: {err}", timestamp_ns=time.time_ns(),
+            reason="disk_full" if err.errno in (28, 27) else "write_failed"))
 
     def _close_segment(self) -> None:
         if self._writer is not None:
@@ -137,10 +287,4 @@ class Recorder:
                 log.error("closing %s: %s", self._writer.path, err)
             self._writer = None
             self._directory = None
-
-
-def _ack_key(topic: str, message: dict) -> str:
-    """The key a durable message is acknowledged under (its dataclass's ``key``)."""
-    if topic == msg.MEASUREMENT:
-        return msg.from_dict(msg.MeasurementMessage, message).key
-    return msg.from_dict(msg.EventMessage, message).key
+            self._scope = None

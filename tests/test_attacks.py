@@ -1,0 +1,278 @@
+"""The bus and the record trust no one: floods, forgeries and redirections, tried as an attacker
+would, on loopback, with real Zenoh sessions, a real daemon process and MCAP files on disk.
+
+1. The recorder on its own (one process): the in-process recorder takes measurements and events
+   only from its sequencer (``record``), refuses what anyone else puts on those keys, validates
+   every message strictly against the campaign and its plan, and keeps its queue bounded; a
+   separate recorder writes only under its root, in a campaign an announcement *names*.
+2. The default daemon with another local process attacking it (``tests/attacker.py``): forged,
+   wrong-typed and unknown-pose readings and redirecting announcements reach neither the record
+   nor measurements.csv, and the campaign ends identical to an undisturbed run; a burst of
+   10,000 x 100 B and 1,000 x 10 kB on every key does not wedge it, and SIGTERM during the
+   burst ends the daemon within 5 s.
+"""
+from __future__ import annotations
+
+import logging
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Iterator
+
+import pytest
+
+from cell.campaign import CampaignStore
+from cell.config import default_config
+from cell.plan import load_plan
+from cell.record import messages as msg
+from cell.record.bus import Bus, BusConfig
+from cell.record.recorder import TELEMETRY_BACKLOG, Recorder
+from cell.record.segments import list_segments, read_segment
+from cell.runner import RunOptions, run_campaign, start_campaign
+from conftest import free_port, wait_for
+from test_daemon import DaemonProcess, client, command, write_yaml
+
+REPO = Path(__file__).resolve().parents[1]
+QUICK = REPO / "plans" / "irb2600-quick.yaml"
+ATTACKER = Path(__file__).resolve().parent / "attacker.py"
+
+
+def reading(campaign: str, pose: object, smr: object, x: float = 1.0) -> dict:
+    return {"campaign": campaign, "pose": pose, "smr": smr, "attempt": 0, "joints_deg": [0.0] * 6,
+            "xyz_mm": [x, 2.0, 3.0], "sigma_mm": 0.01, "predicted_mm": [1.0, 2.0, 3.0],
+            "prediction_error_mm": 0.0, "search_radius_mm": 5.0, "duration_s": 1.0, "timestamp_ns": 1}
+
+
+def recorded(directory: Path, topic: str) -> list[dict]:
+    return [m.message for p in list_segments(directory / "log") for m in read_segment(p).messages
+            if m.topic.endswith("/" + topic)]
+
+
+@pytest.fixture
+def bus() -> Iterator[Bus]:
+    with Bus("atk", BusConfig()) as b:
+        yield b
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> CampaignStore:
+    return CampaignStore.create(load_plan(QUICK), tmp_path / "camp", "atk")
+
+
+# ------------------------------------------------------------------------------------ 1. the recorder
+
+def test_in_process_recorder_takes_the_record_only_from_its_sequencer(
+        bus: Bus, store: CampaignStore, caplog: pytest.LogCaptureFixture) -> None:
+    plan = store.plan()
+    pose = plan.ids[0]
+    recorder = Recorder.for_campaign(bus, store, plan)
+    try:
+        for _ in range(50):                                  # someone else's, on the very keys
+            bus.publish(msg.MEASUREMENT, reading(store.id, pose, 1, x=666.0))
+            bus.publish(msg.EVENT, msg.to_dict(msg.EventMessage(store.id, msg.EventKind.FINISHED, "forged", 1)))
+        own = reading(store.id, pose, 1, x=42.0)
+        assert recorder.record(msg.MEASUREMENT, own, durable=True) == recorder.segment.name
+        bus.publish(msg.MEASUREMENT, own)                    # its echo for viewers: not a refusal
+    finally:
+        recorder.close()
+    assert [m["xyz_mm"][0] for m in recorded(store.directory, msg.MEASUREMENT)] == [42.0]
+    assert not store.record().finished, "a forged finished event reached the record"
+    assert recorder.refused == 100
+    lines = [r.getMessage() for r in caplog.records if "did not hand over" in r.getMessage()]
+    assert len(lines) == 1, lines                            # refused and logged, once per 10 s
+
+
+@pytest.mark.parametrize("bad, kind", [
+    ({"smr": "x"}, "schema"), ({"smr": True}, "schema"), ({"pose": 9999}, "unknown_pose"),
+    ({"smr": 4}, "unknown_smr"), ({"campaign": "other"}, "foreign"), ({"xyz_mm": [1.0]}, "schema"),
+    ({"sigma_mm": None}, "schema")])
+def test_a_reading_outside_the_schema_or_the_plan_is_refused(bus: Bus, store: CampaignStore,
+                                                             bad: dict, kind: str) -> None:
+    plan = store.plan()
+    recorder = Recorder.for_campaign(bus, store, plan)
+    try:
+        with pytest.raises(msg.Refused) as refused:
+            recorder.record(msg.MEASUREMENT, {**reading(store.id, plan.ids[0], 1), **bad}, durable=True)
+        assert refused.value.kind == kind
+        recorder.record(msg.MEASUREMENT, reading(store.id, plan.ids[0], 2), durable=True)   # goes on
+    finally:
+        recorder.close()
+    assert [m["smr"] for m in recorded(store.directory, msg.MEASUREMENT)] == [2]
+
+
+def test_a_telemetry_flood_is_bounded_and_the_record_still_goes_through(
+        bus: Bus, store: CampaignStore, caplog: pytest.LogCaptureFixture) -> None:
+    """Zenoh callbacks only enqueue: 10,000 joints messages in a burst cost no waiting, the
+    queue keeps at most ``TELEMETRY_BACKLOG`` of them, and a durable record made meanwhile is
+    written at once (it has no queue to wait in)."""
+    plan = store.plan()
+    recorder = Recorder.for_campaign(bus, store, plan)
+    joints = msg.to_dict(msg.JointsMessage(store.id, plan.ids[0], [0.0] * 6, [0.0] * 6, 1))
+    try:
+        t0 = time.perf_counter()
+        for _ in range(10_000):
+            bus.publish(msg.JOINTS, joints)
+        flood_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        recorder.record(msg.MEASUREMENT, reading(store.id, plan.ids[0], 1), durable=True)
+        record_s = time.perf_counter() - t0
+    finally:
+        recorder.close()
+    print(f"10,000 puts in {flood_s:.2f} s; durable record meanwhile {record_s * 1000:.1f} ms; "
+          f"dropped {recorder.dropped}")
+    assert record_s < 1.0
+    written = len(recorded(store.directory, msg.JOINTS))
+    assert written + recorder.dropped == 10_000
+    assert recorder.dropped == 0 or written >= TELEMETRY_BACKLOG
+    assert len([r for r in caplog.records if "queue full" in r.getMessage()]) <= 2
+
+
+def test_a_separate_recorder_writes_only_under_its_root(bus: Bus, tmp_path: Path) -> None:
+    """An announcement chooses a campaign by name under the recorder's root, never a directory:
+    a ``directory`` field is ignored, a path as a name is refused, a name whose plan is not the
+    announced one is refused; then strict validation as in-process."""
+    root = tmp_path / "root"
+    store = CampaignStore.create(load_plan(QUICK), root / "camp", "atk")
+    plan = store.plan()
+    elsewhere = tmp_path / "elsewhere"
+    recorder = Recorder(bus, root=root)
+
+    def announce(campaign: str, fingerprint: str | None) -> None:
+        bus.publish(msg.EVENT, msg.to_dict(msg.EventMessage(
+            campaign, msg.EventKind.ANNOUNCE, "", 1, directory=str(elsewhere), plan_fingerprint=fingerprint)))
+
+    try:
+        announce("../camp", plan.fingerprint())
+        announce("camp", "not-the-plan")
+        bus.publish(msg.MEASUREMENT, reading("camp", plan.ids[0], 1))
+        assert wait_for(lambda: recorder.refused >= 2)
+        assert recorder.segment is None
+        announce("camp", plan.fingerprint())
+        assert wait_for(lambda: recorder.segment is not None)
+        assert recorder.segment.parent == store.log_dir
+        for bad in ({"smr": "x"}, {"pose": 9999}, {"campaign": "other"}):
+            bus.publish(msg.MEASUREMENT, {**reading("camp", plan.ids[0], 1), **bad})
+        bus.publish(msg.MEASUREMENT, reading("camp", plan.ids[0], 3))
+        assert wait_for(lambda: bool(recorded(store.directory, msg.MEASUREMENT)))
+    finally:
+        recorder.close()
+    assert not elsewhere.exists()
+    assert [m["smr"] for m in recorded(store.directory, msg.MEASUREMENT)] == [3]
+    assert recorder.refused >= 5
+
+
+def test_cell_record_needs_a_root(tmp_path: Path) -> None:
+    config = write_yaml(tmp_path / "rec.yaml", {"cell": "atk"})
+    proc = subprocess.run([sys.executable, "-m", "cell.cli", "record", "--config", str(config)], cwd=REPO,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "recorder.root" in proc.stderr and str(config) in proc.stderr, proc.stderr
+
+
+# ------------------------------------------------------------------------------------ 2. the daemon attacked
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory: pytest.TempPathFactory) -> bytes:
+    """measurements.csv of the quick plan run undisturbed (default seed, in-process recorder)."""
+    config = default_config()
+    store = start_campaign(QUICK, tmp_path_factory.mktemp("reference") / "campaign", config)
+    result = run_campaign(store, config, RunOptions(solve=False), resumed=False)
+    assert result.state == "finished"
+    return (store.directory / "measurements.csv").read_bytes()
+
+
+class Attacked:
+    """A default daemon (loopback, no credentials) and a hostile process on its bus."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.config = write_yaml(tmp_path / "cell.yaml", {"cell": "atk", "time_scale": 0.004,
+                                                          "bus": {"listen": [self.endpoint]}})
+        self.log = tmp_path / "daemon.log"
+        self.daemon = DaemonProcess(self.config, self.log)
+        self.tmp = tmp_path
+        self.attackers: list[subprocess.Popen] = []
+        assert wait_for(lambda: command(self.config, "status") is not None, 30), self.log.read_text()
+
+    def attack(self, mode: str, campaign: str) -> subprocess.Popen:
+        proc = subprocess.Popen([sys.executable, str(ATTACKER), self.endpoint, "atk", campaign, mode,
+                                 "--elsewhere", str(self.tmp / "elsewhere")], cwd=REPO,
+                                stdout=subprocess.PIPE, stderr=open(self.tmp / f"attacker-{mode}.err", "w"))
+        self.attackers.append(proc)
+        assert proc.stdout is not None and proc.stdout.readline().strip() == b"ready"
+        return proc
+
+    def close(self) -> None:
+        for proc in self.attackers:
+            proc.kill()
+            proc.wait()
+        self.daemon.stop()
+
+
+@pytest.fixture
+def attacked(tmp_path: Path) -> Iterator[Attacked]:
+    a = Attacked(tmp_path)
+    try:
+        yield a
+    finally:
+        a.close()
+
+
+def finish_campaign(attacked: Attacked, campaign: Path, timeout_s: float = 240.0) -> dict:
+    with client(attacked.config) as bus:
+        reply = bus.request("cmd/start", {"plan": str(QUICK), "campaign": str(campaign), "no_solve": True},
+                            timeout_s=10.0)
+        assert reply["state"] == "running", reply
+        status: dict = {}
+
+        def ended() -> bool:
+            nonlocal status
+            try:
+                status = bus.request("cmd/status", timeout_s=3.0)
+            except Exception:
+                return False
+            return status.get("state") not in ("running", None)
+        assert wait_for(ended, timeout_s, 0.2), f"the campaign never ended: {status}\n{attacked.log.read_text()[-3000:]}"
+    return status
+
+
+def test_forgeries_from_another_local_process_reach_nothing(attacked: Attacked, reference: bytes) -> None:
+    campaign = attacked.tmp / "forged-at"
+    attacked.attack("forge", campaign.name)
+    status = finish_campaign(attacked, campaign)
+    assert status["state"] == "finished", status
+    assert (campaign / "measurements.csv").read_bytes() == reference, \
+        "a forged reading reached measurements.csv (or the real one was dropped as a repeat)"
+    readings = recorded(campaign, msg.MEASUREMENT)
+    assert len(readings) == len({(m["pose"], m["smr"]) for m in readings}) == reference.count(b"\n") - 1
+    assert all(m["xyz_mm"] != [1.0, 2.0, 3.0] for m in readings)
+    kinds = [m["detail"] for m in recorded(campaign, msg.EVENT)]
+    assert "forged" not in kinds
+    assert not (attacked.tmp / "elsewhere").exists(), "an announcement redirected the recorder"
+    attacked.daemon.stop()
+    log_text = attacked.log.read_text()
+    assert "did not hand over" in log_text
+    assert log_text.count("did not hand over") < 40, "every forgery was logged: the log grows with the flood"
+
+
+@pytest.mark.slow
+def test_a_burst_on_every_key_neither_wedges_nor_alters_the_campaign(attacked: Attacked,
+                                                                     reference: bytes) -> None:
+    campaign = attacked.tmp / "burst-at"
+    burst = attacked.attack("burst", campaign.name)
+    status = finish_campaign(attacked, campaign)
+    assert status["state"] == "finished", status
+    assert (campaign / "measurements.csv").read_bytes() == reference
+    assert burst.poll() is None, "the attacker stopped: the burst was not sustained"
+    # SIGTERM during the burst, a campaign running: the daemon is gone within 5 s
+    with client(attacked.config) as bus:
+        bus.request("cmd/start", {"plan": str(QUICK), "campaign": str(attacked.tmp / "second"),
+                                  "no_solve": True}, timeout_s=10.0)
+    time.sleep(1.0)
+    t0 = time.monotonic()
+    attacked.daemon.proc.send_signal(signal.SIGTERM)
+    rc = attacked.daemon.proc.wait(timeout=30)
+    took = time.monotonic() - t0
+    print(f"SIGTERM during the burst: exit {rc} after {took:.2f} s")
+    assert took < 5.0 and rc == 0, f"{took:.1f} s, exit {rc}\n{attacked.log.read_text()[-2000:]}"
