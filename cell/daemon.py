@@ -6,9 +6,9 @@ at a time, on a worker thread. SIGTERM finishes the reading in hand, lets the re
 segment and exits 0; under systemd it reports READY, STOPPING and pets the watchdog while the
 worker is healthy.
 
-Without listen/connect endpoints in the config the daemon listens on
-``cell.record.bus.DEFAULT_ENDPOINT`` (loopback) so that ``cell ctl`` on the same machine finds
-it; exposing it beyond loopback needs authentication and an ACL (``cell.record.bus``). Its
+Without listen/connect endpoints in the config the daemon listens on a Unix socket only its own
+user may reach (``cell.record.bus.default_endpoint``), where ``cell ctl`` of that user finds it;
+exposing it beyond the host needs authentication and an ACL (``cell.record.bus``). Its
 logging (the campaigns' events included) goes to the cell's ``log`` topic as well as its own
 log; a refused command (wrong state, bad plan) is one warning line there, not a traceback.
 """

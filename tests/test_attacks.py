@@ -13,7 +13,8 @@ would, on loopback, with real Zenoh sessions, a real daemon process and MCAP fil
 """
 from __future__ import annotations
 
-import logging
+import os
+import pwd
 import signal
 import subprocess
 import sys
@@ -276,3 +277,46 @@ def test_a_burst_on_every_key_neither_wedges_nor_alters_the_campaign(attacked: A
     took = time.monotonic() - t0
     print(f"SIGTERM during the burst: exit {rc} after {took:.2f} s")
     assert took < 5.0 and rc == 0, f"{took:.1f} s, exit {rc}\n{attacked.log.read_text()[-2000:]}"
+
+
+# ------------------------------------------------------------------------------------ 3. default exposure
+
+def test_the_default_daemon_is_reachable_by_its_own_user_only(tmp_path: Path,
+                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    """A config naming no endpoint: the daemon listens on a Unix socket in a 0700 directory;
+    ``cell ctl`` of the same user finds it with no flags (and quickly); a process of another
+    user cannot even connect, so it can neither command nor publish."""
+    run = tmp_path / "run"
+    monkeypatch.setenv("KINCELL_RUN_DIR", str(run))
+    config = write_yaml(tmp_path / "cell.yaml", {"cell": "atk"})
+    daemon = DaemonProcess(config, tmp_path / "daemon.log")
+    try:
+        assert wait_for(lambda: (run / "daemon.sock").exists(), 30), (tmp_path / "daemon.log").read_text()
+        assert run.stat().st_mode & 0o777 == 0o700
+        walls = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            proc = subprocess.run([sys.executable, "-m", "cell.cli", "ctl", "status", "--config", str(config)],
+                                  cwd=REPO, capture_output=True, text=True, timeout=30)
+            walls.append(time.perf_counter() - t0)
+            assert proc.returncode == 0 and '"idle"' in proc.stdout, proc.stdout + proc.stderr
+        print(f"cell ctl status over the socket: {', '.join(f'{w:.2f}' for w in walls)} s")
+        # 0.5 s is the target on an idle machine (docs/cell.md); the bound here leaves room for a
+        # loaded CI host, the printed figures are the measurement
+        assert min(walls) < 2.0, walls
+        if os.getuid() != 0:
+            pytest.skip("proving another user is shut out needs root to become that user")
+        # another user: the kernel refuses the connection itself (the directory is 0700), so no
+        # Zenoh session can open; a plain socket shows it (that user cannot run our venv's Python)
+        nobody = pwd.getpwnam("nobody")
+        probe = ("import socket, sys\ns = socket.socket(socket.AF_UNIX)\ntry:\n    s.connect(sys.argv[1])\n"
+                 "except PermissionError:\n    print('refused')\nelse:\n    print('connected')\n")
+        proc = subprocess.run(["/usr/bin/python3", "-c", probe, str(run / "daemon.sock")], cwd="/",
+                              capture_output=True, text=True, timeout=30,
+                              preexec_fn=lambda: (os.setgid(nobody.pw_gid), os.setuid(nobody.pw_uid)))
+        assert proc.stdout.strip() == "refused", proc.stdout + proc.stderr
+        same_user = subprocess.run(["/usr/bin/python3", "-c", probe, str(run / "daemon.sock")],
+                                   capture_output=True, text=True, timeout=30)
+        assert same_user.stdout.strip() == "connected", same_user.stdout + same_user.stderr   # the probe can tell
+    finally:
+        daemon.stop()
