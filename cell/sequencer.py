@@ -356,7 +356,8 @@ class Sequencer:
         """Make ``message`` durable, then go on. In-process: the recorder writes and fsyncs it
         before it returns, and it is published for viewers after. Separate recorder: publish and
         wait for its ack; while it is missing (recorder away, sample dropped) repeat the
-        announcement and the message. Never gives up on its own."""
+        announcement and the message. Never gives up on its own; a stop request (SIGTERM) ends
+        the wait within ``ACK_TIMEOUT_S``, the message left out of the record."""
         if self.recorder is not None:
             self._hand_over(topic, message, durable=True)
             self.bus.publish(topic, message)
@@ -369,7 +370,7 @@ class Sequencer:
             log.warning("no durable ack for %s yet; repeating", key)
             self.event(msg.EventKind.ANNOUNCE, "waiting for the recorder",
                        directory=str(self.store.directory.resolve()), plan_fingerprint=self._fingerprint)
-            if self._stop.is_set() and self._acks.recorder_error:
+            if self._stop.is_set():       # unacknowledged, so not in the record: resume re-measures it
                 raise CampaignStopped()
 
     def event(self, kind: msg.EventKind, detail: str, **fields) -> None:

@@ -320,3 +320,28 @@ def test_the_default_daemon_is_reachable_by_its_own_user_only(tmp_path: Path,
         assert same_user.stdout.strip() == "connected", same_user.stdout + same_user.stderr   # the probe can tell
     finally:
         daemon.stop()
+
+
+def test_a_stop_ends_the_wait_for_a_recorder_that_never_acks(tmp_path: Path) -> None:
+    """A separate recorder that is gone (or a flood eating its acks): SIGTERM must still end the
+    campaign within seconds; the reading whose ack is missing stays out of the record."""
+    import threading
+    from cell.config import RecorderConfig
+    from cell.runner import RunHooks
+    config = default_config().model_copy(update={"recorder": RecorderConfig(in_process=False)})
+    store = start_campaign(QUICK, tmp_path / "noack", config)
+    sequencers: list = []
+    results: list = []
+    worker = threading.Thread(target=lambda: results.append(run_campaign(
+        store, config, RunOptions(solve=False), resumed=False,
+        hooks=RunHooks(on_sequencer=sequencers.append))), daemon=True)
+    worker.start()
+    assert wait_for(lambda: bool(sequencers), 30)
+    time.sleep(0.5)                                   # waiting for the first ack by now
+    t0 = time.monotonic()
+    sequencers[0].request_stop()
+    worker.join(timeout=10)
+    took = time.monotonic() - t0
+    assert not worker.is_alive(), "the sequencer waits for an ack forever despite the stop"
+    assert results[0].state == "stopped" and took < 5.0, (results[0].state, took)
+    assert store.record().readings == {}
