@@ -184,21 +184,37 @@ def reference(tmp_path_factory: pytest.TempPathFactory) -> bytes:
 
 
 class Attacked:
-    """A default daemon (loopback, no credentials) and a hostile process on its bus."""
+    """A daemon and a hostile process on its bus: the default daemon's local exposure (no
+    credentials on a loopback port, the worst a config may choose), or with ``secured`` a
+    router with usrpwd and an ACL, the attacker logged in as a tracker driver (``tracker/**``)."""
 
-    def __init__(self, tmp_path: Path) -> None:
+    def __init__(self, tmp_path: Path, secured: bool = False) -> None:
         self.endpoint = f"tcp/127.0.0.1:{free_port()}"
-        self.config = write_yaml(tmp_path / "cell.yaml", {"cell": "atk", "time_scale": 0.004,
-                                                          "bus": {"listen": [self.endpoint]}})
-        self.log = tmp_path / "daemon.log"
-        self.daemon = DaemonProcess(self.config, self.log)
         self.tmp = tmp_path
+        bus: dict = {"listen": [self.endpoint]}
+        self.login: list[str] = []
+        self.config = tmp_path / "cell.yaml"
+        if secured:
+            (tmp_path / "users").write_text("op:op-secret\ntrackerd:trackerd-secret\n")
+            for user in ("op", "trackerd"):
+                (tmp_path / f"{user}.pw").write_text(f"{user}-secret\n")
+            bus = {**bus, "mode": "router", "users_file": str(tmp_path / "users"),
+                   "acl": {"operators": ["op"], "drivers": {"trackerd": ["tracker/**"]}}}
+            self.login = ["--user", "trackerd", "--password-file", str(tmp_path / "trackerd.pw")]
+            self.config = write_yaml(tmp_path / "op.yaml", {"cell": "atk", "bus": {
+                "mode": "client", "connect": [self.endpoint], "user": "op",
+                "password_file": str(tmp_path / "op.pw")}})
+        daemon_config = write_yaml(tmp_path / "daemon.yaml", {"cell": "atk", "time_scale": 0.004, "bus": bus})
+        if not secured:
+            self.config = daemon_config
+        self.log = tmp_path / "daemon.log"
+        self.daemon = DaemonProcess(daemon_config, self.log)
         self.attackers: list[subprocess.Popen] = []
         assert wait_for(lambda: command(self.config, "status") is not None, 30), self.log.read_text()
 
     def attack(self, mode: str, campaign: str) -> subprocess.Popen:
         proc = subprocess.Popen([sys.executable, str(ATTACKER), self.endpoint, "atk", campaign, mode,
-                                 "--elsewhere", str(self.tmp / "elsewhere")], cwd=REPO,
+                                 "--elsewhere", str(self.tmp / "elsewhere"), *self.login], cwd=REPO,
                                 stdout=subprocess.PIPE, stderr=open(self.tmp / f"attacker-{mode}.err", "w"))
         self.attackers.append(proc)
         assert proc.stdout is not None and proc.stdout.readline().strip() == b"ready"
@@ -212,8 +228,8 @@ class Attacked:
 
 
 @pytest.fixture
-def attacked(tmp_path: Path) -> Iterator[Attacked]:
-    a = Attacked(tmp_path)
+def attacked(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Attacked]:
+    a = Attacked(tmp_path, secured=getattr(request, "param", False))
     try:
         yield a
     finally:
@@ -238,11 +254,13 @@ def finish_campaign(attacked: Attacked, campaign: Path, timeout_s: float = 240.0
     return status
 
 
+@pytest.mark.parametrize("attacked", [False, True], ids=["default", "secured-driver"], indirect=True)
 def test_forgeries_from_another_local_process_reach_nothing(attacked: Attacked, reference: bytes) -> None:
     campaign = attacked.tmp / "forged-at"
-    attacked.attack("forge", campaign.name)
+    forger = attacked.attack("forge", campaign.name)
     status = finish_campaign(attacked, campaign)
     assert status["state"] == "finished", status
+    assert forger.poll() is None, "the forger stopped before the campaign ended"
     assert (campaign / "measurements.csv").read_bytes() == reference, \
         "a forged reading reached measurements.csv (or the real one was dropped as a repeat)"
     readings = recorded(campaign, msg.MEASUREMENT)
@@ -252,6 +270,8 @@ def test_forgeries_from_another_local_process_reach_nothing(attacked: Attacked, 
     assert "forged" not in kinds
     assert not (attacked.tmp / "elsewhere").exists(), "an announcement redirected the recorder"
     attacked.daemon.stop()
+    if attacked.login:
+        return          # the router's ACL dropped the driver's puts: none reached the daemon to refuse
     log_text = attacked.log.read_text()
     assert "did not hand over" in log_text
     assert log_text.count("did not hand over") < 40, "every forgery was logged: the log grows with the flood"
