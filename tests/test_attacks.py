@@ -125,7 +125,7 @@ def test_a_telemetry_flood_is_bounded_and_the_record_still_goes_through(
           f"dropped {recorder.dropped}")
     assert record_s < 1.0
     written = len(recorded(store.directory, msg.JOINTS))
-    assert written + recorder.dropped == 10_000
+    assert written + recorder.dropped == 10_000, (written, recorder.dropped, recorder.refused)
     assert recorder.dropped == 0 or written >= TELEMETRY_BACKLOG
     assert len([r for r in caplog.records if "queue full" in r.getMessage()]) <= 2
 

@@ -78,6 +78,7 @@ class Recorder:
         self._in_process = _campaign is not None
         self._queue: queue.Queue[Any] = queue.Queue(QUEUE_SIZE)
         self._throttle = Throttle(log, REFUSAL_LOG_S)
+        self._count_lock = threading.Lock()
         self.dropped = 0                          # telemetry dropped because the queue was full
         self.refused = 0                          # messages refused by validation
         self._own: deque[bytes] = deque(maxlen=OWN_ECHOES)   # what record() took, as on the wire
@@ -156,7 +157,8 @@ class Recorder:
             self._dropped(topic)
 
     def _dropped(self, topic: str) -> None:
-        self.dropped += 1
+        with self._count_lock:                    # Zenoh may call back on several threads
+            self.dropped += 1
         self._throttle.warning("queue-full", "recorder queue full: dropped a message on %s "
                                "(%d dropped so far)", topic, self.dropped)
 
