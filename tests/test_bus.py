@@ -664,3 +664,39 @@ def test_command_payloads_are_bounded_before_parsing(router: tuple[Bus, str],
     text = "\n".join(r.getMessage() for r in caplog.records)
     assert len(caplog.records) <= 3 and len(text) < 2000, text[:2000]
     assert all(len(r.getMessage()) < 600 for r in caplog.records)
+
+
+def test_a_flood_of_bad_payloads_is_a_few_log_lines(router: tuple[Bus, str],
+                                                    caplog: pytest.LogCaptureFixture) -> None:
+    """10,000 non-JSON payloads, 2 MB ones (dropped undecoded) and messages that make the
+    callback raise: the subscriber keeps working and the log holds a line per kind, not per
+    message."""
+    _, endpoint = router
+    with client(endpoint) as a, client(endpoint) as b:
+        got: list[int] = []
+
+        def fragile(key: str, message: dict[str, Any]) -> None:
+            if message.get("boom"):
+                raise RuntimeError("callback blew up")
+            got.append(message["i"])
+
+        a.subscribe("robot/joints", fragile)
+        assert publish_until(b, "robot/joints", {"i": 0}, lambda: 0 in got)
+        raw = zenoh.open(zenoh_config(BusConfig(mode="client", connect=(endpoint,)), CELL))
+        try:
+            publisher = raw.declare_publisher(b.key("robot/joints"),
+                                              congestion_control=zenoh.CongestionControl.BLOCK)
+            for _ in range(10_000):
+                publisher.put(b"\xff not json")
+            for _ in range(5):
+                publisher.put(b'{"i": "' + b"x" * 2_000_000 + b'"}')
+            for _ in range(1000):
+                publisher.put(b'{"boom": true}')
+            publisher.put(b'{"i": 1}')
+        finally:
+            raw.close()
+        assert wait_for(lambda: 1 in got, 20)
+    lines = [r for r in caplog.records if r.name == "cell.record.bus"]
+    assert 3 <= len(lines) <= 6, [r.getMessage()[:100] for r in lines]
+    assert any("2000009 bytes" in r.getMessage() for r in lines)
+    assert set(got) == {0, 1}, "a 2 MB payload was decoded and delivered"

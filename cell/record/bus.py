@@ -62,6 +62,7 @@ RUN_DIR_ENV = "KINCELL_RUN_DIR"   # where the default daemon's socket lives (els
 # a viewer some frames and never holds up the publishing thread (the campaign's).
 BLOCKING_TOPICS = frozenset({"tracker/measurement", "campaign/event", "recorder/ack"})
 MAX_REQUEST_BYTES = 64 * 1024     # a command request larger than this is refused before decoding
+MAX_MESSAGE_BYTES = 1024 * 1024   # a published payload larger than this is dropped before decoding
 MAX_REQUEST_DEPTH = 8             # nesting of a command request's JSON (commands are flat)
 REPLY_PREFIX = 80                 # characters of a bad value quoted back in a reply or a log line
 _ZENOH_SOURCE = re.compile(r"\s+at \S+\.rs:\d+\.?\s*$")   # Zenoh's errors end with a Rust source path
@@ -428,9 +429,9 @@ class Throttle:
         self._last: dict[str, float] = {}
         self._suppressed: dict[str, int] = {}
 
-    def warning(self, kind: str, text: str, *args: Any) -> bool:
+    def warning(self, kind: str, text: str, *args: Any, exc_info: bool = False) -> bool:
         """Log ``text % args`` unless ``kind`` was logged less than ``period_s`` ago; whether it
-        was logged."""
+        was logged. Keep ``kind`` to a small set (never a caller's key or value)."""
         now = time.monotonic()
         with self._lock:
             if now - self._last.get(kind, -self._period) < self._period:
@@ -440,7 +441,7 @@ class Throttle:
             suppressed = self._suppressed.pop(kind, 0)
         if suppressed:
             text += f" ({suppressed} more like it in the last {self._period:g} s not logged)"
-        self._logger.warning(text, *args)
+        self._logger.warning(text, *args, exc_info=exc_info)
         return True
 
 
@@ -569,25 +570,35 @@ class Bus:
     def subscribe(self, pattern: str,
                   callback: Callable[[str, dict[str, Any]], None]) -> zenoh.Subscriber[None]:
         """Call ``callback(full key, message)`` for each JSON object put on keys matching
-        ``pattern``. Non-JSON payloads are logged and dropped; a raising callback is logged and
-        the subscription goes on: one bad message must not silence a recorder.
+        ``pattern``. Non-JSON payloads and payloads over ``MAX_MESSAGE_BYTES`` (not decoded) are
+        dropped; a raising callback is logged and the subscription goes on: one bad message must
+        not silence a recorder. Each kind of trouble is logged at most once per 10 s per
+        subscription, so a flood of bad messages is a few log lines.
         """
         key = self.key(pattern)
+        throttle = Throttle(_log, 10.0)
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             where = str(sample.key_expr)
             with _running_callback():
+                raw = sample.payload.to_bytes()
+                if len(raw) > MAX_MESSAGE_BYTES:
+                    throttle.warning("too-big", "dropped a payload of %d bytes on %s (at most %d)",
+                                     len(raw), short(where), MAX_MESSAGE_BYTES)
+                    return
                 try:
-                    message = _decode_object(sample.payload)
+                    message = decode_object(raw)
                 except ValueError as exc:    # json.JSONDecodeError and UnicodeDecodeError are too
-                    _log.warning("dropped a payload on %s that is not a JSON object: %s", where, exc)
+                    throttle.warning(f"not-json:{type(exc).__name__}", "dropped a payload on %s that is "
+                                     "not a JSON object: %s", short(where), short(str(exc)))
                     return
                 try:
                     callback(where, message)
-                except Exception:
-                    _log.exception("subscriber callback failed on %s", where)
+                except Exception as exc:
+                    throttle.warning(f"callback:{type(exc).__name__}", "subscriber callback failed on %s",
+                                     short(where), exc_info=True)
 
         return self._keep(self._session.declare_subscriber(key, on_sample))
 
