@@ -360,7 +360,7 @@ class Sequencer:
         the wait within ``ACK_TIMEOUT_S``, the message left out of the record."""
         if self.recorder is not None:
             self._hand_over(topic, message, durable=True)
-            self.bus.publish(topic, message)
+            self.bus.publish(topic, message, lossy=True)     # durable already: viewers' copy
             return
         assert self._acks is not None
         while True:
@@ -393,7 +393,7 @@ class Sequencer:
             self._publish_durable(msg.EVENT, msg.to_dict(event), event.key)
         else:
             self._hand_over(msg.EVENT, msg.to_dict(event), durable=False)
-            self.bus.publish(msg.EVENT, msg.to_dict(event))
+            self.bus.publish(msg.EVENT, msg.to_dict(event), lossy=self.recorder is not None)
         if closing and self._acks is not None:
             self._acks.wait(event.key, ACK_TIMEOUT_S, pause_on_error=False)
         else:

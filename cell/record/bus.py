@@ -498,7 +498,7 @@ class Bus:
         except zenoh.ZError as exc:
             raise BusUnreachable(f"cannot join the Zenoh bus of cell {cell!r}: {zenoh_reason(exc)}") from None
         self._lock = threading.Lock()
-        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}    # by (key, blocking)
         self._declared: list[Any] = []      # subscribers, queryables, tokens: alive until close
         self._closed = False
 
@@ -542,26 +542,27 @@ class Bus:
             self._declared.append(entity)
         return entity
 
-    def publish(self, suffix: str, message: dict[str, Any]) -> None:
+    def publish(self, suffix: str, message: dict[str, Any], lossy: bool = False) -> None:
         """Put ``message`` as JSON, reliably. On a congested link a ``BLOCKING_TOPICS`` message
-        waits for room (Zenoh closes a link that never drains, so the wait ends); any other is
-        dropped, so a flood never holds up the publisher.
+        waits for room (Zenoh closes a link that never drains, so the wait ends); any other, or
+        any with ``lossy`` (a copy for viewers of what is already durable), is dropped, so a
+        flood or a stalled viewer never holds up the publisher.
 
         A subscriber that is unreachable at this instant does not get it (Zenoh keeps no queue):
         what must not be lost is acknowledged by its consumer, not assumed.
         """
         key = self.key(suffix)
         payload = encode_json(message)
+        block = suffix in BLOCKING_TOPICS and not lossy
         with self._lock:
             if self._closed:
                 raise BusError("the bus is closed")
-            publisher = self._publishers.get(key)
+            publisher = self._publishers.get((key, block))
             if publisher is None:
                 publisher = self._session.declare_publisher(
                     key, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK
-                    if suffix in BLOCKING_TOPICS else zenoh.CongestionControl.DROP,
-                    reliability=zenoh.Reliability.RELIABLE)
-                self._publishers[key] = publisher
+                    if block else zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
+                self._publishers[(key, block)] = publisher
         try:
             publisher.put(payload)
         except zenoh.ZError as exc:
