@@ -28,6 +28,7 @@ Each recorder run on a campaign writes a new segment; resume reads them all.
 """
 from __future__ import annotations
 
+import errno
 import logging
 import queue
 import threading
@@ -37,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from cell.record import messages as msg
-from cell.record.bus import CELL_RE, Throttle
+from cell.record.bus import CELL_RE, Throttle, short
 from cell.record.codec import encode_json
 from cell.record.foxglove import FOXGLOVE_SCHEMAS
 from cell.record.segments import LogWriteError, SegmentWriter
@@ -129,7 +130,8 @@ class Recorder:
                 raise self._error
             writer = self._writer
             if writer is None:
-                raise LogWriteError(f"{self._directory}: the recorder is closed")
+                raise LogWriteError(errno.EBADF, "the recorder is closed", Path(str(self._directory)),
+                                    durable_bytes=0)
             self._write(self._prefix + topic, topic, message, durable=durable)
             if self._error is not None:
                 raise self._error
@@ -144,9 +146,8 @@ class Recorder:
         durable = topic in DURABLE_TOPICS
         if durable and self._in_process:              # only the sequencer's own count, by record()
             if encode_json(message) not in self._own:
-                self.refused += 1
-                self._throttle.warning("not-ours", "refused a message on %s that the sequencer did "
-                                       "not hand over (%d refused so far)", topic, self.refused)
+                self._refuse("not-ours", "refused a message on %s that the sequencer did not hand "
+                             "over (%d refused so far)", topic, self.refused + 1)
             return
         if not durable and self._queue.qsize() >= TELEMETRY_BACKLOG:
             self._dropped(topic)
@@ -155,6 +156,11 @@ class Recorder:
             self._queue.put_nowait((key, topic, message))
         except queue.Full:                            # durable: unacknowledged, so repeated
             self._dropped(topic)
+
+    def _refuse(self, kind: str, text: str, *args: Any) -> None:
+        with self._count_lock:
+            self.refused += 1
+        self._throttle.warning(kind, text, *args)
 
     def _dropped(self, topic: str) -> None:
         with self._count_lock:                    # Zenoh may call back on several threads
@@ -184,10 +190,16 @@ class Recorder:
                 return                                # nothing announced yet: not a campaign's data
             try:
                 parsed = self._validate(topic, message)
-            except msg.Refused as refusal:
-                self.refused += 1
-                self._throttle.warning(refusal.kind, "refused a message on %s: %s", topic, refusal)
-                return
+            except msg.Refused as err:
+                refusal = err
+            else:
+                refusal = None
+        if refusal is not None:                       # logged without the lock (it is published)
+            self._refuse(refusal.kind, "refused a message on %s: %s", topic, refusal)
+            return
+        with self._write_lock:
+            if self._writer is None or self._scope is None:
+                return                                # closed meanwhile (a closing event)
             if topic in DURABLE_TOPICS:
                 ack_key = parsed.key
                 if ack_key in self._durable_keys or self._write(key, topic, message, durable=True):
@@ -221,7 +233,7 @@ class Recorder:
         name = event.get("campaign")
         try:
             if not isinstance(name, str) or not CELL_RE.match(name):
-                raise msg.Refused("announce", f"campaign {msg._prefix(name)} is not a plain name")
+                raise msg.Refused("announce", f"campaign {short(name)} is not a plain name")
             directory = self._root / name
             if self._writer is not None and self._directory == directory:
                 return
@@ -233,12 +245,10 @@ class Recorder:
             if event.get("plan_fingerprint") != plan.fingerprint():
                 raise msg.Refused("announce", f"{directory}: the announced plan is not the campaign's")
         except msg.Refused as refusal:
-            self.refused += 1
-            self._throttle.warning("announce", "refused an announcement: %s", refusal)
+            self._refuse("announce", "refused an announcement: %s", refusal)
             return
         except Exception as err:                  # a damaged plan.yaml: not a campaign to write
-            self.refused += 1
-            self._throttle.warning("announce", "refused an announcement of %s: %s", name, err)
+            self._refuse("announce", "refused an announcement of %s: %s", short(name), short(str(err), 200))
             return
         self._close_segment()
         self._open(directory, msg.CampaignScope(name, frozenset(int(p) for p in plan.ids),
