@@ -13,9 +13,9 @@ campaign there; names that escape them (``..``, absolute paths, symlinks out) ar
 options are validated by the CLI's own model (``cell.intent.RunRequest``), and everything a start
 needs is checked before the reply, so a bad request is refused in the reply and creates nothing.
 
-Without listen/connect endpoints in the config the daemon listens on
-``cell.record.bus.DEFAULT_ENDPOINT`` (loopback) so that ``cell ctl`` on the same machine finds
-it; exposing it beyond loopback needs authentication and an ACL (``cell.record.bus``). Its
+Without listen/connect endpoints in the config the daemon listens on a Unix socket only its own
+user may reach (``cell.record.bus.default_endpoint``), where ``cell ctl`` of that user finds it;
+exposing it beyond the host needs authentication and an ACL (``cell.record.bus``). Its
 logging (the campaigns' events included) goes to the cell's ``log`` topic as well as its own
 log; a refused command (wrong state, bad plan) is one warning line there, not a traceback.
 """

@@ -30,6 +30,8 @@ from scipy.spatial.transform import Rotation
 from cell.record import messages as msg
 from cell.campaign import CampaignRecord, CampaignStore, measurements_of
 from cell.record.foxglove import frame_transform, frame_transforms, scene_update, smr_sphere
+from cell.record.recorder import Recorder
+from cell.record.segments import LogWriteError
 from cell.plan import Plan
 from drivers.base import (LimitError, RobotDriver, RobotFault, TrackerDriver, TrackerFailure,
                           TrackerFailureKind, TrackerReading)
@@ -75,7 +77,12 @@ class SequencerStats:
 
 
 class AckWaiter:
-    """Durable acknowledgements from the recorder, matched by key."""
+    """Durable acknowledgements of a separate recorder (``cell record``), matched by key.
+
+    Only used without an in-process recorder: on a cell where anyone local may publish, an ack or
+    a ``recorder_error`` off the bus proves nothing, so the in-process hand-off needs neither. A
+    separate recorder's cell is secured: only the cell's own identities may put on these keys.
+    """
 
     def __init__(self, bus) -> None:
         self._cond = threading.Condition()
@@ -118,7 +125,9 @@ class Sequencer:
     def __init__(self, plan: Plan, store: CampaignStore, robot: RobotDriver, tracker: TrackerDriver,
                  bus, clock: Clock, dwell_s: float | None = None,
                  on_progress: Callable[[msg.ProgressMessage], None] | None = None,
-                 move_timeout_s: float = 120.0) -> None:
+                 move_timeout_s: float = 120.0, recorder: Recorder | None = None) -> None:
+        """``recorder``: the in-process recorder, handed every measurement and event directly
+        (its return is the durable ack); without it a separate recorder acks over the bus."""
         self.plan, self.store, self.robot, self.tracker, self.bus = plan, store, robot, tracker, bus
         self.clock = clock
         self.dwell_s = plan.spec.dwell_s if dwell_s is None else dwell_s
@@ -128,7 +137,8 @@ class Sequencer:
         self._stop = threading.Event()
         self._device_s = 0.0
         self._last_radius = plan.spec.search.radius_mm   # of the attempt that found the SMR
-        self._acks = AckWaiter(bus)
+        self.recorder = recorder
+        self._acks = AckWaiter(bus) if recorder is None else None
         self._model_key: tuple | None = None
         self._model: RobotModel = plan.robot.with_base(plan.base_guess)
         self._fingerprint = plan.fingerprint()
@@ -344,8 +354,16 @@ class Sequencer:
 
     # ------------------------------------------------------------------------ publishing
     def _publish_durable(self, topic: str, message: dict, key: str) -> None:
-        """Publish and wait for the recorder's durable ack; while it is missing (recorder away,
-        sample dropped) repeat the announcement and the message. Never gives up on its own."""
+        """Make ``message`` durable, then go on. In-process: the recorder writes and fsyncs it
+        before it returns, and it is published for viewers after. Separate recorder: publish and
+        wait for its ack; while it is missing (recorder away, sample dropped) repeat the
+        announcement and the message. Never gives up on its own; a stop request (SIGTERM) ends
+        the wait within ``ACK_TIMEOUT_S``, the message left out of the record."""
+        if self.recorder is not None:
+            self._hand_over(topic, message, durable=True)
+            self.bus.publish(topic, message, lossy=True)     # durable already: viewers' copy
+            return
+        assert self._acks is not None
         while True:
             self.bus.publish(topic, message)
             if self._acks.wait(key, ACK_TIMEOUT_S):
@@ -353,7 +371,7 @@ class Sequencer:
             log.warning("no durable ack for %s yet; repeating", key)
             self.event(msg.EventKind.ANNOUNCE, "waiting for the recorder",
                        directory=str(self.store.directory.resolve()), plan_fingerprint=self._fingerprint)
-            if self._stop.is_set() and self._acks.recorder_error:
+            if self._stop.is_set():       # unacknowledged, so not in the record: resume re-measures it
                 raise CampaignStopped()
 
     def event(self, kind: msg.EventKind, detail: str, **fields) -> bool:
@@ -377,11 +395,34 @@ class Sequencer:
         if event.kind in msg.DURABLE_EVENTS:
             self._publish_durable(msg.EVENT, msg.to_dict(event), event.key)
         else:
-            self.bus.publish(msg.EVENT, msg.to_dict(event))
+            # a closing event is made durable too: the record must say how the run ended
+            written = self._hand_over(msg.EVENT, msg.to_dict(event), durable=closing, required=False)
+            self.bus.publish(msg.EVENT, msg.to_dict(event), lossy=self.recorder is not None)
         if closing:
+            if self._acks is None:                   # in-process: written (fsynced) or not, just now
+                return written
             return self._acks.wait(event.key, CLOSING_ACK_TIMEOUT_S, pause_on_error=False)
         log.log(level, "%s: %s", event.kind.value, detail)
         return True
+
+    def _hand_over(self, topic: str, message: dict, durable: bool, required: bool | None = None) -> bool:
+        """Give ``message`` to the in-process recorder (nothing without one); whether it was
+        written. A ``required`` one (default: the durable ones) that cannot be written pauses the
+        campaign; another failure is only logged (the pause that follows a failure is itself an
+        event the disk will not take)."""
+        if self.recorder is None:
+            return True
+        try:
+            self.recorder.record(topic, message, durable)
+            return True
+        except LogWriteError as err:
+            if not (durable if required is None else required):
+                log.warning("not recorded (%s): %s %s", err, topic, message.get("kind", ""))
+                return False
+            detail = f"cannot write {self.store.directory}: {err}"
+            self.event(msg.EventKind.RECORDER_ERROR, detail,
+                       reason="disk_full" if err.errno in (28, 27) else "write_failed")
+            raise CampaignPaused("recorder_error", detail) from err
 
     def _progress(self, state: str) -> None:
         total = len(self.plan.ids)
