@@ -139,6 +139,7 @@ class Sequencer:
         self._last_radius = plan.spec.search.radius_mm   # of the attempt that found the SMR
         self.recorder = recorder
         self._acks = AckWaiter(bus) if recorder is None else None
+        self._recorder_silent = False      # a separate recorder stopped acknowledging (see _publish_durable)
         self._model_key: tuple | None = None
         self._model: RobotModel = plan.robot.with_base(plan.base_guess)
         self._fingerprint = plan.fingerprint()
@@ -372,6 +373,7 @@ class Sequencer:
             self.event(msg.EventKind.ANNOUNCE, "waiting for the recorder",
                        directory=str(self.store.directory.resolve()), plan_fingerprint=self._fingerprint)
             if self._stop.is_set():       # unacknowledged, so not in the record: resume re-measures it
+                self._recorder_silent = True          # so the closing event does not wait long either
                 raise CampaignStopped()
 
     def event(self, kind: msg.EventKind, detail: str, **fields) -> bool:
@@ -401,7 +403,9 @@ class Sequencer:
         if closing:
             if self._acks is None:                   # in-process: written (fsynced) or not, just now
                 return written
-            return self._acks.wait(event.key, CLOSING_ACK_TIMEOUT_S, pause_on_error=False)
+            # a recorder that has stopped acknowledging must not hold up a stop for long
+            wait_s = ACK_TIMEOUT_S if self._recorder_silent else CLOSING_ACK_TIMEOUT_S
+            return self._acks.wait(event.key, wait_s, pause_on_error=False)
         log.log(level, "%s: %s", event.kind.value, detail)
         return True
 

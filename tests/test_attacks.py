@@ -25,8 +25,7 @@ from typing import Iterator
 import pytest
 
 from cell.campaign import CampaignStore
-from cell.config import default_config
-from cell.plan import load_plan
+from cell.config import CellConfig, default_config
 from cell.record import messages as msg
 from cell.record.bus import Bus, BusConfig
 from cell.record.recorder import TELEMETRY_BACKLOG, Recorder
@@ -59,7 +58,7 @@ def bus() -> Iterator[Bus]:
 
 @pytest.fixture
 def store(tmp_path: Path) -> CampaignStore:
-    return CampaignStore.create(load_plan(QUICK), tmp_path / "camp", "atk")
+    return start_campaign(QUICK, tmp_path / "camp", CellConfig(cell="atk"))
 
 
 # ------------------------------------------------------------------------------------ 1. the recorder
@@ -135,7 +134,7 @@ def test_a_separate_recorder_writes_only_under_its_root(bus: Bus, tmp_path: Path
     a ``directory`` field is ignored, a path as a name is refused, a name whose plan is not the
     announced one is refused; then strict validation as in-process."""
     root = tmp_path / "root"
-    store = CampaignStore.create(load_plan(QUICK), root / "camp", "atk")
+    store = start_campaign(QUICK, root / "camp", CellConfig(cell="atk"))
     plan = store.plan()
     elsewhere = tmp_path / "elsewhere"
     recorder = Recorder(bus, root=root)
@@ -204,7 +203,10 @@ class Attacked:
             self.config = write_yaml(tmp_path / "op.yaml", {"cell": "atk", "bus": {
                 "mode": "client", "connect": [self.endpoint], "user": "op",
                 "password_file": str(tmp_path / "op.pw")}})
-        daemon_config = write_yaml(tmp_path / "daemon.yaml", {"cell": "atk", "time_scale": 0.004, "bus": bus})
+        # the daemon's plans are the shipped ones; its campaigns are created here, by name
+        daemon_config = write_yaml(tmp_path / "daemon.yaml", {
+            "cell": "atk", "time_scale": 0.004, "bus": bus,
+            "daemon": {"plans": str(QUICK.parent), "campaigns": str(tmp_path)}})
         if not secured:
             self.config = daemon_config
         self.log = tmp_path / "daemon.log"
@@ -238,7 +240,8 @@ def attacked(tmp_path: Path, request: pytest.FixtureRequest) -> Iterator[Attacke
 
 def finish_campaign(attacked: Attacked, campaign: Path, timeout_s: float = 240.0) -> dict:
     with client(attacked.config) as bus:
-        reply = bus.request("cmd/start", {"plan": str(QUICK), "campaign": str(campaign), "no_solve": True},
+        assert campaign.parent == attacked.tmp          # under the daemon's campaign root
+        reply = bus.request("cmd/start", {"plan": QUICK.name, "campaign": campaign.name, "no_solve": True},
                             timeout_s=10.0)
         assert reply["state"] == "running", reply
         status: dict = {}
@@ -288,8 +291,7 @@ def test_a_burst_on_every_key_neither_wedges_nor_alters_the_campaign(attacked: A
     assert burst.poll() is None, "the attacker stopped: the burst was not sustained"
     # SIGTERM during the burst, a campaign running: the daemon is gone within 5 s
     with client(attacked.config) as bus:
-        bus.request("cmd/start", {"plan": str(QUICK), "campaign": str(attacked.tmp / "second"),
-                                  "no_solve": True}, timeout_s=10.0)
+        bus.request("cmd/start", {"plan": QUICK.name, "campaign": "second", "no_solve": True}, timeout_s=10.0)
     time.sleep(1.0)
     t0 = time.monotonic()
     attacked.daemon.proc.send_signal(signal.SIGTERM)

@@ -21,7 +21,7 @@ from typing import Any, Iterator
 import jsonschema
 import pytest
 
-from cell.campaign import CampaignStore
+from cell.config import CellConfig
 from cell.plan import load_plan
 from cell.record import messages as msg
 from cell.record.bus import Bus, BusConfig
@@ -29,6 +29,7 @@ from cell.record.foxglove import FOXGLOVE_SCHEMAS
 from cell.record.logbridge import BusLogHandler, foxglove_level, publish_logs
 from cell.record.recorder import Recorder
 from cell.record.segments import list_segments, read_segment
+from cell.runner import start_campaign
 from conftest import wait_for
 
 REPO = Path(__file__).resolve().parents[1]
@@ -69,8 +70,9 @@ def event(kind: msg.EventKind, directory: Path | None = None) -> dict[str, Any]:
 
 def campaign_in(tmp_path: Path) -> Path:
     """A campaign ``c`` under ``tmp_path``: what a separate recorder (root ``tmp_path``) writes."""
-    return CampaignStore.create(load_plan(REPO / "plans" / "irb2600-quick.yaml"), tmp_path / "c",
-                                "logtest").directory
+    store = start_campaign(REPO / "plans" / "irb2600-quick.yaml", tmp_path / "c", CellConfig(cell="logtest"))
+    store.release()                      # a separate recorder writes it; no driver holds it here
+    return store.directory
 
 
 def recorded_logs(log_dir: Path) -> list[dict[str, Any]]:
