@@ -1,4 +1,4 @@
-"""The campaign directory (DESIGN.md) and what its MCAP record says has been done.
+"""The campaign directory (docs/design.md) and what its MCAP record says has been done.
 
     <campaign>/plan.yaml          frozen copy of the plan (its robot model beside it)
     <campaign>/robot.yaml         the plan's robot model, frozen with it

@@ -1,4 +1,4 @@
-"""The ``cell`` command line (DESIGN.md, CLI). Exit codes: 0 success, 2 bad input, 4 a campaign
+"""The ``cell`` command line (docs/design.md, CLI). Exit codes: 0 success, 2 bad input, 4 a campaign
 stopped by SIGTERM or Ctrl-C (resumable), 1 anything else (3: recalibrate's verdict).
 
 Module level imports only what every command needs (argparse, rich, the choice names of

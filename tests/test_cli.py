@@ -2,7 +2,7 @@
 ``python -m cell.cli``) on data sets that ``cell simulate`` writes. No mocks.
 
 Bad input must exit 2 with one ``error:`` line naming file, line and field, and must leave every
-file it could have written exactly as it was. Good input must write what DESIGN.md promises:
+file it could have written exactly as it was. Good input must write what docs/design.md promises:
 calibration.yaml, predictions, and the Table-3 comparison.
 """
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """cell.record.segments, for real: segments written on disk, read back with mcap's own readers, child
 processes SIGKILLed while they write, files cut at every byte, a write failing with EFBIG.
 
-What must hold (DESIGN.md, Data flow): a measurement acknowledged after a durable write is in the
+What must hold (docs/design.md, Data flow): a measurement acknowledged after a durable write is in the
 segment whatever happens next; a crash never garbles what was written before it; every clean
 segment opens with ``make_reader``; a cut one is rewritten losing nothing readable.
 """

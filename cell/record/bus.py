@@ -2,7 +2,7 @@
 
 Every process of a cell (daemon, recorder, external drivers, ``cell ctl``, viewers) talks through
 one ``Bus``: data is published and subscribed, commands are queryables under ``cmd/*``, presence
-is a liveliness token (DESIGN.md, Data flow). This module also turns the ``bus:`` section of the
+is a liveliness token (docs/design.md, Data flow). This module also turns the ``bus:`` section of the
 cell config (``BusConfig``) into a Zenoh config, and refuses configs that would expose the bus.
 
 Defaults and the exposure rule:

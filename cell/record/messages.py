@@ -1,6 +1,6 @@
 """Every message the cell publishes on Zenoh and records to MCAP, each defined once.
 
-Key expression = MCAP topic = ``kincell/<cell>/<TOPIC>`` (DESIGN.md). Payloads are JSON; each
+Key expression = MCAP topic = ``kincell/<cell>/<TOPIC>`` (docs/design.md). Payloads are JSON; each
 dataclass's JSON Schema (``schema_of``) is what its MCAP channel carries. The 3-D and log topics use
 Foxglove's own schemas (``cell.record.segments.FOXGLOVE_SCHEMAS``).
 """
