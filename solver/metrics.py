@@ -10,6 +10,7 @@ from solver.kinematics import point_positions, smr_positions
 from solver.measurements import Measurements
 from solver.model import RobotModel
 from solver.orientation import euler_deviation, log_angle, triangle_frames
+from solver.schema import NonNegative
 
 
 @dataclass(frozen=True)
@@ -19,14 +20,14 @@ class Metrics:
 
     n_poses: StrictInt
     n_readings: StrictInt
-    rmse_mm: StrictFloat                 # over all SMR readings
-    max_mm: StrictFloat
+    rmse_mm: NonNegative                 # over all SMR readings (finite: a file's NaN is refused)
+    max_mm: NonNegative
     smr_rmse_mm: list[StrictFloat]       # per SMR (NaN for an SMR without readings)
     smr_max_mm: list[StrictFloat]
     F_mm2: list[StrictFloat]             # F_i = sum over poses of SMR i's squared error
-    rmse_phi_mm: StrictFloat             # sqrt(max_i F_i / m)
-    orient_rms_rad: StrictFloat | None   # log-map angle |log(R_m^T R_c)| (paper eq. 5)
-    orient_max_rad: StrictFloat | None
+    rmse_phi_mm: NonNegative             # sqrt(max_i F_i / m)
+    orient_rms_rad: NonNegative | None   # log-map angle |log(R_m^T R_c)| (paper eq. 5)
+    orient_max_rad: NonNegative | None
     euler_rms_rad: list[StrictFloat] | None   # ISO 9283 deviations |a|, |b|, |c| (paper eq. 4)
     euler_max_rad: list[StrictFloat] | None
 

@@ -146,6 +146,8 @@ BAD = {
                                    "calibrated"),
     "metric a bool": (lambda t: spoil(t, "  calibrated:\n    n_poses: 36", "  calibrated:\n    n_poses: true"),
                       "n_poses: true", "metrics.calibrated.n_poses", "whole number"),
+    "metric nan": (lambda t: re.sub(r"    rmse_mm: .*", "    rmse_mm: .nan", t, count=1), "    rmse_mm: .nan",
+                   "metrics.nominal.rmse_mm", "finite"),
     "kkt a word": (lambda t: re.sub(r"kkt_residual: .*", "kkt_residual: tiny", t), "kkt_residual: tiny",
                    "solver.kkt_residual", "number"),
     "minimax key missing": (lambda t: re.sub(r"  qp_solver: .*\n", "", t), "solver:", "solver.qp_solver", "missing"),
