@@ -197,8 +197,9 @@ def test_daemon_sigkill_matrix_loses_nothing(tmp_path: Path) -> None:
         port = s.getsockname()[1]
     config = tmp_path / "cell.yaml"
     # ~30 s of campaign at this time scale; 20 kills at most 1.5 s apart leave it unfinished
-    config.write_text(yaml.safe_dump({"cell": "kill", "time_scale": 0.02, "bus": {"listen": [f"tcp/127.0.0.1:{port}"]}}))
-    campaign = tmp_path / "campaign"
+    config.write_text(yaml.safe_dump({"cell": "kill", "time_scale": 0.02, "bus": {"listen": [f"tcp/127.0.0.1:{port}"]},
+                                      "daemon": {"plans": str(PLAN.parent), "campaigns": str(tmp_path)}}))
+    campaign = tmp_path / "campaign"                # requests name the plan and the campaign, not paths
     rng = random.Random(int(os.environ.get("KINCELL_TEST_SEED", "7")))
 
     def ctl(*args: str) -> dict | None:
@@ -213,8 +214,8 @@ def test_daemon_sigkill_matrix_loses_nothing(tmp_path: Path) -> None:
             deadline = time.monotonic() + 30
             while ctl("status") is None:
                 assert time.monotonic() < deadline, "daemon did not come up"
-            reply = ctl("resume", "--campaign", str(campaign)) if started else \
-                ctl("start", str(PLAN), "--campaign", str(campaign))
+            reply = ctl("resume", "--campaign", campaign.name) if started else \
+                ctl("start", PLAN.name, "--campaign", campaign.name)
             if reply is None and started and (campaign / "calibration.yaml").exists():
                 break                                   # finished (resume refuses a finished campaign)
             assert reply is not None
