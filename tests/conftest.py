@@ -17,7 +17,10 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import socket
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +34,7 @@ if TYPE_CHECKING:
 
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = REPO / "plans" / "robots" / "irb2600.yaml"       # the nominal IRB 2600 of the shipped plans
+RUN_TIMEOUT_S = 300.0                                     # a `cell` process run to its end
 
 
 def free_port() -> int:
@@ -48,6 +52,65 @@ def wait_for(predicate: Callable[[], Any], timeout_s: float = 3.0, step_s: float
             return True
         time.sleep(step_s)
     return bool(predicate())
+
+
+# ------------------------------------------------------------------------ `cell` processes
+
+class Procs:
+    """Child processes of one test, each with stdout/stderr in files; all killed at teardown."""
+
+    def __init__(self, logs: Path) -> None:
+        self.logs = logs
+        self.logs.mkdir(parents=True, exist_ok=True)
+        self._children: list[tuple[subprocess.Popen, object, object]] = []
+        self._n = 0
+
+    def start(self, name: str, *args: object) -> subprocess.Popen:
+        self._n += 1
+        stem = self.logs / f"{self._n:02d}-{name}"
+        out = open(f"{stem}.out", "wb")
+        err = open(f"{stem}.err", "wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="200")
+        proc = subprocess.Popen([sys.executable, "-m", "cell.cli", *map(str, args)], cwd=REPO,
+                                stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=env)
+        proc.err_path = Path(f"{stem}.err")          # type: ignore[attr-defined]
+        self._children.append((proc, out, err))
+        return proc
+
+    def run(self, name: str, *args: object, timeout: float = RUN_TIMEOUT_S) -> tuple[int, str]:
+        """Run to the end; (exit code, stderr text)."""
+        proc = self.start(name, *args)
+        rc = proc.wait(timeout=timeout)
+        return rc, stderr_of(proc)
+
+    def close(self) -> None:
+        for proc, out, err in self._children:
+            if proc.poll() is None:
+                proc.kill()
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                pass
+            out.close()
+            err.close()
+
+
+def stderr_of(proc: subprocess.Popen) -> str:
+    return proc.err_path.read_text(encoding="utf-8", errors="replace")   # type: ignore[attr-defined]
+
+
+def kill(proc: subprocess.Popen) -> None:
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=30)
+
+
+@pytest.fixture
+def procs(tmp_path: Path):
+    p = Procs(tmp_path / "proc-logs")
+    try:
+        yield p
+    finally:
+        p.close()
 
 
 @pytest.fixture(scope="session")

@@ -29,7 +29,6 @@ import random
 import shutil
 import signal
 import subprocess
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -39,14 +38,13 @@ import pytest
 import yaml
 
 from cell.record.segments import list_segments, read_segment
-from conftest import free_port
+from conftest import RUN_TIMEOUT_S, Procs, free_port, kill, stderr_of
 
 REPO = Path(__file__).resolve().parents[1]
 QUICK = REPO / "plans" / "irb2600-quick.yaml"      # 30 configurations
 FULL = REPO / "plans" / "irb2600.yaml"             # 100 configurations
 N_SMRS = 3
 KILL_TIME_SCALE = 0.005     # simulated clock: a quick campaign measures for a few seconds
-RUN_TIMEOUT_S = 300.0
 FOXGLOVE_TOPICS = {"tf": "foxglove.FrameTransforms", "scene": "foxglove.SceneUpdate",
                    "log": "foxglove.Log"}
 
@@ -58,63 +56,6 @@ def _test_seed() -> int:
 
 
 # ------------------------------------------------------------------------------------ processes
-
-class Procs:
-    """Child processes of one test, each with stdout/stderr in files; all killed at teardown."""
-
-    def __init__(self, logs: Path) -> None:
-        self.logs = logs
-        self.logs.mkdir(parents=True, exist_ok=True)
-        self._children: list[tuple[subprocess.Popen, object, object]] = []
-        self._n = 0
-
-    def start(self, name: str, *args: object) -> subprocess.Popen:
-        self._n += 1
-        stem = self.logs / f"{self._n:02d}-{name}"
-        out = open(f"{stem}.out", "wb")
-        err = open(f"{stem}.err", "wb")
-        env = dict(os.environ, PYTHONUNBUFFERED="1", COLUMNS="200")
-        proc = subprocess.Popen([sys.executable, "-m", "cell.cli", *map(str, args)], cwd=REPO,
-                                stdout=out, stderr=err, stdin=subprocess.DEVNULL, env=env)
-        proc.err_path = Path(f"{stem}.err")          # type: ignore[attr-defined]
-        self._children.append((proc, out, err))
-        return proc
-
-    def run(self, name: str, *args: object, timeout: float = RUN_TIMEOUT_S) -> tuple[int, str]:
-        """Run to the end; (exit code, stderr text)."""
-        proc = self.start(name, *args)
-        rc = proc.wait(timeout=timeout)
-        return rc, stderr_of(proc)
-
-    def close(self) -> None:
-        for proc, out, err in self._children:
-            if proc.poll() is None:
-                proc.kill()
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                pass
-            out.close()
-            err.close()
-
-
-def stderr_of(proc: subprocess.Popen) -> str:
-    return proc.err_path.read_text(encoding="utf-8", errors="replace")   # type: ignore[attr-defined]
-
-
-def kill(proc: subprocess.Popen) -> None:
-    proc.send_signal(signal.SIGKILL)
-    proc.wait(timeout=30)
-
-
-@pytest.fixture
-def procs(tmp_path: Path):
-    p = Procs(tmp_path / "proc-logs")
-    try:
-        yield p
-    finally:
-        p.close()
-
 
 def wait_until(predicate, timeout: float, proc: subprocess.Popen | None = None,
                poll_s: float = 0.005) -> bool:

@@ -44,15 +44,6 @@ SEED = 7
 CAMPAIGN_FILES = {"plan.yaml", "robot.yaml", "run.yaml", "cell.yaml", "campaign.yaml", "log"}
 
 
-@pytest.fixture
-def procs(tmp_path: Path):
-    p = Procs(tmp_path / "proc-logs")
-    try:
-        yield p
-    finally:
-        p.close()
-
-
 @pytest.fixture(scope="module")
 def seed7_reference(tmp_path_factory):
     """The quick plan with --seed 7, uninterrupted."""
