@@ -305,7 +305,12 @@ def test_sigkill_inside_a_write_leaves_the_earlier_records_intact(tmp_path: Path
         printed, cut = run_and_kill(path, "cut", seed, 20.0)
         note = f"SEED={SEED} run={run} seed={seed}"
         assert cut is not None, note
-        assert read_segment(path).trailing_bytes == cut, note  # exactly the partial record
+        # the trailing bytes are exactly the cut record: what follows the last whole record (an
+        # independent parse; one write may carry several records, a channel's first with its
+        # schema and channel), never more than the partial write itself
+        data = path.read_bytes()
+        whole = max([8] + [end for _, _, end in records(data)])
+        assert read_segment(path).trailing_bytes == len(data) - whole <= cut, note
         check_killed_segment(path, printed, note)
         assert len(read_segment(path).messages) == len(printed), note
 
