@@ -83,11 +83,14 @@ class PointMass:
     is anchored in the chain and P_n is the flange origin. The segment P_b -> P_b+1 moves rigidly
     with body b in both DH and MDH, so one description fits either convention; ``along`` > 1
     extends past the next axis (for the last body: past the flange, along the tool).
+    ``offset_mm`` then moves it off that segment, in body b's frame: a wrist body's mass on the
+    segment sits on its own axis, so only an offset one (a tool heavier on one side) bends it.
     """
 
     body: int
     kg: float
     along: float = 0.5
+    offset_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
 
 # IRB 2600-12/1.65 class arm (about 270 kg in all). Rough lumps: turret, upper arm, arm housing
@@ -131,8 +134,9 @@ class JointCompliance:
         anchors = np.concatenate([f.origins[:, :, theta_at], f.flange_t[:, None]], axis=1)  # (N, n+1, 3)
         body = np.array([m.body for m in self.masses], dtype=int)
         along = np.array([m.along for m in self.masses], dtype=float)
+        offset = np.array([m.offset_mm for m in self.masses], dtype=float)          # (M, 3)
         start, end = anchors[:, body], anchors[:, body + 1]
-        return start + along[None, :, None] * (end - start)
+        return start + along[None, :, None] * (end - start) + np.einsum("nmab,mb->nma", f.joint_R[:, body], offset)
 
     def gravity_torque(self, model: RobotModel, q_rad: np.ndarray) -> np.ndarray:
         """Gravity torque (N, n) Nm about each joint axis (sign: positive along the axis)."""
@@ -158,7 +162,8 @@ class JointCompliance:
     def to_dict(self) -> dict[str, Any]:
         return {"stiffness_nm_per_rad": [float(k) for k in self.stiffness_nm_per_rad],
                 "balance": [float(b) for b in self.balance],
-                "masses": [{"body": int(m.body), "kg": float(m.kg), "along": float(m.along)}
+                "masses": [{"body": int(m.body), "kg": float(m.kg), "along": float(m.along),
+                            **({"offset_mm": [float(v) for v in m.offset_mm]} if any(m.offset_mm) else {})}
                            for m in self.masses]}
 
 
