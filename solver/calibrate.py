@@ -204,8 +204,17 @@ def calibrate(nominal: RobotModel, data: Measurements, method: str = "minimax",
         if model not in MODELS:
             raise ValueError(f"unknown model {model!r}; expected one of {', '.join(MODELS)}")
         if model == "compliance" and nominal.compliance is None:
-            nominal = replace(nominal, compliance=compliance_for(nominal))
+            # compliant joints chosen from the configurations the fit sees, held-out poses excluded
+            seen = data.select(~np.isin(data.pose, _held_out(data, holdout)))
+            nominal = replace(nominal, compliance=compliance_for(nominal, seen.q))
         return _calibrate(nominal, data, method, holdout, qp, distance_tol_mm, loss)
+
+
+def _held_out(data: Measurements, holdout: int | Sequence[int]) -> np.ndarray:
+    """The pose ids ``holdout`` keeps out of the fit: a number spread over the data, or ids."""
+    if isinstance(holdout, (int, np.integer)):
+        return holdout_poses(data, int(holdout))
+    return np.intersect1d(np.asarray(list(holdout), dtype=int), data.pose)
 
 
 def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: int | Sequence[int],
@@ -215,10 +224,7 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
     if not (np.isfinite(data.q).all() and np.isfinite(data.xyz).all()):
         # NaN or inf would reach LAPACK (registration's SVD), which may never return on them
         raise ValueError("the readings hold NaN or infinite values")
-    if isinstance(holdout, (int, np.integer)):
-        held = holdout_poses(data, int(holdout))
-    else:
-        held = np.intersect1d(np.asarray(list(holdout), dtype=int), data.pose)
+    held = _held_out(data, holdout)
     fit = data.select(~np.isin(data.pose, held))
     start = time.perf_counter()
     initial = register(nominal, fit)

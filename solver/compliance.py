@@ -12,9 +12,15 @@ tau_i(q), dq_i = tau_i / K_i. Two models, both linear in their coefficients:
   moments; divided by K_i these become the coefficients w_ij (3, kg·m/N·m) and mu_ij
   (1, kg/N·m) identified directly. Pivoted QR then holds the ones the data cannot separate.
 
-Compliant joints default to those of the arm (not the wrist: the first n - 3) whose axes are
-horizontal at home, since only they carry large gravity torques; the robot file may say
-``compliant_joints: [2, 3]``. Gravity is -z of the robot base frame, g = 9.81 N/kg.
+Which joints are compliant: the robot file may say ``compliant_joints: [2, 3]``. Otherwise, given
+the readings' configurations, every joint whose gravity-torque design (the model's own columns,
+lumped or masses) varies over them by more than ``RESOLVABLE_PIVOT`` of the largest joint's: a
+constant torque is only a joint offset, and a joint whose torque never changes (joint 1 of an
+upright arm) cannot be told apart from one. Wrist joints count: on an IRB 2600 whose wrist bends
+too, shoulder and elbow alone leave ~2.4x the noise floor (see tests/test_compliance_robust.py).
+Pivoted QR in the fit then holds the coefficients the data cannot separate. Without readings
+(a template for a robot file) the fallback is the arm's joints (the first n - 3) whose axes are
+horizontal at home. Gravity is -z of the robot base frame, g = 9.81 N/kg.
 """
 from __future__ import annotations
 
@@ -23,6 +29,7 @@ from typing import Literal
 
 import numpy as np
 
+from solver.identifiability import RESOLVABLE_PIVOT
 from solver.kinematics import ChainFrames, chain_frames
 from solver.model import RobotModel
 
@@ -44,6 +51,12 @@ class Compliance:
         if self.kind == "masses":
             return [f"comp.j{i + 1}" for i in self.joints]
         return [f"comp.j{i + 1}.l{j + 1}.{t}" for i in self.joints for j in range(i, n_joints) for t in LUMPED_TERMS]
+
+    def column_joints(self, n_joints: int) -> np.ndarray:
+        """The joint (0-based) each coefficient deflects, in ``names`` order."""
+        if self.kind == "masses":
+            return np.array(self.joints, dtype=int)
+        return np.repeat(np.array(self.joints, dtype=int), [4 * (n_joints - i) for i in self.joints])
 
     def scale(self) -> float:
         return MASSES_SCALE if self.kind == "masses" else LUMPED_SCALE
@@ -85,18 +98,36 @@ class Compliance:
         return self.design(model, frames) @ self.coefficients
 
 
-def default_compliant_joints(model: RobotModel) -> tuple[int, ...]:
-    """The arm's joints (the first n - 3 of a 6R) whose axes are horizontal at home."""
-    home = chain_frames(replace(model, base=np.eye(4), compliance=None), np.zeros((1, model.n_joints)))
-    arm = range(max(model.n_joints - 3, 1))
-    return tuple(i for i in arm if abs(home.joint_axes[0, i, 2]) < 0.5)
+def default_compliant_joints(model: RobotModel, q_rad: np.ndarray | None = None) -> tuple[int, ...]:
+    """Joints whose gravity torque varies over the configurations ``q_rad`` (N, n) enough to be
+    identified; without them, the arm's joints (the first n - 3 of a 6R) horizontal at home."""
+    if q_rad is None:
+        home = chain_frames(replace(model, base=np.eye(4), compliance=None), np.zeros((1, model.n_joints)))
+        arm = range(max(model.n_joints - 3, 1))
+        return tuple(i for i in arm if abs(home.joint_axes[0, i, 2]) < 0.5)
+    every = _template(model, tuple(range(model.n_joints)))
+    rigid = replace(model, compliance=None)
+    phi = every.design(rigid, chain_frames(rigid, np.atleast_2d(np.asarray(q_rad, dtype=float))))
+    columns = phi.sum(axis=1) * every.scale()        # each coefficient deflects one joint only
+    spread = np.linalg.norm(columns - columns.mean(axis=0), axis=0)
+    owner = every.column_joints(model.n_joints)
+    per_joint = np.array([spread[owner == i].max() for i in range(model.n_joints)])
+    if not per_joint.max() > 0:
+        return ()
+    return tuple(int(i) for i in np.flatnonzero(per_joint > RESOLVABLE_PIVOT * per_joint.max()))
 
 
-def compliance_for(model: RobotModel) -> Compliance:
+def compliance_for(model: RobotModel, q_rad: np.ndarray | None = None) -> Compliance:
     """A zero compliance of the kind the robot file allows: ``masses`` if it gives link masses,
-    otherwise ``lumped``; joints from ``compliant_joints`` or the default."""
+    otherwise ``lumped``; joints from ``compliant_joints``, else chosen from the configurations
+    ``q_rad`` (N, n) the fit will see (``default_compliant_joints``)."""
     declared = model.extra.get("compliant_joints")
-    joints = tuple(int(j) - 1 for j in declared) if declared else default_compliant_joints(model)
+    joints = tuple(int(j) - 1 for j in declared) if declared else default_compliant_joints(model, q_rad)
+    return _template(model, joints)
+
+
+def _template(model: RobotModel, joints: tuple[int, ...]) -> Compliance:
+    """Zero coefficients on ``joints``, of the kind the robot file allows."""
     links = model.extra.get("links")
     if links:
         mass = np.array([float(link["mass"]) for link in links])

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import yaml
 
-from drivers.sim.world import TrackerNoise, make_world
+from drivers.sim.world import DEFAULT_MASSES, JointCompliance, PointMass, TrackerNoise, make_world
 from solver.calibrate import calibrate
 from solver.compliance import compliance_for
 from solver.kinematics import identification_jacobian, point_positions
+from solver.uncertainty import covariance, predicted_rms_mm
 from solver.metrics import evaluate
 from solver.model import se3_exp
 from solver.robotfile import load_robot, robot_from_yaml
@@ -58,6 +59,44 @@ def test_compliance_model_cuts_held_out_error_at_least_twofold(nominal) -> None:
     assert min(ratios) >= 2.0, ratios
 
 
+# An IRB 2600 whose joints 2-6 all bend: the default masses plus a 4 kg bracket 100 mm off the
+# flange axis, the only kind of load that bends joint 6 (a mass on its axis has no lever).
+BENDS_2_TO_6 = JointCompliance(masses=DEFAULT_MASSES + (PointMass(5, 4.0, 1.0, (100.0, 0.0, 0.0)),))
+
+
+def cramer_rao_mm(world, result, fit, true_fit, held) -> float:
+    """RMS error on ``held`` the tracker noise alone allows the fitted parameter set."""
+    model = result.model
+    free = np.array([model.parameter_names().index(n) for n in result.identified])
+    sigma = world.noise.sigma_mm(true_fit)
+    q_pose, rows = fit.joints_by_pose()
+    _, J = identification_jacobian(model, q_pose, fit.smr, rows)
+    return predicted_rms_mm(model, free, covariance(J[:, :, free].reshape(-1, free.size),
+                                                    sigma=np.repeat(sigma, 3)), held)
+
+
+def test_default_compliant_joints_from_the_readings_reach_the_noise_floor(nominal) -> None:
+    """Joints 2-6 bend: the default choice (from the readings) takes them all and its error
+    against truth is the Cramér–Rao floor; the old default, shoulder and elbow, is >= 3x off."""
+    for seed in (0, 1):
+        world = make_world(nominal, seed=seed, compliance=BENDS_2_TO_6)
+        fit, true_fit = world.dataset(100, seed)
+        held, true_held = world.dataset(300, seed + 50, first_pose=10_001)
+        assert (world.joint_deflection(fit.q)[:, 1:].std(axis=0) > 2e-5).all()   # all of 2-6 bend
+        errors = {}
+        for label, robot in (("default", nominal),
+                             ("shoulder+elbow", replace(nominal, extra={**nominal.extra,
+                                                                        "compliant_joints": [2, 3]}))):
+            result = calibrate(robot, fit, "sum", model="compliance")
+            errors[label] = float(np.sqrt(np.mean(np.sum(
+                (point_positions(result.model, held.q, held.smr) - true_held) ** 2, axis=1))))
+            if label == "default":
+                assert result.model.compliance.joints == (1, 2, 3, 4, 5)
+                floor = cramer_rao_mm(world, result, fit, true_fit, held)
+        assert errors["default"] <= 1.2 * floor, (errors, floor)
+        assert errors["shoulder+elbow"] >= 3 * errors["default"], errors
+
+
 def test_link_mass_model_from_the_robot_file(nominal, tmp_path: Path) -> None:
     """With masses in the robot file one compliance per joint is identified instead."""
     world = make_world(nominal, seed=2, compliance=True)
@@ -86,7 +125,7 @@ def test_calibrated_compliance_round_trips_through_calibration_yaml(nominal, tmp
     expected = point_positions(result.model, fit.q, fit.smr)
     assert np.abs(point_positions(loaded, fit.q, fit.smr) - expected).max() < 1e-9
     doc = yaml.safe_load((tmp_path / "calibration.yaml").read_text())
-    assert doc["robot"]["compliance"]["joints"] == [2, 3]
+    assert doc["robot"]["compliance"]["joints"] == [2, 3, 4, 5, 6]     # chosen from the readings
 
 
 def test_bad_compliance_block_names_its_line(nominal, tmp_path: Path) -> None:
