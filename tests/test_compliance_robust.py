@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from drivers.sim.world import DEFAULT_MASSES, JointCompliance, PointMass, TrackerNoise, make_world
+from drivers.sim.world import OFF_AXIS_TOOL_MASSES, JointCompliance, TrackerNoise, make_world
 from solver.calibrate import calibrate
 from solver.compliance import compliance_for
 from solver.kinematics import identification_jacobian, point_positions
@@ -59,9 +59,7 @@ def test_compliance_model_cuts_held_out_error_at_least_twofold(nominal) -> None:
     assert min(ratios) >= 2.0, ratios
 
 
-# An IRB 2600 whose joints 2-6 all bend: the default masses plus a 4 kg bracket 100 mm off the
-# flange axis, the only kind of load that bends joint 6 (a mass on its axis has no lever).
-BENDS_2_TO_6 = JointCompliance(masses=DEFAULT_MASSES + (PointMass(5, 4.0, 1.0, (100.0, 0.0, 0.0)),))
+BENDS_2_TO_6 = JointCompliance(masses=OFF_AXIS_TOOL_MASSES)      # an IRB 2600 whose joints 2-6 bend
 
 
 def cramer_rao_mm(world, result, fit, true_fit, held) -> float:

@@ -10,13 +10,18 @@ noise only unless --compliance):
   * the mis-lock case: the same worlds with ``--mislock-rate`` of the readings locked on a wrong
     return (mm off), fitted with default settings: RMSE on 300 clean held-out poses against the
     noise floor, for ``sum`` and ``minimax`` (target within 1.1x), and least squares
-    (``--loss linear``) beside them for contrast.
+    (``--loss linear``) beside them for contrast;
+  * the compliance case: an arm whose joints 2-6 bend (``OFF_AXIS_TOOL_MASSES``), fitted with
+    ``--model compliance`` and the default compliant joints (chosen from the readings): RMS error
+    against truth on the held-out poses against its Cramér–Rao floor (target within 1.2x), and
+    the old default (joints 2 and 3 only) beside it.
 
     python tools/accuracy_solver.py [--seeds 10] [--poses 100] [--compliance] [--mislock-rate 0.02]
 """
 from __future__ import annotations
 
 import argparse
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +29,7 @@ from rich.console import Console
 from rich.progress import track
 from rich.table import Table
 
-from drivers.sim.world import TrackerNoise, make_world
+from drivers.sim.world import OFF_AXIS_TOOL_MASSES, JointCompliance, TrackerNoise, make_world
 from solver.calibrate import calibrate
 from solver.kinematics import identification_jacobian, point_positions
 from solver.robotfile import load_robot
@@ -81,6 +86,49 @@ def main() -> None:
     console.print("minimax active-set sizes: " + ", ".join(
         f"{k}: {active_sizes.count(k)}" for k in (1, 2, 3)) + f" of {len(active_sizes)}")
     mislock(nominal, args, console)
+    compliance_case(nominal, args, console)
+
+
+def truth_error_mm(model, held, true_held) -> float:
+    return float(np.sqrt(np.mean(np.sum((point_positions(model, held.q, held.smr) - true_held) ** 2, axis=1))))
+
+
+def cramer_rao_mm(world, result, fit, true_fit, held) -> float:
+    """RMS error on ``held`` that the tracker noise alone allows the fitted parameter set."""
+    model = result.model
+    free = np.array([model.parameter_names().index(n) for n in result.identified])
+    sigma = world.noise.sigma_mm(true_fit)
+    q_pose, rows = fit.joints_by_pose()
+    _, J = identification_jacobian(model, q_pose, fit.smr, rows)
+    crb = covariance(J[:, :, free].reshape(-1, free.size), sigma=np.repeat(sigma, 3))
+    return predicted_rms_mm(model, free, crb, held)
+
+
+def compliance_case(nominal, args: argparse.Namespace, console: Console) -> None:
+    """Joints 2-6 bend: the default compliant joints against the Cramér–Rao floor, and 2-3 only."""
+    table = Table(title="compliance: joints 2-6 bend, --model compliance; held-out error against truth")
+    for col in ("seed", "joints", "default µm", "CR µm", "ratio", "joints 2-3 µm", "ratio"):
+        table.add_column(col, justify="right")
+    shoulder_elbow = replace(nominal, extra={**nominal.extra, "compliant_joints": [2, 3]})
+    err2, old2, cr2 = [], [], []
+    for seed in track(range(args.seeds), description="compliance", console=Console(stderr=True)):
+        world = make_world(nominal, seed=seed, compliance=JointCompliance(masses=OFF_AXIS_TOOL_MASSES))
+        fit, true_fit = world.dataset(args.poses, seed)
+        held, true_held = world.dataset(args.held_out, seed + 10_000, first_pose=100_001)
+        chosen = calibrate(nominal, fit, "sum", model="compliance")
+        old = calibrate(shoulder_elbow, fit, "sum", model="compliance")
+        err, cr = truth_error_mm(chosen.model, held, true_held), cramer_rao_mm(world, chosen, fit, true_fit, held)
+        old_err = truth_error_mm(old.model, held, true_held)
+        err2.append(err ** 2)
+        old2.append(old_err ** 2)
+        cr2.append(cr ** 2)
+        joints = ",".join(str(j + 1) for j in chosen.model.compliance.joints)
+        table.add_row(str(seed), joints, f"{err * 1e3:.2f}", f"{cr * 1e3:.2f}", f"{err / cr:.3f}",
+                      f"{old_err * 1e3:.2f}", f"{old_err / cr:.3f}")
+    console.print(table)
+    console.print(f"compliance, joints 2-6 bend: held-out error / Cramér–Rao (RMS over seeds): default "
+                  f"{np.sqrt(np.sum(err2) / np.sum(cr2)):.3f} (target <= 1.2), joints 2-3 only "
+                  f"{np.sqrt(np.sum(old2) / np.sum(cr2)):.3f}")
 
 
 def mislock(nominal, args: argparse.Namespace, console: Console) -> None:

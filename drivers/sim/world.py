@@ -100,6 +100,10 @@ DEFAULT_MASSES: tuple[PointMass, ...] = (
     PointMass(3, 12.0, 0.5), PointMass(4, 5.0, 0.0), PointMass(5, 3.0, 1.5),
 )
 
+# The same arm with a 4 kg bracket 100 mm off the flange axis (a camera or a second SMR nest):
+# the only kind of load that bends joint 6, so with it joints 2-6 all bend.
+OFF_AXIS_TOOL_MASSES: tuple[PointMass, ...] = DEFAULT_MASSES + (PointMass(5, 4.0, 1.0, (100.0, 0.0, 0.0)),)
+
 
 @dataclass(frozen=True)
 class JointCompliance:
