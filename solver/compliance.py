@@ -17,7 +17,7 @@ the readings' configurations, every joint whose gravity-torque design (the model
 lumped or masses) varies over them by more than ``RESOLVABLE_PIVOT`` of the largest joint's: a
 constant torque is only a joint offset, and a joint whose torque never changes (joint 1 of an
 upright arm) cannot be told apart from one. Wrist joints count: on an IRB 2600 whose wrist bends
-too, shoulder and elbow alone leave ~2.4x the noise floor (see tests/test_compliance_robust.py).
+too, shoulder and elbow alone leave ~3.3x the Cramér–Rao floor (tests/test_compliance_robust.py).
 Pivoted QR in the fit then holds the coefficients the data cannot separate. Without readings
 (a template for a robot file) the fallback is the arm's joints (the first n - 3) whose axes are
 horizontal at home. Gravity is -z of the robot base frame, g = 9.81 N/kg.
