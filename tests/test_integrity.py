@@ -132,9 +132,11 @@ def check_one_change(reference: Path, scratch: Path, rng: random.Random, n: int)
     segment = campaign / "log" / "0001.mcap"
     segment.write_bytes(damaged)
     contents = read_segment(segment)
-    if target is not None:        # detected and located: at the record, or the reading stops before it
-        located = {d.offset for d in contents.damaged}
-        assert target.start in located or contents.readable_bytes <= target.start, \
+    if target is not None:
+        # detected and located: at the record; or at a damaged record before it whose garbled
+        # length swallowed it (left out with it); or the reading stops before it. That nothing
+        # changed reaches the record is checked below, reading by reading.
+        assert any(d.offset <= target.start for d in contents.damaged) or contents.readable_bytes <= target.start, \
             (note, contents.damaged, contents.error, contents.readable_bytes)
         assert not contents.complete, note
     # nothing damaged reaches the record (every reading read is the reference's), nor the export

@@ -1033,7 +1033,10 @@ def _verify(scan: _Scan, name: str) -> None:
         try:
             seq = int(entry.seal["seq"])
             prev, stored = bytes.fromhex(entry.seal["prev"]), bytes.fromhex(entry.seal["hash"])
-            if len(prev) != 32 or len(stored) != 32 or seq < 1:
+            # canonical forms only: int() and fromhex() also take " 5", "+5" and upper case, so a
+            # changed byte could otherwise leave a seal readable as the same values
+            if len(prev) != 32 or len(stored) != 32 or seq < 1 or entry.seal["seq"] != str(seq) \
+                    or entry.seal["prev"] != prev.hex() or entry.seal["hash"] != stored.hex():
                 raise ValueError
         except (KeyError, ValueError):
             fail("its seal is garbled", _int_or_none(entry.seal.get("seq")))
