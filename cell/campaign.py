@@ -131,11 +131,18 @@ def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
             if name == "campaign" and values.get("plan_fingerprint"):
                 record.fingerprints.add(values["plan_fingerprint"])
         for m in contents.messages:
-            if m.topic.endswith("/" + msg.MEASUREMENT):
-                reading = msg.from_dict(msg.MeasurementMessage, m.message)
+            try:
+                parsed = (msg.from_dict(msg.MeasurementMessage, m.message) if m.topic.endswith("/" + msg.MEASUREMENT)
+                          else msg.from_dict(msg.EventMessage, m.message) if m.topic.endswith("/" + msg.EVENT)
+                          else None)
+            except (TypeError, ValueError) as err:   # sealed records verified; this is an unsealed one
+                log.warning("%s: a record on %s does not read as its message (%s): left out", path, m.topic, err)
+                continue
+            if isinstance(parsed, msg.MeasurementMessage):
+                reading = parsed
                 record.readings.setdefault((reading.pose, reading.smr), reading)
-            elif m.topic.endswith("/" + msg.EVENT):
-                event = msg.from_dict(msg.EventMessage, m.message)
+            elif isinstance(parsed, msg.EventMessage):
+                event = parsed
                 if event.plan_fingerprint:
                     record.fingerprints.add(event.plan_fingerprint)
                 if event.kind is msg.EventKind.SMR_SKIPPED and event.pose is not None and event.smr is not None:

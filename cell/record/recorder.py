@@ -258,6 +258,11 @@ class Recorder:
         self._writer = SegmentWriter.create_next(
             directory / "log", metadata={"campaign": {"campaign": scope.campaign, "plan_fingerprint": fingerprint}},
             **self._options)
+        # the durable record's channels are sealed from their first message on, whatever it is
+        # (the first event, "started", is itself not fsynced; a later smr_skipped is)
+        for topic in DURABLE_TOPICS:
+            cls = msg.MESSAGE_TYPES[topic]
+            self._writer.add_channel(self._prefix + topic, msg.schema_name(cls), msg.schema_of(cls), sealed=True)
         self._directory, self._scope = directory, scope
         self._durable_keys.clear()
         self._error = None

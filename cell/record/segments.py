@@ -871,6 +871,11 @@ class _Walker:
                     raise ValueError(f"unexpected record (opcode 0x{opcode:02x})"
                                      + ("" if data_end is None else " after the data section"))
                 record = _parse(opcode, content)
+                if isinstance(record, Metadata) and record.name == SEAL_RECORD \
+                        and _metadata_content(record.name, record.metadata) != content:
+                    # mcap's parser reads a length that overruns its record short, so a changed
+                    # length prefix can still parse: a seal must be exactly as the writer wrote it
+                    raise ValueError("its seal is not in its written form")
             except ValueError as e:
                 self._damaged_raw(pos, opcode, content, str(e))
             else:
@@ -973,6 +978,15 @@ class _Walker:
             durable = False            # a non-durable message (its channel is not sealed)
         self.damage(pos, f"record does not read: {problem}", message=message, raw=content,
                     decoded=decoded, durable=durable)
+
+
+def _metadata_content(name: str, metadata: Mapping[str, str]) -> bytes:
+    """The bytes of a Metadata record's content as MCAP writes them (name, then the map)."""
+    def text(s: str) -> bytes:
+        b = s.encode("utf-8")
+        return struct.pack("<I", len(b)) + b
+    entries = b"".join(text(k) + text(v) for k, v in metadata.items())
+    return text(name) + struct.pack("<I", len(entries)) + entries
 
 
 def _recovered_damage(scan: _Scan) -> tuple[list[DamagedRecord], set[int]]:
