@@ -31,3 +31,15 @@ def predicted_rms_mm(model: RobotModel, free: np.ndarray, cov: np.ndarray, data:
     _, J = identification_jacobian(model, q_pose, data.smr, rows)
     Jf = J[:, :, free]
     return float(np.sqrt(np.einsum("mip,pq,miq->", Jf, cov, Jf) / len(data)))
+
+
+def cramer_rao_rms_mm(model: RobotModel, identified: list[str], fit: Measurements, sigma_mm: np.ndarray,
+                      held: Measurements) -> float:
+    """RMS error at the readings of ``held`` that tracker noise alone (1-sigma ``sigma_mm`` per
+    reading of ``fit``) allows a fit of the ``identified`` parameters: the Cramér–Rao floor an
+    accuracy study compares a calibration's error against the truth with."""
+    free = np.array([model.parameter_names().index(n) for n in identified])
+    q_pose, rows = fit.joints_by_pose()
+    _, J = identification_jacobian(model, q_pose, fit.smr, rows)
+    crb = covariance(J[:, :, free].reshape(-1, free.size), sigma=np.repeat(np.asarray(sigma_mm, dtype=float), 3))
+    return predicted_rms_mm(model, free, crb, held)

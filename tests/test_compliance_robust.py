@@ -12,7 +12,7 @@ from drivers.sim.world import OFF_AXIS_TOOL_MASSES, JointCompliance, TrackerNois
 from solver.calibrate import calibrate
 from solver.compliance import compliance_for
 from solver.kinematics import identification_jacobian, point_positions
-from solver.uncertainty import covariance, predicted_rms_mm
+from solver.uncertainty import cramer_rao_rms_mm
 from solver.metrics import evaluate
 from solver.model import se3_exp
 from solver.robotfile import load_robot, robot_from_yaml
@@ -62,15 +62,6 @@ def test_compliance_model_cuts_held_out_error_at_least_twofold(nominal) -> None:
 BENDS_2_TO_6 = JointCompliance(masses=OFF_AXIS_TOOL_MASSES)      # an IRB 2600 whose joints 2-6 bend
 
 
-def cramer_rao_mm(world, result, fit, true_fit, held) -> float:
-    """RMS error on ``held`` the tracker noise alone allows the fitted parameter set."""
-    model = result.model
-    free = np.array([model.parameter_names().index(n) for n in result.identified])
-    sigma = world.noise.sigma_mm(true_fit)
-    q_pose, rows = fit.joints_by_pose()
-    _, J = identification_jacobian(model, q_pose, fit.smr, rows)
-    return predicted_rms_mm(model, free, covariance(J[:, :, free].reshape(-1, free.size),
-                                                    sigma=np.repeat(sigma, 3)), held)
 
 
 def test_default_compliant_joints_from_the_readings_reach_the_noise_floor(nominal) -> None:
@@ -90,7 +81,7 @@ def test_default_compliant_joints_from_the_readings_reach_the_noise_floor(nomina
                 (point_positions(result.model, held.q, held.smr) - true_held) ** 2, axis=1))))
             if label == "default":
                 assert result.model.compliance.joints == (1, 2, 3, 4, 5)
-                floor = cramer_rao_mm(world, result, fit, true_fit, held)
+                floor = cramer_rao(world, result, fit, true_fit, held)
         assert errors["default"] <= 1.2 * floor, (errors, floor)
         assert errors["shoulder+elbow"] >= 3 * errors["default"], errors
 
@@ -163,3 +154,8 @@ def test_robust_minimax_runs_on_the_trusted_readings(nominal) -> None:
     assert result.solver.converged and len(result.solver.minimax.active_set) >= 1
     # the fit metrics still count the mis-locked readings; on clean held-out poses it is good
     assert evaluate(result.model, held).rmse_mm < 0.05 < evaluate(plain.model, held).rmse_mm
+
+
+def cramer_rao(world, result, fit, true_fit, held) -> float:
+    """The Cramér–Rao floor of ``result`` on ``held`` under ``world``'s tracker noise."""
+    return cramer_rao_rms_mm(result.model, result.identified, fit, world.noise.sigma_mm(true_fit), held)

@@ -33,7 +33,7 @@ from drivers.sim.world import OFF_AXIS_TOOL_MASSES, JointCompliance, TrackerNois
 from solver.calibrate import calibrate
 from solver.kinematics import identification_jacobian, point_positions
 from solver.robotfile import load_robot
-from solver.uncertainty import covariance, predicted_rms_mm
+from solver.uncertainty import covariance, cramer_rao_rms_mm, predicted_rms_mm
 
 ROBOT = Path(__file__).resolve().parent.parent / "plans" / "robots" / "irb2600.yaml"
 
@@ -93,15 +93,6 @@ def truth_error_mm(model, held, true_held) -> float:
     return float(np.sqrt(np.mean(np.sum((point_positions(model, held.q, held.smr) - true_held) ** 2, axis=1))))
 
 
-def cramer_rao_mm(world, result, fit, true_fit, held) -> float:
-    """RMS error on ``held`` that the tracker noise alone allows the fitted parameter set."""
-    model = result.model
-    free = np.array([model.parameter_names().index(n) for n in result.identified])
-    sigma = world.noise.sigma_mm(true_fit)
-    q_pose, rows = fit.joints_by_pose()
-    _, J = identification_jacobian(model, q_pose, fit.smr, rows)
-    crb = covariance(J[:, :, free].reshape(-1, free.size), sigma=np.repeat(sigma, 3))
-    return predicted_rms_mm(model, free, crb, held)
 
 
 def compliance_case(nominal, args: argparse.Namespace, console: Console) -> None:
@@ -117,7 +108,7 @@ def compliance_case(nominal, args: argparse.Namespace, console: Console) -> None
         held, true_held = world.dataset(args.held_out, seed + 10_000, first_pose=100_001)
         chosen = calibrate(nominal, fit, "sum", model="compliance")
         old = calibrate(shoulder_elbow, fit, "sum", model="compliance")
-        err, cr = truth_error_mm(chosen.model, held, true_held), cramer_rao_mm(world, chosen, fit, true_fit, held)
+        err, cr = truth_error_mm(chosen.model, held, true_held), cramer_rao(world, chosen, fit, true_fit, held)
         old_err = truth_error_mm(old.model, held, true_held)
         err2.append(err ** 2)
         old2.append(old_err ** 2)
@@ -169,3 +160,8 @@ def mislock(nominal, args: argparse.Namespace, console: Console) -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def cramer_rao(world, result, fit, true_fit, held) -> float:
+    """The Cramér–Rao floor of ``result`` on ``held`` under ``world``'s tracker noise."""
+    return cramer_rao_rms_mm(result.model, result.identified, fit, world.noise.sigma_mm(true_fit), held)
