@@ -692,10 +692,11 @@ def test_a_flood_of_bad_payloads_is_a_few_log_lines(router: tuple[Bus, str],
                 publisher.put(b'{"i": "' + b"x" * 2_000_000 + b'"}')
             for _ in range(1000):
                 publisher.put(b'{"boom": true}')
-            publisher.put(b'{"i": 1}')
         finally:
             raw.close()
-        assert wait_for(lambda: 1 in got, 20)
+        # after the flood the subscriber still works (repeated: a put just before a session
+        # closes may never leave it)
+        assert publish_until(b, "robot/joints", {"i": 1}, lambda: 1 in got, timeout_s=20.0)
     lines = [r for r in caplog.records if r.name == "cell.record.bus"]
     assert 3 <= len(lines) <= 6, [r.getMessage()[:100] for r in lines]
     assert any("2000009 bytes" in r.getMessage() for r in lines)
