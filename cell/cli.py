@@ -80,6 +80,7 @@ def _parser() -> argparse.ArgumentParser:
     _run_options(run)
     _solve_options(run)
     run.add_argument("--no-solve", action="store_true", default=None, help="measure only")
+    run.add_argument("--live", metavar="[HOST:]PORT", help="serve a live Foxglove view at [HOST:]PORT (a bare port: 127.0.0.1; docs/live.md)")
 
     res = sub.add_parser("resume", help="continue a campaign from its MCAP record, with its stored options",
                          epilog="options default to the campaign's stored ones; a different value is refused "
@@ -88,6 +89,7 @@ def _parser() -> argparse.ArgumentParser:
     _run_options(res, with_config=True)
     _solve_options(res)
     res.add_argument("--no-solve", action="store_true", default=None)
+    res.add_argument("--live", metavar="[HOST:]PORT", help="serve a live Foxglove view at [HOST:]PORT (a bare port: 127.0.0.1; docs/live.md)")
 
     rec = sub.add_parser("record", help="run the recorder as its own process")
     rec.add_argument("--config", type=Path)
@@ -111,6 +113,9 @@ def _parser() -> argparse.ArgumentParser:
 
     dm = sub.add_parser("daemon", help="run the cell as a service commanded over Zenoh (cell ctl)")
     dm.add_argument("--config", type=Path)
+    dm.add_argument("--live", metavar="[HOST:]PORT",
+                    help="serve a live Foxglove view at [HOST:]PORT (default: the config's live.listen; "
+                         "docs/live.md)")
 
     ctl = sub.add_parser("ctl", help="command a running daemon")
     ctl.add_argument("action", choices=CTL_ACTIONS)
@@ -340,12 +345,25 @@ def _campaign(args: argparse.Namespace, console: Console, resumed: bool) -> int:
     request = RunRequest.of({"seed": args.seed, "dwell_s": args.dwell, "time_scale": args.time_scale,
                              "method": args.method, "model": args.model, "loss": args.loss,
                              "solve": False if args.no_solve else None})
+    address = _live_option(args.live)
+    live = None
     if resumed:
         store, config, options = resume_campaign(args.dir, request, config_path=args.config)
+        try:
+            live = _live_server(config.cell, address)
+        except BaseException:
+            store.release()
+            raise
         _print_damaged(console, store.record())
     else:
         config = load_config(args.config)
-        store = start_campaign(args.plan, args.campaign, config, request, args.config)
+        live = _live_server(config.cell, address)      # before the directory: a taken port creates nothing
+        try:
+            store = start_campaign(args.plan, args.campaign, config, request, args.config)
+        except BaseException:
+            if live is not None:
+                live.close()
+            raise
         options = None                              # the ones just stored
     sequencers: list = []
     stop_requested: list[int] = []
@@ -367,6 +385,9 @@ def _campaign(args: argparse.Namespace, console: Console, resumed: bool) -> int:
     task = progress.add_task("configurations", total=None, info="")
 
     def on_start(sequencer, estimate_s):
+        if live is not None:
+            live.set_robot(sequencer.plan.robot)
+            console.print(f"live view: ws://{live.address.host}:{live.port} (view-only)", soft_wrap=True)
         console.print(f"campaign {store.directory}: {len(sequencer.plan.ids)} configurations, "
                       f"estimated {estimate_s / 60:.0f} min at real timings", soft_wrap=True)
         progress.update(task, total=len(sequencer.plan.ids), completed=sequencer.stats.done)
@@ -374,7 +395,8 @@ def _campaign(args: argparse.Namespace, console: Console, resumed: bool) -> int:
     def on_progress(p):
         progress.update(task, completed=p.done, info=f"{p.measured} readings, {p.retries} retries, {p.skipped} skipped")
 
-    hooks = RunHooks(on_start=on_start, on_progress=on_progress, on_sequencer=on_sequencer)
+    hooks = RunHooks(on_start=on_start, on_progress=on_progress, on_sequencer=on_sequencer,
+                     on_record=None if live is None else live.feed)
     try:
         with progress:
             result = run_campaign(store, config, options, resumed=resumed, hooks=hooks)
@@ -382,6 +404,8 @@ def _campaign(args: argparse.Namespace, console: Console, resumed: bool) -> int:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         store.release()
+        if live is not None:
+            live.close()
     if result.state == "finished":
         console.print(f"finished in {result.wall_s:.1f} s: {store.directory / 'measurements.csv'}", soft_wrap=True)
         if result.calibration:
@@ -393,6 +417,29 @@ def _campaign(args: argparse.Namespace, console: Console, resumed: bool) -> int:
     console.print(f"[yellow]paused[/yellow]: {escape(result.detail)}\nfix it, then: cell resume {store.directory}",
                   soft_wrap=True)
     return 1
+
+
+def _live_option(text: str | None):
+    """``--live``'s address (None without it); a bad one is refused naming the option."""
+    if text is None:
+        return None
+    from cell.config import parse_live_address
+    try:
+        return parse_live_address(text)
+    except ValueError as err:
+        raise InputError("command line", str(err), field="--live") from None
+
+
+def _live_server(cell: str, address, handler=None, commands: bool = False):
+    """A ``cell.live.LiveServer`` at ``address`` (None: none); a port it cannot take is refused
+    as bad input, before anything is created."""
+    if address is None:
+        return None
+    from cell.live import LiveServer
+    try:
+        return LiveServer(cell, address, handler, commands)
+    except RuntimeError as err:        # the SDK's FoxgloveError: the port is taken, the host unknown
+        raise InputError("command line", f"cannot serve the live view at {address}: {err}", field="--live") from None
 
 
 def cmd_run(args: argparse.Namespace, console: Console) -> int:
@@ -502,7 +549,7 @@ def cmd_daemon(args: argparse.Namespace, console: Console) -> int:
     from cell.config import load_config
     from cell.daemon import Daemon
     config = load_config(args.config)
-    daemon = Daemon(config, args.config)
+    daemon = Daemon(config, args.config, live=_live_option(args.live))
     console.print(f"kincell daemon for cell {config.cell!r} ready", soft_wrap=True)
     return daemon.run_forever()
 

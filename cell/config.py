@@ -13,8 +13,9 @@ names checked against its constructor (``drivers.registry.check_options``).
 from __future__ import annotations
 
 import difflib
+import ipaddress
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, ClassVar
+from typing import TYPE_CHECKING, Annotated, Any, ClassVar, Literal, NamedTuple
 
 from annotated_types import Ge
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -152,6 +153,67 @@ class DaemonConfig(StrictModel):
         return value
 
 
+class LiveAddress(NamedTuple):
+    """Where a live Foxglove server listens (``[HOST:]PORT``; port 0: any free one)."""
+
+    host: str
+    port: int
+
+    @property
+    def loopback(self) -> bool:
+        """Whether only this host can reach it (127.0.0.0/8, ::1, localhost); a host name that
+        may resolve to anything is not."""
+        if self.host.lower() == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False
+
+    def __str__(self) -> str:
+        return f"[{self.host}]:{self.port}" if ":" in self.host else f"{self.host}:{self.port}"
+
+
+def parse_live_address(text: Any) -> LiveAddress:
+    """``PORT``, ``HOST:PORT`` or ``[IPv6]:PORT`` as a ``LiveAddress``; a bare port binds to
+    127.0.0.1, so nothing listens beyond loopback unless a host says so. ValueError otherwise."""
+    if isinstance(text, int) and not isinstance(text, bool):
+        text = str(text)
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError(f"must be [HOST:]PORT (e.g. 8765 or 127.0.0.1:8765), got {text!r}")
+    host, sep, port = text.strip().rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    elif ":" in host:
+        raise ValueError(f"{text!r}: write an IPv6 host in brackets, e.g. [::1]:8765")
+    if not sep:
+        host = "127.0.0.1"
+    if not host or any(c.isspace() or c in "/[]" for c in host):
+        raise ValueError(f"{text!r}: the host is missing or not a host name or address")
+    if not port.isdigit() or not 0 <= int(port) <= 65535:
+        raise ValueError(f"{text!r}: the port must be a number from 0 to 65535")
+    return LiveAddress(host, int(port))
+
+
+class LiveConfig(StrictModel):
+    """``cell daemon``'s live Foxglove view (``cell.live``): where it listens (off when not
+    given) and where it takes commands. Foxglove's WebSocket protocol has no authentication, so
+    a server bound beyond loopback is view-only unless ``commands: exposed`` says otherwise;
+    ``off`` refuses commands everywhere (status is always answered: it changes nothing)."""
+
+    listen: LiveAddress | None = None
+    commands: Literal["loopback", "exposed", "off"] = "loopback"
+
+    @field_validator("listen", mode="before")
+    @classmethod
+    def _address(cls, value: Any) -> Any:
+        return value if value is None or isinstance(value, LiveAddress) else parse_live_address(value)
+
+    def commands_on(self, address: LiveAddress) -> bool:
+        """Whether a live server at ``address`` runs commands (start, pause, resume, abort)."""
+        return self.commands == "exposed" or (self.commands == "loopback" and address.loopback)
+
+
 class CellConfig(StrictModel):
     cell: Annotated[Text, Field(pattern=r"^[A-Za-z0-9_-]+$")] = "sim"   # the <cell> of the Zenoh keys
     seed: Annotated[Int, Ge(0)] = 0          # the simulated world and its noise
@@ -164,6 +226,7 @@ class CellConfig(StrictModel):
     bus: BusConfig = BusConfig()
     recorder: RecorderConfig = RecorderConfig()
     daemon: DaemonConfig = DaemonConfig()
+    live: LiveConfig = LiveConfig()
 
     @property
     def simulated(self) -> bool:

@@ -34,7 +34,7 @@ from typing import Any, Callable
 from cell.record import messages as msg
 from cell.record.bus import Bus, RequestRefused, daemon_bus_config
 from cell.record.logbridge import publish_logs
-from cell.config import CellConfig
+from cell.config import CellConfig, LiveAddress
 from cell.intent import RunOptions, RunRequest
 from cell.runner import RunHooks, RunResult, resume_campaign, run_campaign, start_campaign
 from cell.sequencer import Sequencer
@@ -64,7 +64,9 @@ class _Job:
 
 
 class Daemon:
-    def __init__(self, config: CellConfig, config_path: Path | None = None) -> None:
+    def __init__(self, config: CellConfig, config_path: Path | None = None,
+                 live: LiveAddress | None = None) -> None:
+        """``live``: serve a live Foxglove view there (default: the config's ``live.listen``)."""
         self.config, self.config_path = config, config_path
         self._lock = threading.Lock()
         self._job: _Job | None = None
@@ -79,10 +81,22 @@ class Daemon:
             for name in COMMANDS:
                 self.bus.serve(f"{msg.CMD}/{name}", _refusing(getattr(self, f"_cmd_{name}")))
             self._token = self.bus.alive_token(msg.ALIVE)
+            self.live = None
+            address = live or config.live.listen
+            if address is not None:       # the same handlers as cmd/*, so the same checks and replies
+                from cell.live import LiveServer
+                self.live = LiveServer(config.cell, address, self.command, config.live.commands_on(address))
+                self._logs.callback(self.live.close)
         except BaseException:
             self._logs.close()
             self.bus.close()
             raise
+
+    def command(self, name: str, payload: dict | None) -> dict:
+        """Command ``name`` (``COMMANDS``) as ``cmd/<name>`` answers it: the live view's services."""
+        if name not in COMMANDS:
+            raise RequestRefused(f"unknown command {name!r}")
+        return _refusing(getattr(self, f"_cmd_{name}"))(payload)
 
     # ------------------------------------------------------------------------ commands
     def _cmd_start(self, payload: dict | None) -> dict:
@@ -178,8 +192,11 @@ class Daemon:
             job.sequencer = sequencer
             if job.stop_as or self._terminate.is_set():
                 sequencer.request_stop()
+            if self.live is not None:
+                self.live.set_robot(sequencer.plan.robot)
         hooks = RunHooks(on_sequencer=on_sequencer,
-                         on_progress=lambda p: setattr(job, "progress", msg.to_dict(p)))
+                         on_progress=lambda p: setattr(job, "progress", msg.to_dict(p)),
+                         on_record=None if self.live is None else self.live.feed)
         try:
             job.result = run_campaign(job.store, self.config, options, resumed=resumed, hooks=hooks, bus=self.bus)
             if job.stop_as:

@@ -18,7 +18,7 @@ import time
 from contextlib import ExitStack
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 from cell.record import messages as msg
 from cell.record.bus import Bus
@@ -30,7 +30,7 @@ from cell.intent import (CONFIG_FILE, RUN_FILE, RunOptions, RunRequest, config_i
 from cell.devices import open_devices
 from cell.record.segments import SegmentInUseError, recover_segment
 from cell.plan import Plan, load_plan
-from cell.record.recorder import Recorder
+from cell.record.recorder import Recorder, Tap
 from cell.sequencer import CampaignPaused, CampaignStopped, Sequencer
 from solver.errors import InputError
 
@@ -56,6 +56,7 @@ class RunHooks:
     on_start: Callable[[Sequencer, float], None] | None = None      # (sequencer, estimate_s)
     on_progress: Callable[[msg.ProgressMessage], None] | None = None
     on_sequencer: Callable[[Sequencer], None] | None = None         # to call request_stop()
+    on_record: Tap | None = None        # every message the in-process recorder wrote (cell.live)
 
 
 def start_campaign(plan_path: Path, directory: Path | None, config: CellConfig,
@@ -111,7 +112,7 @@ def run_campaign(store: CampaignStore, config: CellConfig, options: RunOptions |
             stack.enter_context(publish_logs(bus))
         recorder = None
         if config.recorder.in_process:         # its segment is this campaign's, fixed here
-            recorder = Recorder.for_campaign(bus, store, plan)
+            recorder = Recorder.for_campaign(bus, store, plan, tap=hooks.on_record)
             stack.callback(recorder.close)
         return _run(store, plan, record, config, options, resumed, hooks, bus, recorder)
 
@@ -152,7 +153,8 @@ def _run(store: CampaignStore, plan: Plan, record: CampaignRecord, config: CellC
         record = store.record(plan)
         data = store.export_measurements(plan, record)
         if options.solve:
-            result.calibration, result.report = _solve_and_report(store, plan, data, record, options)
+            result.calibration, result.report, calibrated = _solve_and_report(store, plan, data, record, options)
+            sequencer.publish_frames(calibrated)      # the live view and the record: the arm as solved
             sequencer.event(msg.EventKind.SOLVED, f"{options.method}: wrote {result.calibration}")
         # campaign.yaml first: a finished campaign is final even if its event never reaches a segment
         store.write_info(config.cell, "finished")
@@ -167,7 +169,7 @@ def _run(store: CampaignStore, plan: Plan, record: CampaignRecord, config: CellC
             devices.close()
 
 
-def _solve_and_report(store: CampaignStore, plan: Plan, data, record, options: RunOptions) -> tuple[Path, Path]:
+def _solve_and_report(store: CampaignStore, plan: Plan, data, record, options: RunOptions) -> tuple[Path, Path, Any]:
     from cell.reporting import write_campaign_report
     from solver.calibrate import calibrate
     from solver.result import write_result
@@ -177,7 +179,7 @@ def _solve_and_report(store: CampaignStore, plan: Plan, data, record, options: R
     write_result(result, path)
     # the same code as `cell report DIR`: exports and report/ from the files just written
     report = write_campaign_report(store.directory, measured=True).page
-    return path, report
+    return path, report, result.model
 
 
 def resume_store(directory: Path) -> CampaignStore:

@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from cell.record import messages as msg
 from cell.campaign import CampaignRecord, CampaignStore, measurements_of
-from cell.record.foxglove import frame_transform, frame_transforms, scene_update, smr_sphere
+from cell.record.foxglove import link_frames, scene_update, smr_sphere
 from cell.record.recorder import Recorder
 from cell.record.segments import LogWriteError
 from cell.plan import Plan
@@ -37,9 +37,10 @@ from drivers.base import (LimitError, RobotDriver, RobotFault, TrackerDriver, Tr
                           TrackerFailureKind, TrackerReading)
 from drivers.motion import Clock, MotionModel
 from solver.calibrate import calibrate
-from solver.kinematics import flange_poses
+from solver.kinematics import chain_frames, flange_poses
 from solver.model import RobotModel
 from solver.registration import register
+from solver.urdf import link_transforms
 
 log = logging.getLogger(__name__)
 
@@ -143,6 +144,7 @@ class Sequencer:
         self._model_key: tuple | None = None
         self._model: RobotModel = plan.robot.with_base(plan.base_guess)
         self._fingerprint = plan.fingerprint()
+        self._joints_rad: np.ndarray | None = None     # the arm's last reading, for publish_frames
 
     # ------------------------------------------------------------------------ control
     def request_stop(self) -> None:
@@ -219,7 +221,8 @@ class Sequencer:
         flange = flange_poses(model, np.radians(joints)[None, :])[0]
         aimed = flange[:3, 3] + model.smrs @ flange[:3, :3].T   # the model's prediction, uncorrected
         predicted = aimed.copy()
-        self._publish_scene_frames(model, flange)
+        self._joints_rad = np.radians(joints)
+        self.publish_frames(model)
         measured = 0
         # Until a registration exists the layout guess can be tens of mm off: search wide.
         on_guess = self._model_key[0] == "guess"
@@ -439,16 +442,16 @@ class Sequencer:
         if self.on_progress:
             self.on_progress(progress)
 
-    def _publish_scene_frames(self, model: RobotModel, flange: np.ndarray) -> None:
-        """Robot base and flange in the tracker frame, and each SMR on the flange, as modelled
-        (metres, as Foxglove wants)."""
-        now = time.time_ns()
-        quats = Rotation.from_matrix(np.stack([model.base[:3, :3], flange[:3, :3]])).as_quat()
-        frames = [frame_transform("tracker", child, (T[:3, 3] / 1000.0).tolist(), quat.tolist(), now)
-                  for (child, T), quat in zip((("base", model.base), ("flange", flange)), quats)]
-        frames += [frame_transform("flange", f"smr{k + 1}", (s / 1000.0).tolist(), [0.0, 0.0, 0.0, 1.0], now)
-                   for k, s in enumerate(model.smrs)]
-        self.bus.publish(msg.TF, frame_transforms(frames))
+    def publish_frames(self, model: RobotModel) -> None:
+        """Every link of the robot's URDF tree (``solver.urdf.link_transforms``: tracker,
+        base_link, link1..N, flange, smrK) at the arm's last reading, as ``model`` has it (metres,
+        as Foxglove wants): the model in use while measuring, the calibrated one after the solve."""
+        if self._joints_rad is None:
+            return
+        q = self._joints_rad
+        if model.compliance is not None:      # drawn where the model predicts: deflected
+            q = q + chain_frames(model, q[None, :]).deflection[0]
+        self.bus.publish(msg.TF, link_frames(link_transforms(model, q), time.time_ns()))
 
     def _publish_smr_scene(self, pose: int, spheres: list) -> None:
         """One SceneUpdate per pose: measured and predicted SMRs as spheres in the tracker frame."""

@@ -20,6 +20,10 @@ split at each joint rotation), so the URDF joint value is the controller reading
 ``theta`` offsets are in the origins. Floats are written with ``repr`` (shortest exact round trip)
 and rotations as URDF rpy from ``pin.rpy.matrixToRpy``, which stays exact near pitch = ±90°
 (the nominal IRB 2600 has that at joint 2). Effort and velocity limits are placeholders.
+
+``visuals=True`` adds simple geometry (a cylinder along each link, a sphere at each joint) so a
+viewer without meshes draws the arm; ``link_transforms`` gives the pose of every link of that
+tree at a joint reading, so a live view (``cell.live``) can move it.
 """
 from __future__ import annotations
 
@@ -45,23 +49,75 @@ def _origin(parent: ET.Element, matrix_mm: np.ndarray) -> None:
     ET.SubElement(parent, "origin", xyz=_floats(matrix_mm[:3, 3] / MM_PER_M), rpy=_floats(rpy))
 
 
-def _fixed(robot_el: ET.Element, name: str, parent: str, child: str, matrix_mm: np.ndarray) -> None:
+def _fixed(robot_el: ET.Element, name: str, parent: str, child: str, matrix_mm: np.ndarray) -> ET.Element:
+    """A fixed joint from ``parent`` to the new link ``child``; returns the link."""
     joint = ET.SubElement(robot_el, "joint", name=name, type="fixed")
     ET.SubElement(joint, "parent", link=parent)
     ET.SubElement(joint, "child", link=child)
     _origin(joint, matrix_mm)
-    ET.SubElement(robot_el, "link", name=child)
+    return ET.SubElement(robot_el, "link", name=child)
 
 
-def robot_to_urdf(robot: RobotModel, include_tracker: bool = True) -> str:
+LINK_RADIUS_MM = 40.0         # the visuals' cylinder radius (a schematic arm, not the real one)
+
+
+def _along(direction_mm: np.ndarray) -> np.ndarray:
+    """A rotation taking z onto ``direction_mm`` (Rodrigues about z x d; z itself for d ~ -z)."""
+    d = direction_mm / np.linalg.norm(direction_mm)
+    axis, c = np.cross([0.0, 0.0, 1.0], d), float(d[2])
+    if np.linalg.norm(axis) < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    return np.eye(3) + k + k @ k / (1.0 + c)
+
+
+def _visuals(link: ET.Element, to_next_mm: np.ndarray) -> None:
+    """A sphere at the link's origin and a cylinder from it to the next joint's origin."""
+    sphere = ET.SubElement(link, "visual")
+    ET.SubElement(ET.SubElement(sphere, "geometry"), "sphere", radius=repr(1.5 * LINK_RADIUS_MM / MM_PER_M))
+    length = float(np.linalg.norm(to_next_mm))
+    if length < 1.0:
+        return
+    place = np.eye(4)
+    place[:3, :3], place[:3, 3] = _along(to_next_mm), to_next_mm / 2.0
+    cylinder = ET.SubElement(link, "visual")
+    _origin(cylinder, place)
+    ET.SubElement(ET.SubElement(cylinder, "geometry"), "cylinder", radius=repr(LINK_RADIUS_MM / MM_PER_M),
+                  length=repr(length / MM_PER_M))
+
+
+def link_transforms(robot: RobotModel, q_rad: np.ndarray) -> list[tuple[str, str, np.ndarray]]:
+    """(parent, child, parent<-child 4x4 in mm) of every joint of ``robot_to_urdf``'s tree at the
+    joint reading ``q_rad`` (n,): tracker -> base_link -> link1 ... linkN -> flange -> smrK."""
+    chain = chain_placements(robot)
+    q = np.asarray(q_rad, dtype=float)
+    out = [("tracker", "base_link", chain.base)]
+    parent = "base_link"
+    for i in range(robot.n_joints):
+        c, s = np.cos(q[i]), np.sin(q[i])
+        turn = np.array([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+        out.append((parent, f"link{i + 1}", chain.joints[i] @ turn))
+        parent = f"link{i + 1}"
+    out.append((parent, "flange", chain.flange))
+    for k, smr in enumerate(robot.smrs):
+        mount = np.eye(4)
+        mount[:3, 3] = smr
+        out.append(("flange", f"smr{k + 1}", mount))
+    return out
+
+
+def robot_to_urdf(robot: RobotModel, include_tracker: bool = True, visuals: bool = False) -> str:
     """The URDF document (layout in the module docstring) of ``robot`` as a string."""
     chain = chain_placements(robot)
+    ahead = [chain.joints[i][:3, 3] for i in range(robot.n_joints)] + [chain.flange[:3, 3]]
     root = ET.Element("robot", name=robot.name)
     if include_tracker:
         ET.SubElement(root, "link", name="tracker")
-        _fixed(root, "base_joint", "tracker", "base_link", chain.base)
+        base = _fixed(root, "base_joint", "tracker", "base_link", chain.base)
     else:
-        ET.SubElement(root, "link", name="base_link")
+        base = ET.SubElement(root, "link", name="base_link")
+    if visuals:
+        _visuals(base, ahead[0])
     parent = "base_link"
     for i in range(robot.n_joints):
         child = f"link{i + 1}"
@@ -73,7 +129,9 @@ def robot_to_urdf(robot: RobotModel, include_tracker: bool = True) -> str:
         lo, hi = robot.limits[i]
         ET.SubElement(joint, "limit", lower=repr(float(lo)), upper=repr(float(hi)),
                       effort=repr(EFFORT_PLACEHOLDER), velocity=repr(VELOCITY_PLACEHOLDER))
-        ET.SubElement(root, "link", name=child)
+        link = ET.SubElement(root, "link", name=child)
+        if visuals:
+            _visuals(link, ahead[i + 1])
         parent = child
     _fixed(root, "flange", parent, "flange", chain.flange)
     for k, smr in enumerate(robot.smrs):

@@ -479,6 +479,28 @@ def decode_request(raw: bytes) -> dict[str, Any]:
     return decode_object(raw)
 
 
+def answer(key: str, handler: Callable[[dict[str, Any] | None], dict[str, Any]], raw: bytes | None,
+           throttle: Throttle) -> tuple[bool, bytes]:
+    """``handler``'s answer to the request ``raw`` (None: no payload) on ``key``: (True, its JSON
+    reply) or (False, ``{"error": reason}``), with the checks and log lines of ``Bus.serve``.
+    The one owner of a command's checks and replies, for Zenoh queries and Foxglove services."""
+    try:
+        request = None if raw is None else decode_request(raw)
+    except ValueError as exc:
+        reason = short(str(exc))
+        throttle.warning("bad-request", "refused %s: not a request: %s", key, reason)
+        return False, encode_json({"error": f"request is not a JSON object: {reason}"})
+    try:
+        return True, encode_json(handler(request))
+    except RequestRefused as exc:
+        reason = short(str(exc) or type(exc).__name__, 4 * REPLY_PREFIX)
+        _log.warning("refused %s: %s", key, reason)
+    except Exception as exc:
+        reason = short(str(exc) or type(exc).__name__, 4 * REPLY_PREFIX)
+        _log.warning("handler for %s failed: %s", key, reason, exc_info=True)
+    return False, encode_json({"error": reason})
+
+
 class Bus:
     """The process's Zenoh session on one cell; every key is ``kincell/<cell>/<suffix>``.
 
@@ -625,26 +647,12 @@ class Bus:
                 if str(query.key_expr) != key:
                     query.reply_err(encode_json({"error": f"ask for {key} itself, not a pattern"}))
                     return
-                try:
-                    request = None if query.payload is None else decode_request(query.payload.to_bytes())
-                except ValueError as exc:
-                    reason = short(str(exc))
-                    throttle.warning("bad-request", "refused %s: not a request: %s", key, reason)
-                    query.reply_err(encode_json({"error": f"request is not a JSON object: {reason}"}))
-                    return
-                try:
-                    response = encode_json(handler(request))
-                except RequestRefused as exc:
-                    reason = short(str(exc) or type(exc).__name__, 4 * REPLY_PREFIX)
-                    _log.warning("refused %s: %s", key, reason)
-                    query.reply_err(encode_json({"error": reason}))
-                    return
-                except Exception as exc:
-                    reason = short(str(exc) or type(exc).__name__, 4 * REPLY_PREFIX)
-                    _log.warning("handler for %s failed: %s", key, reason, exc_info=True)
-                    query.reply_err(encode_json({"error": reason}))
-                    return
-                query.reply(key, response, encoding=JSON)
+                ok, response = answer(key, handler, None if query.payload is None else query.payload.to_bytes(),
+                                      throttle)
+                if ok:
+                    query.reply(key, response, encoding=JSON)
+                else:
+                    query.reply_err(response)
 
         return self._keep(self._session.declare_queryable(key, on_query))
 

@@ -216,6 +216,18 @@ def frame_transforms(transforms: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return {"transforms": [dict(t) for t in transforms]}
 
 
+def link_frames(links: Sequence[tuple[str, str, Any]], timestamp_ns: int) -> dict[str, Any]:
+    """A foxglove.FrameTransforms of (parent, child, parent<-child 4x4 in mm) links, such as
+    ``solver.urdf.link_transforms`` gives: the robot's URDF tree at one joint reading, so a 3-D
+    panel that loads the URDF draws the arm where the cell's model puts it."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+    matrices = np.asarray([m for _, _, m in links], dtype=float)
+    quats = Rotation.from_matrix(matrices[:, :3, :3]).as_quat()
+    return frame_transforms([frame_transform(parent, child, (m[:3, 3] / 1000.0).tolist(), q.tolist(), timestamp_ns)
+                             for (parent, child, _), m, q in zip(links, matrices, quats)])
+
+
 def sphere_entity(entity_id: str, position_m: Sequence[float], diameter_m: float,
                   rgba: Sequence[float], timestamp_ns: int, *, frame_id: str = TRACKER_FRAME,
                   lifetime_ns: int = 0, frame_locked: bool = False,

@@ -35,7 +35,7 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from cell.record import messages as msg
 from cell.record.bus import CELL_RE, Throttle, short
@@ -53,17 +53,31 @@ TELEMETRY_BACKLOG = 2048     # telemetry is dropped once this many wait: durable
 REFUSAL_LOG_S = 10.0         # one log line per refusal kind (and per drop) in this many seconds
 OWN_ECHOES = 64              # the sequencer's last messages, recognised when they come back on the bus
 _STOP = object()
+# what the recorder hands a live view of each message it wrote: (key, topic, message, log_time_ns)
+Tap = Callable[[str, str, dict, int], None]
+
+
+def channel_schema(topic: str) -> tuple[str, dict]:
+    """The schema name and JSON Schema of the channel of ``topic`` (a suffix under
+    ``kincell/<cell>/``): Foxglove's own for the 3-D and log topics, else the message's. The one
+    owner of what a channel carries, for the record and for the live view alike."""
+    if topic in FOXGLOVE_TOPICS:
+        return FOXGLOVE_TOPICS[topic], dict(FOXGLOVE_SCHEMAS[FOXGLOVE_TOPICS[topic]])
+    cls = msg.MESSAGE_TYPES[topic]
+    return msg.schema_name(cls), msg.schema_of(cls)
 
 
 class Recorder:
     """Records the campaign's messages; ``close()`` writes what is queued and ends the segment.
 
     ``root``: a separate recorder, writing under ``root/<campaign name>`` as announced.
-    Use ``for_campaign`` for the in-process recorder of one campaign.
+    Use ``for_campaign`` for the in-process recorder of one campaign. ``tap`` is called with
+    every message just written, on the writing thread, with the log time the segment holds, so
+    a live view serves exactly the record (``cell.live``); it must not block.
     """
 
     def __init__(self, bus: Any, root: Path | None = None, segment_options: dict | None = None,
-                 *, _campaign: Any = None) -> None:
+                 *, _campaign: Any = None, tap: Tap | None = None) -> None:
         if (root is None) == (_campaign is None):
             raise ValueError("a recorder needs either a root (separate) or a campaign (in-process)")
         self._bus = bus
@@ -83,6 +97,7 @@ class Recorder:
         self.dropped = 0                          # telemetry dropped because the queue was full
         self.refused = 0                          # messages refused by validation
         self._own: deque[bytes] = deque(maxlen=OWN_ECHOES)   # what record() took, as on the wire
+        self._tap = tap
         if _campaign is not None:
             self._open(*_campaign)
         self._thread = threading.Thread(target=self._drain, name="recorder", daemon=True)
@@ -91,11 +106,11 @@ class Recorder:
 
     @classmethod
     def for_campaign(cls, bus: Any, store: Any, plan: Any,
-                     segment_options: dict | None = None) -> Recorder:
+                     segment_options: dict | None = None, tap: Tap | None = None) -> Recorder:
         """The in-process recorder of ``store``'s campaign (a ``CampaignStore``) run on ``plan``:
         its segment is opened now, under the campaign's own ``log/``, and never moves."""
         scope = msg.CampaignScope(store.id, frozenset(int(p) for p in plan.ids), plan.robot.n_smrs)
-        return cls(bus, segment_options=segment_options,
+        return cls(bus, segment_options=segment_options, tap=tap,
                    _campaign=(store.directory.resolve(), scope, plan.fingerprint()))
 
     @property
@@ -272,20 +287,23 @@ class Recorder:
         assert self._writer is not None
         if self._error is not None:
             return False
-        if topic in FOXGLOVE_TOPICS:
-            schema_name, schema = FOXGLOVE_TOPICS[topic], FOXGLOVE_SCHEMAS[FOXGLOVE_TOPICS[topic]]
-        else:
-            cls = msg.MESSAGE_TYPES[topic]
-            schema_name, schema = msg.schema_name(cls), msg.schema_of(cls)
+        schema_name, schema = channel_schema(topic)
+        log_time_ns = time.time_ns()
         try:
-            self._writer.write(key, message, time.time_ns(), durable=durable,
+            self._writer.write(key, message, log_time_ns, durable=durable,
                                schema_name=schema_name, schema=schema)
-            return True
         except LogWriteError as err:
             # A full disk must pause the campaign, not corrupt it: stop acknowledging and say why.
             self._error = err
             log.error("recording failed: %s", err)
             return False
+        if self._tap is not None:
+            try:
+                self._tap(key, topic, message, log_time_ns)
+            except Exception:            # a viewer's trouble is never the record's
+                self._throttle.warning("tap", "the live view failed on a message on %s", topic,
+                                       exc_info=True)
+        return True
 
     def _failure(self, campaign: str) -> dict:
         """The ``recorder_error`` event a separate recorder publishes when it cannot write."""
