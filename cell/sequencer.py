@@ -29,7 +29,7 @@ from scipy.spatial.transform import Rotation
 
 from cell.record import messages as msg
 from cell.campaign import CampaignRecord, CampaignStore, measurements_of
-from cell.record.foxglove import link_frames, scene_update, smr_sphere
+from cell.record.foxglove import beam_entity, link_frames, scene_update, smr_sphere
 from cell.record.recorder import Recorder
 from cell.record.segments import LogWriteError
 from cell.plan import Plan
@@ -454,9 +454,11 @@ class Sequencer:
         self.bus.publish(msg.TF, link_frames(link_transforms(model, q), time.time_ns()))
 
     def _publish_smr_scene(self, pose: int, spheres: list) -> None:
-        """One SceneUpdate per pose: measured and predicted SMRs as spheres in the tracker frame."""
+        """One SceneUpdate per pose: measured and predicted SMRs as spheres in the tracker frame,
+        and the beam to the last one measured."""
         now = time.time_ns()
         entities = [smr_sphere(kind, smr, [float(v) for v in xyz], now, pose=pose)
                     for smr, measured, predicted in spheres
                     for kind, xyz in (("measured", measured), ("predicted", predicted))]
+        entities.append(beam_entity([float(v) for v in spheres[-1][1]], now))   # the beam, as it ends
         self.bus.publish(msg.SCENE, scene_update(entities))

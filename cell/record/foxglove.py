@@ -263,6 +263,24 @@ def smr_sphere(kind: str, smr: int, xyz_mm: Sequence[float], timestamp_ns: int,
     return sphere_entity(entity_id, xyz_m, SMR_DIAMETER_M, rgba, timestamp_ns, metadata=meta)
 
 
+BEAM_RGBA = (0.9, 0.1, 0.1, 0.8)
+BEAM_ID = "beam"
+
+
+def beam_entity(xyz_mm: Sequence[float], timestamp_ns: int) -> dict[str, Any]:
+    """The tracker's beam: a line from the tracker's origin to the SMR it last measured (mm in,
+    metres out), one entity replaced at every reading."""
+    end = _vec3([v / 1000.0 for v in _finite(xyz_mm, 3, "beam target (mm)")], "beam target")
+    line = {"type": 0, "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+            "thickness": 0.004, "scale_invariant": False,
+            "points": [{"x": 0.0, "y": 0.0, "z": 0.0}, end], "color": _rgba(BEAM_RGBA),
+            "colors": [], "indices": []}
+    entity = sphere_entity(BEAM_ID, [0.0, 0.0, 0.0], SMR_DIAMETER_M, BEAM_RGBA, timestamp_ns,
+                           metadata={"kind": "beam"})
+    return entity | {"spheres": [], "lines": [line]}
+
+
 def entity_deletion(timestamp_ns: int, entity_id: str | None = None) -> dict[str, Any]:
     """A foxglove.SceneEntityDeletion of one entity id, or of all entities when id is None."""
     return {"timestamp": foxglove_time(timestamp_ns), "type": 0 if entity_id is not None else 1,

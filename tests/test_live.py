@@ -1,0 +1,353 @@
+"""The live Foxglove view (``cell.live``) of a real daemon, seen by Foxglove's own TypeScript client.
+
+One daemon serves a live view on loopback; one campaign runs on it, started by the client's
+Foxglove service call. Client A is connected from before the start to the ``finished`` event,
+client B joins half-way; both are Foxglove's ``@foxglove/ws-protocol`` run by node
+(``tests/live_client``, installed by ``.ci/run``). What they received is compared with the
+campaign's MCAP record, read with the ``mcap`` library: same topics, schemas, log times, bytes.
+"""
+from __future__ import annotations
+
+import base64
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any, Iterator
+
+import numpy as np
+import pytest
+import yaml
+
+from conftest import REPO, free_port, wait_for
+
+CLIENT_DIR = REPO / "tests" / "live_client"
+LAYOUT = REPO / "docs" / "foxglove" / "kincell-layout.json"
+PLANS = REPO / "plans"
+CELL = "sim"                        # the shipped layout's topics are the default cell's
+TIME_SCALE = 0.004                  # the 30 configurations take a few seconds
+JOIN_AT_DONE = 8                    # client B joins once this many configurations are done
+TOPICS = [f"kincell/{CELL}/{t}" for t in ("tf", "scene", "tracker/measurement")]
+
+
+def node_client() -> list[str]:
+    """The command that runs the TypeScript client; skipped (with the reason) where it cannot run,
+    except on CI, which installs it."""
+    node = shutil.which("node")
+    problem = None
+    if node is None:
+        problem = "node is not installed"
+    elif not (CLIENT_DIR / "node_modules" / "@foxglove" / "ws-protocol").is_dir():
+        problem = f"the client is not installed: run `npm ci` in {CLIENT_DIR} (.ci/run does)"
+    if problem:
+        if os.environ.get("CI"):
+            pytest.fail(f"{problem}; CI must run the TypeScript client test")
+        pytest.skip(problem)
+    return [str(node), str(CLIENT_DIR / "client.js")]
+
+
+class Client:
+    """One run of the TypeScript client, its JSON lines in a file."""
+
+    def __init__(self, command: list[str], url: str, out: Path, *args: str) -> None:
+        self.out = out
+        self._file = open(out, "w")
+        self.proc = subprocess.Popen([*command, url, *args], cwd=CLIENT_DIR, stdout=self._file,
+                                     stderr=subprocess.STDOUT)
+
+    def lines(self) -> list[dict]:
+        text = self.out.read_text()
+        return [json.loads(line) for line in text.splitlines() if line.startswith("{")]
+
+    def messages(self, topics: list[str] | None = None) -> list[tuple[str, int, bytes, int]]:
+        """(topic, log time, bytes, receipt ns) of every message received, in order."""
+        return [(m["topic"], int(m["log_time"]), base64.b64decode(m["data"]), int(m["rx"]))
+                for m in self.lines() if m["op"] == "message" and (topics is None or m["topic"] in topics)]
+
+    def first(self, op: str) -> dict | None:
+        return next((m for m in self.lines() if m["op"] == op), None)
+
+    def wait(self, timeout: float = 60.0) -> None:
+        try:
+            self.proc.wait(timeout=timeout)
+        finally:
+            if self.proc.poll() is None:
+                self.proc.kill()
+            self._file.close()
+
+
+def record_of(directory: Path) -> tuple[list[tuple[str, int, bytes]], dict[str, tuple[str, str]]]:
+    """The campaign's MCAP record, read with the ``mcap`` library: (topic, log time, bytes) of
+    every message, and each topic's (schema name, schema text)."""
+    from mcap.reader import make_reader
+    messages, schemas = [], {}
+    for path in sorted((directory / "log").glob("*.mcap")):
+        with open(path, "rb") as f:
+            for schema, channel, message in make_reader(f).iter_messages():
+                messages.append((channel.topic, message.log_time, bytes(message.data)))
+                schemas[channel.topic] = (schema.name, schema.data.decode())
+    return messages, schemas
+
+
+def start_daemon(tmp: Path, name: str, extra: tuple[str, ...] = (), **config: Any
+                 ) -> tuple[subprocess.Popen, Path]:
+    cfg = tmp / f"{name}.yaml"
+    cfg.write_text(yaml.safe_dump({"cell": CELL, "time_scale": TIME_SCALE,
+                                   "bus": {"listen": [f"tcp/127.0.0.1:{free_port()}"]},
+                                   "daemon": {"plans": str(PLANS), "campaigns": str(tmp / f"{name}-campaigns")},
+                                   **config}))
+    log = tmp / f"{name}.log"
+    proc = subprocess.Popen([sys.executable, "-m", "cell.cli", "daemon", "--config", str(cfg), *extra],
+                            cwd=REPO, stdout=open(log, "w"), stderr=subprocess.STDOUT,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert wait_for(lambda: "live view on" in log.read_text() or proc.poll() is not None, 30), log.read_text()
+    assert proc.poll() is None, log.read_text()
+    return proc, log
+
+
+def stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@pytest.fixture(scope="module")
+def campaign(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any]]:
+    """A daemon with a loopback live view; a campaign started by client A's service call and
+    watched by A to its end, and by B from half-way."""
+    command = node_client()
+    tmp = tmp_path_factory.mktemp("live")
+    port = free_port()
+    proc, log = start_daemon(tmp, "daemon", live={"listen": f"127.0.0.1:{port}"})
+    url = f"ws://127.0.0.1:{port}"
+    try:
+        request = json.dumps({"plan": "irb2600-quick.yaml", "campaign": "live1", "no_solve": True})
+        a = Client(command, url, tmp / "a.jsonl", "--topics", ",".join(TOPICS + [f"kincell/{CELL}/campaign/event",
+                                                                                   f"kincell/{CELL}/campaign/progress"]),
+                   "--seconds", "120", "--until-event", "finished", "--call", f"kincell/{CELL}/cmd/start", request)
+
+        def joined_point() -> bool:
+            return any(json.loads(m[2]).get("done", 0) >= JOIN_AT_DONE for m in a.messages([f"kincell/{CELL}/campaign/progress"]))
+        assert wait_for(joined_point, 90, 0.05), (a.out.read_text()[-2000:], log.read_text()[-3000:])
+        joined_ns = time.time_ns()
+        b = Client(command, url, tmp / "b.jsonl", "--topics", ",".join(TOPICS), "--seconds", "3",
+                   "--asset", "package://kincell/robot.urdf")
+        b.wait()
+        a.wait(120)
+        directory = tmp / "daemon-campaigns" / "live1"
+        messages, schemas = record_of(directory)
+        yield {"a": a, "b": b, "record": messages, "schemas": schemas, "directory": directory, "tmp": tmp,
+               "log": log, "url": url, "command": command, "joined_ns": joined_ns}
+    finally:
+        stop(proc)
+
+
+def test_loopback_service_started_the_campaign(campaign) -> None:
+    reply = campaign["a"].first("response")
+    assert reply is not None, campaign["a"].out.read_text()[-2000:]
+    assert json.loads(reply["data"]) == {"campaign": str(campaign["directory"].resolve()), "state": "running"}
+    assert campaign["a"].first("open")["protocol"] == "foxglove.sdk.v1"
+
+
+def test_what_the_client_received_is_the_record(campaign) -> None:
+    """Client A, connected before the start: on the frames, the scene and the readings it got
+    exactly what the MCAP record holds from the campaign's first message on, in order, with the
+    same log times and bytes; the channels carry the record's schemas."""
+    record = [m for m in campaign["record"] if m[0] in TOPICS]
+    first = min(m[1] for m in campaign["record"])
+    # B's joining replayed each channel's state to A too (the SDK's server is one sink): those
+    # repeats go back in log time on their channel, and are left out here
+    latest: dict[str, int] = {}
+    received, repeats = [], 0
+    for t, lt, data, _ in campaign["a"].messages(TOPICS):
+        if lt <= latest.get(t, -1):
+            repeats += 1
+            assert (t, lt, data) in set(record), "a repeat is a message of the record"
+            continue
+        latest[t] = lt
+        if lt >= first:
+            received.append((t, lt, data))
+    assert len(record) > 90 and {m[0] for m in record} == set(TOPICS)
+    assert repeats > 0                         # B did join while A watched
+    assert received == record
+    advertised = {c["topic"]: (c["schemaName"], c["schema"])
+                  for c in campaign["a"].first("advertise")["channels"]}
+    for topic, schema in campaign["schemas"].items():
+        assert advertised[topic] == schema, topic
+
+
+def test_a_client_joining_mid_campaign_gets_the_present_within_1_s(campaign) -> None:
+    """Client B, joining half-way, has the latest frames and every scene update the record held
+    when it connected within 1 s of connecting."""
+    b = campaign["b"]
+    opened = int(b.first("open")["t"])
+    record = campaign["record"]
+    before = [m for m in record if m[1] < opened]
+    scene_before = [(lt, data) for t, lt, data in before if t == TOPICS[1]]
+    tf_before = [(lt, data) for t, lt, data in before if t == TOPICS[0]]
+    assert len(scene_before) >= JOIN_AT_DONE
+    got = b.messages(TOPICS[:2])
+    in_time = {(lt, data) for t, lt, data, rx in got if rx <= opened + 1_000_000_000}
+    assert set(scene_before) <= in_time
+    # the frames current when it connected, or newer ones that replaced them before it subscribed
+    assert any(t == TOPICS[0] and lt >= tf_before[-1][0] and rx <= opened + 1_000_000_000 for t, lt, _, rx in got)
+    assert not [m for m in got if m[2] not in {data for _, _, data in record}], "all it received is in the record"
+
+
+def test_the_urdf_asset_and_the_link_frames_draw_the_arm(campaign, nominal) -> None:
+    """The served URDF has a link for every frame the campaign publishes, and composing the
+    recorded link frames puts the flange where the cell's model does (its predictions)."""
+    import xml.etree.ElementTree as ET
+    asset = campaign["b"].first("asset")
+    assert asset is not None and asset["status"] == 0, campaign["b"].out.read_text()[-2000:]
+    links = {link.get("name") for link in ET.fromstring(asset["text"]).iter("link")}
+    frames = [json.loads(data) for topic, _, data in campaign["record"] if topic == TOPICS[0]]
+    children = {t["child_frame_id"] for f in frames for t in f["transforms"]}
+    assert children == links - {"tracker"} and len(links) == 1 + 1 + nominal.n_joints + 1 + nominal.n_smrs
+    # composed, some frames put SMR 1 where the cell aimed for it at each configuration
+    from scipy.spatial.transform import Rotation
+
+    def smr1(frame: dict) -> np.ndarray:
+        pose = {}
+        for t in frame["transforms"]:
+            m = np.eye(4)
+            m[:3, :3] = Rotation.from_quat([t["rotation"][k] for k in "xyzw"]).as_matrix()
+            m[:3, 3] = [t["translation"][k] * 1000.0 for k in "xyz"]
+            pose[t["child_frame_id"]] = (t["parent_frame_id"], m)
+
+        def world(name: str) -> np.ndarray:
+            parent, m = pose[name]
+            return m if parent == "tracker" else world(parent) @ m
+        return world("smr1")[:3, 3]
+    drawn = np.array([smr1(f) for f in frames])
+    readings = [json.loads(data) for topic, _, data in campaign["record"] if topic == TOPICS[2]]
+    aimed = np.array([r["predicted_mm"] for r in readings if r["smr"] == 1])
+    nearest = np.linalg.norm(aimed[:, None, :] - drawn[None, :, :], axis=2).min(axis=1)
+    assert nearest.max() < 1e-6, nearest.max()
+    checked = len(aimed)
+    assert checked >= 10
+
+
+def test_layout_references_only_what_a_campaign_publishes(campaign) -> None:
+    """The shipped layout (no screenshot without the Foxglove app): every topic it names is a
+    channel the live cell advertises, every frame it names is a frame the campaign publishes,
+    and its URDF is the one the server serves."""
+    import importlib.util
+    spec = importlib.util.spec_from_file_location("make_layout", LAYOUT.with_name("make_layout.py"))
+    maker = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(maker)
+    assert LAYOUT.read_text() == maker.layout_json(CELL), "run python docs/foxglove/make_layout.py"
+    layout = json.loads(LAYOUT.read_text())
+    advertised = {c["topic"] for c in campaign["a"].first("advertise")["channels"]}
+    services = set(campaign["a"].first("services")["names"])
+    frames = {t[k] for topic, _, data in campaign["record"] if topic == TOPICS[0]
+              for t in json.loads(data)["transforms"] for k in ("parent_frame_id", "child_frame_id")}
+    topics, named_services, frame_ids, urls = set(), set(), set(), set()
+
+    def walk(node: Any) -> None:
+        if isinstance(node, dict):
+            for key, value in node.items():
+                if key == "topics" and isinstance(value, dict):
+                    topics.update(value)
+                if not isinstance(value, str):
+                    walk(value)
+                elif key == "serviceName":
+                    named_services.add(value)
+                elif value.startswith('"kincell/'):          # a message path: "topic".field
+                    topics.add(value[1:value.index('"', 1)])
+                elif value.startswith("kincell/"):
+                    topics.add(value)
+                elif key in ("followTf", "fixedFrame", "frameId"):
+                    frame_ids.add(value)
+                elif key == "url":
+                    urls.add(value)
+        elif isinstance(node, list):
+            for item in node:
+                walk(item)
+    walk(layout)
+    assert len(topics) >= 5 and topics <= advertised, topics - advertised
+    assert named_services and named_services <= services, named_services - services
+    assert frame_ids and frame_ids <= frames, frame_ids - frames
+    assert urls == {"package://kincell/robot.urdf"}
+
+
+def test_view_only_exposed_server_refuses_commands_and_answers_status(campaign) -> None:
+    """A live server bound beyond loopback without ``live.commands: exposed`` refuses start
+    (and creates nothing) but answers status; a refusal of the loopback one is the reply
+    ``cell ctl`` gets for the same request."""
+    tmp, command = campaign["tmp"], campaign["command"]
+    port = free_port()
+    proc, log = start_daemon(tmp, "exposed", ("--live", f"0.0.0.0:{port}"))
+    try:
+        assert "view-only" in log.read_text()
+        url = f"ws://127.0.0.1:{port}"
+        start = Client(command, url, tmp / "x-start.jsonl", "--topics", "none", "--seconds", "3", "--call",
+                       f"kincell/{CELL}/cmd/start", json.dumps({"plan": "irb2600-quick.yaml", "campaign": "nope"}))
+        status = Client(command, url, tmp / "x-status.jsonl", "--topics", "none", "--seconds", "3", "--call",
+                        f"kincell/{CELL}/cmd/status", "{}")
+        start.wait()
+        status.wait()
+        failure = start.first("failure")
+        assert failure is not None and "view-only" in failure["message"], start.out.read_text()
+        assert not (tmp / "exposed-campaigns" / "nope").exists()
+        assert json.loads(status.first("response")["data"])["state"] == "idle"
+    finally:
+        stop(proc)
+    # the loopback daemon's refusal, through the very handler cmd/start uses
+    bad = Client(command, campaign["url"], tmp / "bad.jsonl", "--topics", "none", "--seconds", "2", "--call",
+                 f"kincell/{CELL}/cmd/start", json.dumps({"plan": "../etc/passwd"}))
+    bad.wait()
+    failure = bad.first("failure")
+    assert failure is not None and "relative to" in failure["message"], bad.out.read_text()
+
+
+def test_live_option_and_config_are_checked(tmp_path: Path) -> None:
+    """A bad --live or live.listen is refused naming the option or the file's line, exit 2, and
+    nothing is created."""
+    from cell.config import parse_live_address
+    assert parse_live_address("8765") == ("127.0.0.1", 8765)
+    assert parse_live_address("[::1]:9") == ("::1", 9) and parse_live_address("[::1]:9").loopback
+    assert not parse_live_address("0.0.0.0:1").loopback and parse_live_address("localhost:1").loopback
+    for bad in ("", "host:", ":1", "1:2:3", "x:70000", "a b:1"):
+        with pytest.raises(ValueError):
+            parse_live_address(bad)
+    proc = subprocess.run([sys.executable, "-m", "cell.cli", "run", str(PLANS / "irb2600-quick.yaml"),
+                           "--campaign", str(tmp_path / "c"), "--live", "127.0.0.1:99999"],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "--live" in proc.stderr and "65535" in proc.stderr, proc.stderr
+    assert not (tmp_path / "c").exists()
+    cfg = tmp_path / "cell.yaml"
+    cfg.write_text("cell: sim\nlive:\n  listen: 127.0.0.1:8765\n  commands: always\n")
+    proc = subprocess.run([sys.executable, "-m", "cell.cli", "run", str(PLANS / "irb2600-quick.yaml"),
+                           "--campaign", str(tmp_path / "c"), "--config", str(cfg)],
+                          cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and f"{cfg}:4:3: live.commands" in proc.stderr, proc.stderr
+    assert not (tmp_path / "c").exists()
+
+
+def test_link_transforms_are_the_urdf_and_the_kinematics(nominal) -> None:
+    """``solver.urdf.link_transforms`` composes to the solver's flange pose, and Pinocchio,
+    reading the served URDF (with its visuals), puts every link where they say."""
+    import pinocchio as pin
+    from solver.kinematics import flange_poses
+    from solver.urdf import link_transforms, robot_to_urdf
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-1.5, 1.5, nominal.n_joints)
+    world = {"tracker": np.eye(4)}
+    for parent, child, m in link_transforms(nominal, q):
+        world[child] = world[parent] @ m
+    np.testing.assert_allclose(world["flange"], flange_poses(nominal, q[None])[0], atol=1e-9)
+    model = pin.buildModelFromXML(robot_to_urdf(nominal, visuals=True))
+    data = model.createData()
+    pin.framesForwardKinematics(model, data, q)
+    for name, m in world.items():
+        placement = data.oMf[model.getFrameId(name, pin.FrameType.BODY)]
+        np.testing.assert_allclose(placement.translation * 1000.0, m[:3, 3], atol=1e-6)
+        np.testing.assert_allclose(placement.rotation, m[:3, :3], atol=1e-9)
