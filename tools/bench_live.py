@@ -1,0 +1,124 @@
+#!/usr/bin/env python3
+"""Live-view benchmark: a 100-configuration campaign watched by a Foxglove WebSocket client.
+
+Each round runs the same campaign (embedded simulated cell, time scale 0, dwell 0, no solve)
+twice: with no live server (the baseline) and with ``cell.live.LiveServer`` fed by the recorder
+and Foxglove's TypeScript client (``tests/live_client``, node) subscribed to every channel.
+Measured in the same run:
+
+* latency of each reading from its ``timestamp_ns`` (the sequencer built it; the durable write
+  and fsync come next) to the client's receipt, p50 / p99 — target p99 < 50 ms; and from the
+  record's log time (written) to receipt: the live path alone;
+* the cell's own time per configuration (``RunResult.overhead_s``), live on against off —
+  target: less than 10 % more.
+
+    python tools/bench_live.py [--plan plans/irb2600.yaml] [--repeat 2]
+"""
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import shutil
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+from rich.table import Table
+
+from cell.config import LiveAddress, default_config
+from cell.live import LiveServer
+from cell.runner import RunHooks, RunOptions, run_campaign, start_campaign
+
+REPO = Path(__file__).resolve().parent.parent
+CLIENT = REPO / "tests" / "live_client"
+OPTIONS = RunOptions(dwell_s=0.0, time_scale=0.0, solve=False)
+
+
+def campaign(plan: Path, tmp: Path, name: str, hooks: RunHooks | None = None) -> list[float]:
+    """The cell's own time per configuration of one run of ``plan``."""
+    config = default_config()
+    store = start_campaign(plan, tmp / name, config)
+    try:
+        return run_campaign(store, config, OPTIONS, resumed=False, hooks=hooks).overhead_s
+    finally:
+        store.release()
+
+
+def watched(plan: Path, tmp: Path, name: str, node: str) -> tuple[list[float], list[float], list[float]]:
+    """One run with the live server and a client: (overhead per configuration, latency from the
+    reading's timestamp, latency from its log time), seconds."""
+    out = tmp / f"{name}.jsonl"
+    with LiveServer(default_config().cell, LiveAddress("127.0.0.1", 0)) as live, open(out, "w") as sink:
+        client = subprocess.Popen([node, str(CLIENT / "client.js"), f"ws://127.0.0.1:{live.port}",
+                                   "--seconds", "600"], cwd=CLIENT, stdout=sink)
+        try:
+            deadline = time.monotonic() + 20
+            while '"op":"advertise"' not in out.read_text():
+                if time.monotonic() > deadline or client.poll() is not None:
+                    raise RuntimeError(f"the client did not connect: {out.read_text()[-500:]}")
+                time.sleep(0.05)
+            time.sleep(0.3)                       # its subscriptions are in
+            hooks = RunHooks(on_record=live.feed, on_start=lambda s, _e: live.set_robot(s.plan.robot))
+            overhead = campaign(plan, tmp, name, hooks)
+            time.sleep(0.5)                       # the last messages reach the client
+        finally:
+            client.kill()
+            client.wait()
+    from_stamp, from_log = [], []
+    for line in out.read_text().splitlines():
+        m = json.loads(line) if line.startswith("{") else {}
+        if m.get("op") == "message" and m["topic"].endswith("/tracker/measurement"):
+            reading = json.loads(base64.b64decode(m["data"]))
+            from_stamp.append((int(m["rx"]) - reading["timestamp_ns"]) / 1e9)
+            from_log.append((int(m["rx"]) - int(m["log_time"])) / 1e9)
+    return overhead, from_stamp, from_log
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--plan", type=Path, default=REPO / "plans" / "irb2600.yaml")
+    ap.add_argument("--repeat", type=int, default=2)
+    args = ap.parse_args()
+    node = shutil.which("node")
+    if node is None or not (CLIENT / "node_modules").is_dir():
+        raise SystemExit(f"needs node and `npm ci` in {CLIENT}")
+    off, on, stamp, logged = [], [], [], []
+    with tempfile.TemporaryDirectory() as tmp, Progress(console=Console(stderr=True)) as progress:
+        task = progress.add_task("campaigns (off, on alternately)", total=2 * args.repeat)
+        campaign(args.plan, Path(tmp), "warm-up")  # imports and first-call costs, counted nowhere
+        for i in range(args.repeat):              # alternated, so load drifts hit both alike
+            off += campaign(args.plan, Path(tmp), f"off{i}")
+            progress.advance(task)
+            overhead, from_stamp, from_log = watched(args.plan, Path(tmp), f"on{i}", node)
+            on += overhead
+            stamp += from_stamp
+            logged += from_log
+            progress.advance(task)
+    if not stamp:
+        raise SystemExit("the client received no readings")
+    s50, s99 = np.percentile(stamp, [50, 99]) * 1e3
+    l50, l99 = np.percentile(logged, [50, 99]) * 1e3
+    off_mean, on_mean = float(np.mean(off)), float(np.mean(on))
+    off50, on50 = float(np.median(off)), float(np.median(on))
+    table = Table(title=f"kincell live view ({args.plan.name}, {len(off) // args.repeat} configurations, "
+                        f"time scale 0, dwell 0, {args.repeat} rounds)")
+    for col in ("measure", "value", "ratio / note"):
+        table.add_column(col)
+    table.add_row("readings received by the client", str(len(stamp)), "Foxglove's TypeScript client, all channels")
+    table.add_row("reading built -> client, p50", f"{s50:.2f} ms", "durable write + fsync + live path")
+    table.add_row("reading built -> client, p99", f"{s99:.2f} ms", f"{s99 / 50:.2f} of the 50 ms target")
+    table.add_row("written (log time) -> client, p50 / p99", f"{l50:.2f} / {l99:.2f} ms", "the live path alone")
+    table.add_row("cell time per configuration, live off (baseline), mean / p50",
+                  f"{off_mean * 1e3:.2f} / {off50 * 1e3:.2f} ms", "1.00")
+    table.add_row("cell time per configuration, live on, mean / p50", f"{on_mean * 1e3:.2f} / {on50 * 1e3:.2f} ms",
+                  f"{on_mean / off_mean:.3f} (mean), {on50 / off50:.3f} (p50); target < 1.10")
+    Console(width=120).print(table)
+
+
+if __name__ == "__main__":
+    main()
