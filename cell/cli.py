@@ -395,8 +395,9 @@ def _campaign(args: argparse.Namespace, console: Console, resumed: bool) -> int:
     def on_progress(p):
         progress.update(task, completed=p.done, info=f"{p.measured} readings, {p.retries} retries, {p.skipped} skipped")
 
+    tap = live is not None and config.recorder.in_process
     hooks = RunHooks(on_start=on_start, on_progress=on_progress, on_sequencer=on_sequencer,
-                     on_record=None if live is None else live.feed)
+                     on_record=live.feed if tap else None, on_bus=live.follow if live is not None and not tap else None)
     try:
         with progress:
             result = run_campaign(store, config, options, resumed=resumed, hooks=hooks)

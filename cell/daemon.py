@@ -85,8 +85,14 @@ class Daemon:
             address = live or config.live.listen
             if address is not None:       # the same handlers as cmd/*, so the same checks and replies
                 from cell.live import LiveServer
-                self.live = LiveServer(config.cell, address, self.command, config.live.commands_on(address))
+                try:
+                    self.live = LiveServer(config.cell, address, self.command, config.live.commands_on(address))
+                except RuntimeError as err:      # the SDK's FoxgloveError: port taken, host unknown
+                    raise InputError(config_path or "command line", f"cannot serve the live view at "
+                                     f"{address}: {err}", field="live.listen" if live is None else "--live") from None
                 self._logs.callback(self.live.close)
+                if not config.recorder.in_process:   # no recorder here to tap: follow the bus
+                    self.live.follow(self.bus)
         except BaseException:
             self._logs.close()
             self.bus.close()

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from typing import Any, Callable
 
@@ -67,6 +68,7 @@ class LiveServer:
         self._cache: dict[str, Any] = {}
         self._urdf: dict[str, bytes] = {}
         self._throttle = Throttle(log, 10.0)
+        self._following: list[Any] = []       # bus subscriptions of follow()
         self._context = foxglove.Context()
         self._channels = {self._prefix + topic: self._channel(topic) for topic in LIVE_TOPICS}
         self._topic_of = {key: key[len(self._prefix):] for key in self._channels}
@@ -83,6 +85,11 @@ class LiveServer:
         log.info("live view on ws://%s%s", LiveAddress(address.host, self.port), exposure)
 
     def close(self) -> None:
+        for subscription in self._following:
+            try:
+                subscription.undeclare()
+            except Exception:                 # the bus may be closed already
+                pass
         self._server.stop()
 
     def __enter__(self) -> LiveServer:
@@ -105,6 +112,18 @@ class LiveServer:
                 self._reset()                 # a new run: the previous one's scene is not its
             self._remember(topic, message, data, log_time_ns)
             channel.log(data, log_time=log_time_ns)
+
+    def follow(self, bus: Any) -> None:
+        """Feed from ``bus`` itself, for a cell whose record a separate recorder writes (no tap
+        here): the same topics, schemas and bytes (``cell.record.codec`` both ways), log times
+        of this process. Until ``close()``."""
+        prefix = bus.prefix + "/"
+
+        def on_sample(key: str, message: dict) -> None:
+            topic = key[len(prefix):] if key.startswith(prefix) else ""
+            if topic in LIVE_TOPICS:
+                self.feed(key, topic, message, time.time_ns())
+        self._following.append(bus.subscribe("**", on_sample))
 
     def set_robot(self, robot: Any) -> None:
         """Serve ``robot``'s URDF (a ``solver.model.RobotModel``) from now on."""

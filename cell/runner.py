@@ -57,6 +57,7 @@ class RunHooks:
     on_progress: Callable[[msg.ProgressMessage], None] | None = None
     on_sequencer: Callable[[Sequencer], None] | None = None         # to call request_stop()
     on_record: Tap | None = None        # every message the in-process recorder wrote (cell.live)
+    on_bus: Callable[[Bus], None] | None = None   # the run's bus, once open (cell.live without a tap)
 
 
 def start_campaign(plan_path: Path, directory: Path | None, config: CellConfig,
@@ -110,6 +111,8 @@ def run_campaign(store: CampaignStore, config: CellConfig, options: RunOptions |
         if bus is None:                        # our own bus: its log topic carries our logging
             bus = stack.enter_context(Bus(config.cell, config.bus))
             stack.enter_context(publish_logs(bus))
+        if hooks.on_bus:
+            hooks.on_bus(bus)
         recorder = None
         if config.recorder.in_process:         # its segment is this campaign's, fixed here
             recorder = Recorder.for_campaign(bus, store, plan, tap=hooks.on_record)

@@ -351,3 +351,29 @@ def test_link_transforms_are_the_urdf_and_the_kinematics(nominal) -> None:
         placement = data.oMf[model.getFrameId(name, pin.FrameType.BODY)]
         np.testing.assert_allclose(placement.translation * 1000.0, m[:3, 3], atol=1e-6)
         np.testing.assert_allclose(placement.rotation, m[:3, :3], atol=1e-9)
+
+
+def test_without_an_in_process_recorder_the_server_follows_the_bus(tmp_path: Path) -> None:
+    """A cell recorded by a separate recorder has no tap: the live server follows the bus, and
+    a client joining gets the state from it, as the bus carried it (codec bytes)."""
+    command = node_client()
+    from cell.config import LiveAddress
+    from cell.live import LiveServer
+    from cell.record.bus import Bus
+    from cell.record.codec import encode_json
+    from cell.record.foxglove import frame_transform, frame_transforms, scene_update, smr_sphere
+    now = time.time_ns()
+    tf = frame_transforms([frame_transform("tracker", "base_link", [1.0, 2.0, 0.5], [0, 0, 0, 1], now)])
+    scenes = [scene_update([smr_sphere("measured", 1, [1000.0 * k, 0.0, 0.0], now, pose=k)]) for k in (1, 2)]
+    with Bus(CELL) as bus, LiveServer(CELL, LiveAddress("127.0.0.1", free_port())) as live:
+        live.follow(bus)
+        bus.publish("tf", tf)
+        for scene in scenes:
+            bus.publish("scene", scene)
+        bus.publish("recorder/ack", {"campaign": "c", "key": "1/1", "segment": "0001.mcap"})
+        assert wait_for(lambda: live.replay(f"kincell/{CELL}/scene") == 2, 5)
+        client = Client(command, f"ws://127.0.0.1:{live.port}", tmp_path / "f.jsonl", "--seconds", "2")
+        client.wait()
+    got = {(t, data) for t, _, data, _ in client.messages()}
+    assert got == {(TOPICS[0], encode_json(tf))} | {(TOPICS[1], encode_json(s)) for s in scenes}
+    assert f"kincell/{CELL}/recorder/ack" not in {c["topic"] for c in client.first("advertise")["channels"]}
