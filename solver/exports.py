@@ -101,6 +101,7 @@ def write_exports(directory: Path, nominal: RobotModel, start: RobotModel,
     directory = Path(directory)
     rows = parameter_rows(nominal, start, calibration)
     urdf, table = directory / "calibration.urdf", directory / "parameters.csv"
-    write_text_atomic(urdf, robot_to_urdf(calibration.model, include_tracker=True))
+    # with the schematic link geometry, so Foxglove draws a recording's arm from it (docs/live.md)
+    write_text_atomic(urdf, robot_to_urdf(calibration.model, include_tracker=True, visuals=True))
     write_text_atomic(table, parameters_csv(rows))
     return Exports(urdf=urdf, parameters=table, rows=rows)
