@@ -31,6 +31,7 @@ CELL = "sim"                        # the shipped layout's topics are the defaul
 TIME_SCALE = 0.004                  # the 30 configurations take a few seconds
 JOIN_AT_DONE = 8                    # client B joins once this many configurations are done
 TOPICS = [f"kincell/{CELL}/{t}" for t in ("tf", "scene", "tracker/measurement")]
+PROGRESS = f"kincell/{CELL}/campaign/progress"
 
 
 def node_client() -> list[str]:
@@ -93,7 +94,7 @@ def record_of(directory: Path) -> tuple[list[tuple[str, int, bytes]], dict[str, 
 
 
 def start_daemon(tmp: Path, name: str, extra: tuple[str, ...] = (), **config: Any
-                 ) -> tuple[subprocess.Popen, Path]:
+                 ) -> tuple[subprocess.Popen, Path, Path]:
     cfg = tmp / f"{name}.yaml"
     cfg.write_text(yaml.safe_dump({"cell": CELL, "time_scale": TIME_SCALE,
                                    "bus": {"listen": [f"tcp/127.0.0.1:{free_port()}"]},
@@ -105,7 +106,7 @@ def start_daemon(tmp: Path, name: str, extra: tuple[str, ...] = (), **config: An
                             env=dict(os.environ, PYTHONUNBUFFERED="1"))
     assert wait_for(lambda: "live view on" in log.read_text() or proc.poll() is not None, 30), log.read_text()
     assert proc.poll() is None, log.read_text()
-    return proc, log
+    return proc, log, cfg
 
 
 def stop(proc: subprocess.Popen) -> None:
@@ -125,7 +126,7 @@ def campaign(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any
     command = node_client()
     tmp = tmp_path_factory.mktemp("live")
     port = free_port()
-    proc, log = start_daemon(tmp, "daemon", live={"listen": f"127.0.0.1:{port}"})
+    proc, log, cfg = start_daemon(tmp, "daemon", live={"listen": f"127.0.0.1:{port}"})
     url = f"ws://127.0.0.1:{port}"
     try:
         request = json.dumps({"plan": "irb2600-quick.yaml", "campaign": "live1", "no_solve": True})
@@ -136,15 +137,14 @@ def campaign(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any
         def joined_point() -> bool:
             return any(json.loads(m[2]).get("done", 0) >= JOIN_AT_DONE for m in a.messages([f"kincell/{CELL}/campaign/progress"]))
         assert wait_for(joined_point, 90, 0.05), (a.out.read_text()[-2000:], log.read_text()[-3000:])
-        joined_ns = time.time_ns()
-        b = Client(command, url, tmp / "b.jsonl", "--topics", ",".join(TOPICS), "--seconds", "3",
+        b = Client(command, url, tmp / "b.jsonl", "--topics", ",".join(TOPICS + [PROGRESS]), "--seconds", "3",
                    "--asset", "package://kincell/robot.urdf")
         b.wait()
         a.wait(120)
         directory = tmp / "daemon-campaigns" / "live1"
         messages, schemas = record_of(directory)
         yield {"a": a, "b": b, "record": messages, "schemas": schemas, "directory": directory, "tmp": tmp,
-               "log": log, "url": url, "command": command, "joined_ns": joined_ns}
+               "log": log, "url": url, "command": command, "config": cfg}
     finally:
         stop(proc)
 
@@ -196,8 +196,12 @@ def test_a_client_joining_mid_campaign_gets_the_present_within_1_s(campaign) -> 
     got = b.messages(TOPICS[:2])
     in_time = {(lt, data) for t, lt, data, rx in got if rx <= opened + 1_000_000_000}
     assert set(scene_before) <= in_time
-    # the frames current when it connected, or newer ones that replaced them before it subscribed
-    assert any(t == TOPICS[0] and lt >= tf_before[-1][0] and rx <= opened + 1_000_000_000 for t, lt, _, rx in got)
+    # the frames (and the progress) current when it connected, or newer ones that replaced them
+    # before it subscribed
+    soon = opened + 1_000_000_000
+    assert any(t == TOPICS[0] and lt >= tf_before[-1][0] and rx <= soon for t, lt, _, rx in got)
+    progress_before = [lt for t, lt, _ in before if t == PROGRESS]
+    assert any(lt >= progress_before[-1] and rx <= soon for _, lt, _, rx in b.messages([PROGRESS]))
     assert not [m for m in got if m[2] not in {data for _, _, data in record}], "all it received is in the record"
 
 
@@ -284,7 +288,7 @@ def test_view_only_exposed_server_refuses_commands_and_answers_status(campaign) 
     ``cell ctl`` gets for the same request."""
     tmp, command = campaign["tmp"], campaign["command"]
     port = free_port()
-    proc, log = start_daemon(tmp, "exposed", ("--live", f"0.0.0.0:{port}"))
+    proc, log, _ = start_daemon(tmp, "exposed", ("--live", f"0.0.0.0:{port}"))
     try:
         assert "view-only" in log.read_text()
         url = f"ws://127.0.0.1:{port}"
@@ -306,6 +310,13 @@ def test_view_only_exposed_server_refuses_commands_and_answers_status(campaign) 
     bad.wait()
     failure = bad.first("failure")
     assert failure is not None and "relative to" in failure["message"], bad.out.read_text()
+    from cell.config import load_config
+    from cell.record.bus import Bus, BusError, ctl_bus_config
+    cfg = load_config(campaign["config"])
+    with Bus(cfg.cell, ctl_bus_config(cfg.bus)) as bus, pytest.raises(BusError) as zenoh_refusal:
+        bus.request("cmd/start", {"plan": "../etc/passwd"}, timeout_s=5.0)
+    reason = failure["message"].removeprefix("CommandRefused: ")
+    assert str(zenoh_refusal.value).endswith(reason), (str(zenoh_refusal.value), reason)
 
 
 def test_live_option_and_config_are_checked(tmp_path: Path) -> None:
@@ -330,6 +341,16 @@ def test_live_option_and_config_are_checked(tmp_path: Path) -> None:
                           cwd=REPO, capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and f"{cfg}:4:3: live.commands" in proc.stderr, proc.stderr
     assert not (tmp_path / "c").exists()
+
+
+def test_commands_rule() -> None:
+    """Loopback runs commands by default, beyond loopback only with ``exposed``; ``off`` never."""
+    from cell.config import LiveConfig, parse_live_address
+    here, there = parse_live_address("127.0.0.1:1"), parse_live_address("192.0.2.1:1")
+    assert LiveConfig().commands_on(here) and not LiveConfig().commands_on(there)
+    assert LiveConfig(commands="exposed").commands_on(there)
+    assert not LiveConfig(commands="off").commands_on(here)
+    assert not parse_live_address("cell-host:1").loopback     # a name may resolve to anything
 
 
 def test_link_transforms_are_the_urdf_and_the_kinematics(nominal) -> None:
