@@ -44,6 +44,9 @@ LIVE_TOPICS = (msg.JOINTS, msg.MEASUREMENT, msg.EVENT, msg.PROGRESS, *FOXGLOVE_T
 # child frames ("frames"), all of the campaign's ("all"), or the last N
 REPLAY: dict[str, str | int] = {msg.JOINTS: "latest", msg.PROGRESS: "latest", msg.TF: "frames",
                                 msg.SCENE: "all", msg.MEASUREMENT: "all", msg.EVENT: 100, msg.LOG: 200}
+# messages the SDK queues per client before it drops the oldest: room for the replay of a long
+# campaign (a reading and a scene update per SMR and configuration) on top of the live stream
+BACKLOG = 32768
 VIEW_COMMANDS = frozenset({"status"})     # what a view-only server still answers: it changes nothing
 URDF_URI = "package://kincell/robot.urdf"
 Handler = Callable[[str, "dict | None"], dict]
@@ -78,7 +81,7 @@ class LiveServer:
         self._server = foxglove.start_server(
             name=f"kincell {cell}", host=address.host, port=address.port, context=self._context,
             server_listener=_Listener(self), capabilities=capabilities, services=services or None,
-            supported_encodings=["json"], asset_handler=self._asset)
+            supported_encodings=["json"], asset_handler=self._asset, message_backlog_size=BACKLOG)
         self.port = self._server.port
         exposure = "" if address.loopback else (" (beyond loopback: commands " + (
             "enabled by the config)" if commands else "refused, view-only)"))

@@ -398,3 +398,20 @@ def test_without_an_in_process_recorder_the_server_follows_the_bus(tmp_path: Pat
     got = {(t, data) for t, _, data, _ in client.messages()}
     assert got == {(TOPICS[0], encode_json(tf))} | {(TOPICS[1], encode_json(s)) for s in scenes}
     assert f"kincell/{CELL}/recorder/ack" not in {c["topic"] for c in client.first("advertise")["channels"]}
+
+
+def test_a_long_campaign_is_replayed_whole(tmp_path: Path) -> None:
+    """A replay as long as a 1000-configuration campaign's readings (3000 messages, more than
+    the SDK's default per-client queue of 1024) reaches a joining client whole, in order."""
+    command = node_client()
+    from cell.config import LiveAddress
+    from cell.live import LiveServer
+    from cell.record.foxglove import scene_update, smr_sphere
+    n = 3000
+    with LiveServer(CELL, LiveAddress("127.0.0.1", free_port())) as live:
+        for k in range(n):
+            live.feed(TOPICS[1], "scene", scene_update([smr_sphere("measured", 1, [k, 0.0, 0.0], 1, pose=k)]), 1 + k)
+        client = Client(command, f"ws://127.0.0.1:{live.port}", tmp_path / "long.jsonl", "--topics", TOPICS[1],
+                        "--seconds", "4")
+        client.wait()
+    assert [lt for _, lt, _, _ in client.messages()] == list(range(1, n + 1))
