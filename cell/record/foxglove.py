@@ -216,6 +216,18 @@ def frame_transforms(transforms: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return {"transforms": [dict(t) for t in transforms]}
 
 
+def link_frames(links: Sequence[tuple[str, str, Any]], timestamp_ns: int) -> dict[str, Any]:
+    """A foxglove.FrameTransforms of (parent, child, parent<-child 4x4 in mm) links, such as
+    ``solver.urdf.link_transforms`` gives: the robot's URDF tree at one joint reading, so a 3-D
+    panel that loads the URDF draws the arm where the cell's model puts it."""
+    import numpy as np
+    from scipy.spatial.transform import Rotation
+    matrices = np.asarray([m for _, _, m in links], dtype=float)
+    quats = Rotation.from_matrix(matrices[:, :3, :3]).as_quat()
+    return frame_transforms([frame_transform(parent, child, (m[:3, 3] / 1000.0).tolist(), q.tolist(), timestamp_ns)
+                             for (parent, child, _), m, q in zip(links, matrices, quats)])
+
+
 def sphere_entity(entity_id: str, position_m: Sequence[float], diameter_m: float,
                   rgba: Sequence[float], timestamp_ns: int, *, frame_id: str = TRACKER_FRAME,
                   lifetime_ns: int = 0, frame_locked: bool = False,
@@ -249,6 +261,24 @@ def smr_sphere(kind: str, smr: int, xyz_mm: Sequence[float], timestamp_ns: int,
     meta = {"kind": kind, "smr": str(smr)} | ({} if pose is None else {"pose": str(pose)})
     rgba = SMR_MEASURED_RGBA if kind == "measured" else SMR_PREDICTED_RGBA
     return sphere_entity(entity_id, xyz_m, SMR_DIAMETER_M, rgba, timestamp_ns, metadata=meta)
+
+
+BEAM_RGBA = (0.9, 0.1, 0.1, 0.8)
+BEAM_ID = "beam"
+
+
+def beam_entity(xyz_mm: Sequence[float], timestamp_ns: int) -> dict[str, Any]:
+    """The tracker's beam: a line from the tracker's origin to the SMR it last measured (mm in,
+    metres out), one entity replaced at every reading."""
+    end = _vec3([v / 1000.0 for v in _finite(xyz_mm, 3, "beam target (mm)")], "beam target")
+    line = {"type": 0, "pose": {"position": {"x": 0.0, "y": 0.0, "z": 0.0},
+                                "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}},
+            "thickness": 0.004, "scale_invariant": False,
+            "points": [{"x": 0.0, "y": 0.0, "z": 0.0}, end], "color": _rgba(BEAM_RGBA),
+            "colors": [], "indices": []}
+    entity = sphere_entity(BEAM_ID, [0.0, 0.0, 0.0], SMR_DIAMETER_M, BEAM_RGBA, timestamp_ns,
+                           metadata={"kind": "beam"})
+    return entity | {"spheres": [], "lines": [line]}
 
 
 def entity_deletion(timestamp_ns: int, entity_id: str | None = None) -> dict[str, Any]:
