@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
-from typing import Annotated, Any, Literal, Sequence
+from typing import TYPE_CHECKING, Annotated, Any, Literal, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr, model_serializer
@@ -21,13 +21,17 @@ from solver.compliance import compliance_for
 from solver.identifiability import FixedParameter, Identifiability, analyse
 from solver.robust import RobustFit, robust_fit
 from solver.measurements import Measurements
-from solver.methods import DEFAULT_LOSS, METHODS, MODELS
+from solver.methods import AUTO, DEFAULT_LOSS, METHODS, MODELS
 from solver.metrics import Metrics, evaluate
 from solver.minimax import DistanceConstraints, minimax_sqp
 from solver.model import MAX_SMRS, RobotModel
 from solver.objectives import point_residuals, pose_residuals
 from solver.registration import locate_smrs, register
 from solver.uncertainty import covariance
+
+if TYPE_CHECKING:
+    from solver.residual import ResidualModel
+    from solver.selection import Selection
 
 
 # Number types of the reports: they are read back from calibration.yaml (``solver.calibfile``),
@@ -113,6 +117,9 @@ class CalibrationResult:
     solver: SolverReport
     holdout_poses: list[int]
     condition_number: float
+    model_name: str = "geometric"      # the combination fitted (solver.methods), auto's choice
+    residual: "ResidualModel | None" = None     # the smooth residual part (solver.residual)
+    selection: "Selection | None" = None        # --model auto's cross-validation (solver.selection)
 
 
 def spread_indices(q: np.ndarray, count: int, allowed: np.ndarray | None = None) -> np.ndarray:
@@ -197,7 +204,10 @@ def calibrate(nominal: RobotModel, data: Measurements, method: str = "minimax",
     ``loss``: ``outlier`` (least squares with readings far outside the robust spread
     down-weighted and listed; the default), ``linear`` (plain least squares, the paper's) or
     ``huber`` / ``cauchy``; minimax then runs on the readings the robust fit did not flag. ``model``: ``geometric``
-    (the kinematic parameters) or ``compliance`` (plus gravity-induced joint deflection)."""
+    (the kinematic parameters) or ``compliance`` (plus gravity-induced joint deflection), either
+    with ``+residual`` (``solver.residual``), or ``auto`` (cross-validation picks: ``solver.selection``)."""
+    if model == AUTO or "+" in model:
+        return _combined(nominal, data, method, holdout, qp, distance_tol_mm, loss, model)
     # The matrices here are small (readings x ~40); threaded BLAS only adds wake-up latency,
     # measured 10x slower QR and lstsq on two cores.
     with threadpool_limits(limits=1, user_api="blas"):
@@ -207,7 +217,16 @@ def calibrate(nominal: RobotModel, data: Measurements, method: str = "minimax",
             # compliant joints chosen from the configurations the fit sees, held-out poses excluded
             seen = data.select(~np.isin(data.pose, _held_out(data, holdout)))
             nominal = replace(nominal, compliance=compliance_for(nominal, seen.q))
-        return _calibrate(nominal, data, method, holdout, qp, distance_tol_mm, loss)
+        return replace(_calibrate(nominal, data, method, holdout, qp, distance_tol_mm, loss), model_name=model)
+
+
+def _combined(nominal: RobotModel, data: Measurements, method: str, holdout: int | Sequence[int], qp: str,
+              distance_tol_mm: float | None, loss: str, model: str) -> CalibrationResult:
+    """A physical model plus the residual, or ``auto``: the physical part is fitted by
+    ``calibrate`` above; ``solver.selection`` adds the residual and runs the cross-validation."""
+    from solver.selection import calibrate_combined
+    return calibrate_combined(nominal, data, model, method=method, holdout=_held_out(data, holdout),
+                              qp=qp, distance_tol_mm=distance_tol_mm, loss=loss)
 
 
 def _held_out(data: Measurements, holdout: int | Sequence[int]) -> np.ndarray:

@@ -1,0 +1,189 @@
+"""The smooth residual part of a model: what the physical parts leave, as a function of the joints.
+
+A Gaussian process over the joint angles (rad) predicts a 3-D translation of the tool, in the
+robot base frame, mm: the error the physical model (geometric, compliance, ...) still makes at a
+configuration. Why these choices:
+
+- A translation of the tool, the same for every SMR of a pose, not a flange twist: one SMR (the
+  UR5 data set, most cells) cannot observe a rotation, and a translation added to the flange
+  frame leaves the flange rotation, the SMR triangle and the orientation metrics as the physical
+  model has them. It is trained on each pose's mean residual over its SMRs.
+- In the robot base frame, so a calibration's residual does not depend on where the tracker
+  stood: ``predict`` rotates it into the tracker frame with the calibrated base.
+- A Gaussian process rather than kernel ridge: the same predictor, but the marginal likelihood
+  finds the kernel's hyperparameters without a search over a grid, and its predictive standard
+  deviation is the uncertainty ``predict`` reports. One anisotropic (ARD) RBF kernel, one length
+  scale per joint (a joint the error does not depend on gets a long one), shared by the three
+  axes, plus white noise (the tracker and the arm's repeatability).
+- Hyperparameters fast (``find_hyperparameters``): scikit-learn's marginal-likelihood fit
+  (analytic gradients, L-BFGS-B, no restarts) on a seeded random subset of at most
+  ``HYPER_SUBSET`` poses: O(n^3) per step, so 400 poses cost ~2 s where 1,000 took ~20 s, and
+  on the UR5 data the length scales found are the full set's within a few percent. The final
+  model conditions on every pose with them fixed (one Cholesky factorisation).
+- Prediction, its standard deviation and its Jacobian (which compensation's IK needs) are
+  computed here with numpy from the stored hyperparameters, training inputs and targets:
+  scikit-learn has no predictive gradient, and a calibration file holds everything needed to
+  predict (``solver.calibfile``'s ``residual`` block). The weights K^-1 y are not stored: they are
+  derived from the rest at load time (one factorisation), and a targets list in mm can be read.
+
+Joint angles are used as they are (not wrapped): a joint beyond +-180 deg is another input, as the
+data set a residual was trained on saw it.
+"""
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from scipy.linalg import cho_factor, cho_solve, solve_triangular
+
+from solver.kinematics import point_positions
+from solver.measurements import Measurements
+from solver.model import RobotModel
+
+KERNEL = "rbf-ard"                 # k(q, q') = s^2 exp(-1/2 sum_j ((q_j - q'_j) / l_j)^2)
+HYPER_SUBSET = 400                 # poses the hyperparameters are fitted on (see the docstring)
+HYPER_SEED = 0                     # the subset is random but reproducible
+LENGTH_BOUNDS_RAD = (1e-2, 1e2)    # 0.6 deg .. far beyond a joint's travel (irrelevant joint)
+NOISE_BOUNDS_MM2 = (1e-8, 1.0)
+AMPLITUDE_BOUNDS_MM2 = (1e-8, 1e2)
+
+
+@dataclass(frozen=True)
+class Hyperparameters:
+    """The kernel's hyperparameters: signal variance, one length scale per joint, noise variance."""
+
+    amplitude_mm2: float
+    length_scales_rad: np.ndarray      # (n,)
+    noise_mm2: float
+
+    @property
+    def count(self) -> int:
+        return int(self.length_scales_rad.size) + 2
+
+
+@dataclass(frozen=True, eq=False)
+class ResidualModel:
+    """A fitted residual: hyperparameters and the poses it conditions on (base-frame targets)."""
+
+    hyper: Hyperparameters
+    inputs_rad: np.ndarray             # (P, n) joint angles of the training poses
+    targets_mm: np.ndarray             # (P, 3) the physical model's residual there, base frame
+    kernel: str = KERNEL
+
+    @property
+    def n_joints(self) -> int:
+        return int(self.inputs_rad.shape[1])
+
+    def _k(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Kernel matrix (len(a), len(b)) without noise."""
+        h = self.hyper
+        x, y = a / h.length_scales_rad, b / h.length_scales_rad
+        d2 = (x * x).sum(1)[:, None] + (y * y).sum(1)[None, :] - 2.0 * x @ y.T
+        return h.amplitude_mm2 * np.exp(-0.5 * np.maximum(d2, 0.0))
+
+    @cached_property
+    def _factor(self) -> tuple[np.ndarray, bool]:
+        K = self._k(self.inputs_rad, self.inputs_rad)
+        K[np.diag_indices_from(K)] += self.hyper.noise_mm2
+        return cho_factor(K, lower=True)
+
+    @cached_property
+    def weights(self) -> np.ndarray:
+        """(P, 3) K^-1 y: the prediction is k(q, inputs) @ weights."""
+        return cho_solve(self._factor, self.targets_mm)
+
+    @cached_property
+    def effective_parameters(self) -> float:
+        """Degrees of freedom the residual uses, trace of its smoother K_f (K_f + s_n^2 I)^-1 =
+        P - s_n^2 tr((K_f + s_n^2 I)^-1): 0 when it predicts nothing, P when it interpolates."""
+        L = self._factor[0]
+        inv_l = solve_triangular(L, np.eye(L.shape[0]), lower=True)
+        return float(L.shape[0] - self.hyper.noise_mm2 * (inv_l * inv_l).sum())
+
+    def predict(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Mean correction (N, 3) mm, base frame, and its 1-sigma per axis (N,) mm at joints ``q``
+        (N, n) rad: the uncertainty of the correction itself, without the noise of a reading."""
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        ks = self._k(q, self.inputs_rad)
+        mean = ks @ self.weights
+        v = solve_triangular(self._factor[0], ks.T, lower=True)
+        var = self.hyper.amplitude_mm2 - (v * v).sum(axis=0)
+        return mean, np.sqrt(np.maximum(var, 0.0))
+
+    def reading_std(self, q: np.ndarray) -> np.ndarray:
+        """(N,) 1-sigma per axis of a new reading's error about the prediction: the correction's
+        uncertainty and the noise the kernel found, what held-out residuals should scatter by."""
+        return np.sqrt(self.predict(q)[1] ** 2 + self.hyper.noise_mm2)
+
+    def jacobian(self, q: np.ndarray) -> np.ndarray:
+        """d mean / d q (N, 3, n) mm/rad at ``q`` (N, n) rad, analytic: d k(q, q_i) / d q_j =
+        -k(q, q_i) (q_j - q_ij) / l_j^2."""
+        q = np.atleast_2d(np.asarray(q, dtype=float))
+        ks = self._k(q, self.inputs_rad)                                  # (N, P)
+        inv_l2 = 1.0 / self.hyper.length_scales_rad ** 2
+        kw = np.einsum("np,pc->npc", ks, self.weights)                    # (N, P, 3)
+        # sum_p kw[n,p,c] * -(q[n,j] - X[p,j]) / l_j^2
+        term = np.einsum("npc,pj->ncj", kw, self.inputs_rad) - kw.sum(axis=1)[:, :, None] * q[:, None, :]
+        return term * inv_l2[None, None, :]
+
+
+def pose_residuals(model: RobotModel, data: Measurements) -> tuple[np.ndarray, np.ndarray]:
+    """Per pose: joints (P, n) rad and the mean over its SMRs of measured - ``model`` (P, 3) mm,
+    rotated into the robot base frame (the residual's training data)."""
+    q, rows = data.joints_by_pose()
+    err = (data.xyz - point_positions(model, data.q, data.smr)) @ model.base[:3, :3]
+    total = np.zeros((q.shape[0], 3))
+    np.add.at(total, rows, err)
+    return q, total / np.bincount(rows, minlength=q.shape[0])[:, None]
+
+
+def find_hyperparameters(q: np.ndarray, residual_mm: np.ndarray, subset: int = HYPER_SUBSET,
+                         seed: int = HYPER_SEED) -> Hyperparameters:
+    """Maximum marginal likelihood hyperparameters for ``residual_mm`` (P, 3) at ``q`` (P, n), on a
+    seeded random subset of at most ``subset`` poses (see the module docstring for why)."""
+    from sklearn.gaussian_process import GaussianProcessRegressor
+    from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
+    q = np.asarray(q, dtype=float)
+    if q.shape[0] > subset:
+        rows = np.random.default_rng(seed).choice(q.shape[0], subset, replace=False)
+        q, residual_mm = q[rows], residual_mm[rows]
+    var = float(np.mean(residual_mm ** 2)) or 1e-6
+    kernel = (ConstantKernel(var / 2, AMPLITUDE_BOUNDS_MM2) * RBF(np.ones(q.shape[1]), LENGTH_BOUNDS_RAD)
+              + WhiteKernel(var / 2, NOISE_BOUNDS_MM2))
+    with warnings.catch_warnings():
+        # a hyperparameter at its bound (an irrelevant joint's length scale) is an answer here
+        warnings.simplefilter("ignore")
+        fitted = GaussianProcessRegressor(kernel, n_restarts_optimizer=0).fit(q, residual_mm).kernel_
+    return Hyperparameters(amplitude_mm2=float(fitted.k1.k1.constant_value),
+                           length_scales_rad=np.atleast_1d(np.asarray(fitted.k1.k2.length_scale, dtype=float)),
+                           noise_mm2=float(fitted.k2.noise_level))
+
+
+def fit_residual(model: RobotModel, data: Measurements,
+                 hyper: Hyperparameters | None = None) -> ResidualModel:
+    """The residual of the physical ``model`` on ``data`` (its fit readings), with ``hyper`` or
+    hyperparameters found on it."""
+    q, r = pose_residuals(model, data)
+    if hyper is None:
+        hyper = find_hyperparameters(q, r)
+    return ResidualModel(hyper=hyper, inputs_rad=q, targets_mm=r)
+
+
+def corrected_positions(model: RobotModel, residual: ResidualModel | None, q: np.ndarray,
+                        smr: np.ndarray) -> np.ndarray:
+    """Point positions (N, 3) mm, tracker frame: the physical model plus the residual's mean."""
+    out = point_positions(model, q, smr)
+    if residual is None:
+        return out
+    return out + residual.predict(q)[0] @ model.base[:3, :3].T
+
+
+def corrected_readings(model: RobotModel, residual: ResidualModel, data: Measurements) -> Measurements:
+    """``data`` with the residual's correction taken off the measured positions: every position
+    error of ``model`` on the result is that of model + residual on ``data`` (the correction is
+    one translation per pose, so the SMR triangle and orientation errors are unchanged), which
+    lets ``solver.metrics.evaluate`` score the whole model."""
+    shift = residual.predict(data.q)[0] @ model.base[:3, :3].T
+    return Measurements(data.pose, data.smr, data.q, data.xyz - shift)

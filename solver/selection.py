@@ -1,0 +1,204 @@
+"""``--model auto``: k-fold cross-validation on the calibration poses picks the model combination.
+
+Folds are by pose (every SMR reading of a pose falls in one fold: readings of one pose share its
+configuration and would tell a validation fold what its own pose looks like), drawn from the
+calibration poses only: the held-out poses are taken out before anything here sees the data,
+so they judge the chosen model and never the choice.
+
+Each fold fits every physical part once on the other folds (``solver.calibrate``, the method and
+loss asked for); a ``+residual`` candidate adds the residual to that fit, so a residual candidate
+and its physical base are scored on the same fits. The residual's hyperparameters are found once
+per physical part, on the whole calibration set, and reused by every fold: finding them is the
+one expensive step (``solver.residual``), the marginal likelihood that sets them is not the
+cross-validation score, and the held-out poses are not in it.
+
+The choice rule, the one-standard-error rule (Hastie, Tibshirani & Friedman, ESL 7.10): the first
+candidate, in the candidate list's order (simplest first), whose mean CV RMSE is within one
+standard error of the best mean. A more complex model must beat a simpler one by more than the
+folds' own scatter: when geometry is the truth, the residual has nothing to find and its CV RMSE
+differs from geometric's by noise, so geometric stays; a real smooth error shows as a difference
+many standard errors wide.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, replace
+from typing import Callable, Sequence
+
+import numpy as np
+
+from solver.calibrate import CalibrationResult, calibrate
+from solver.measurements import Measurements
+from solver.methods import AUTO, AUTO_CANDIDATES, DEFAULT_LOSS, RESIDUAL, split_model
+from solver.metrics import evaluate
+from solver.residual import Hyperparameters, ResidualModel, corrected_positions, corrected_readings, fit_residual, find_hyperparameters, pose_residuals
+
+FOLDS = 5
+FOLD_SEED = 0
+RULE = "one-standard-error"
+
+
+@dataclass(frozen=True)
+class CandidateScore:
+    """One candidate's cross-validation: RMSE per fold over its validation readings (mm)."""
+
+    model: str
+    fold_rmse_mm: np.ndarray           # (k,)
+    n_parameters: int                  # identified physical parameters + residual hyperparameters
+    effective_parameters: float        # identified + the residual's degrees of freedom (full set)
+    time_s: float                      # fitting time over the folds
+
+    @property
+    def mean_mm(self) -> float:
+        return float(self.fold_rmse_mm.mean())
+
+    @property
+    def std_mm(self) -> float:
+        """The spread of the fold RMSEs (sample standard deviation)."""
+        return float(self.fold_rmse_mm.std(ddof=1)) if self.fold_rmse_mm.size > 1 else 0.0
+
+    @property
+    def se_mm(self) -> float:
+        """Standard error of the mean CV RMSE."""
+        return self.std_mm / float(np.sqrt(self.fold_rmse_mm.size))
+
+
+@dataclass(frozen=True)
+class Selection:
+    """What ``auto`` compared and why it chose: the candidates in order, simplest first."""
+
+    folds: int
+    n_poses: int                       # calibration poses split into the folds
+    candidates: tuple[CandidateScore, ...]
+    chosen: str
+    reason: str
+    rule: str = RULE
+    time_s: float = 0.0
+
+    def score(self, model: str) -> CandidateScore:
+        return next(c for c in self.candidates if c.model == model)
+
+
+def fold_pose_ids(pose_ids: np.ndarray, folds: int, seed: int = FOLD_SEED) -> list[np.ndarray]:
+    """``pose_ids`` shuffled (seeded) and dealt into ``folds`` nearly equal folds."""
+    if not 2 <= folds <= len(pose_ids):
+        raise ValueError(f"cannot split {len(pose_ids)} poses into {folds} folds")
+    shuffled = np.random.default_rng(seed).permutation(np.asarray(pose_ids))
+    return [np.sort(f) for f in np.array_split(shuffled, folds)]
+
+
+def choose(candidates: Sequence[CandidateScore]) -> tuple[str, str]:
+    """The one-standard-error rule (module docstring): the chosen model and why, in words."""
+    best = min(candidates, key=lambda c: c.mean_mm)
+    limit = best.mean_mm + best.se_mm
+    chosen = next(c for c in candidates if c.mean_mm <= limit)
+    if chosen is best:
+        simpler = [c.model for c in candidates[:list(candidates).index(best)]]
+        why = (f"{best.model} has the smallest CV RMSE ({best.mean_mm:.4f} mm)"
+               + (f"; every simpler candidate ({', '.join(simpler)}) is more than one standard error "
+                  f"({best.se_mm:.4f} mm) above it" if simpler else ", and it is the simplest candidate"))
+    else:
+        why = (f"{chosen.model}'s CV RMSE ({chosen.mean_mm:.4f} mm) is within one standard error "
+               f"({best.se_mm:.4f} mm) of the smallest ({best.model}, {best.mean_mm:.4f} mm), and it is "
+               f"simpler: the better score is within the folds' scatter")
+    return chosen.model, why
+
+
+def steps(model: str, folds: int = FOLDS) -> int:
+    """How many fits ``calibrate_combined`` makes for ``model`` (for a progress bar)."""
+    physical = {split_model(m)[0] for m in (AUTO_CANDIDATES if model == AUTO else (model,))}
+    return len(physical) * ((folds if model == AUTO else 0) + 1)
+
+
+def _trusted(result: CalibrationResult, fit: Measurements) -> Measurements:
+    """``fit`` without the readings (or poses) the robust loss down-weighted: a mis-lock must not
+    teach the residual a bump."""
+    robust = result.solver.robust
+    if robust is None or not robust.downweighted:
+        return fit
+    keep = np.ones(len(fit), dtype=bool)
+    for d in robust.downweighted:
+        keep &= ~((fit.pose == d.pose) & ((fit.smr == d.smr - 1) if d.smr is not None else True))
+    return fit.select(keep)
+
+
+def with_residual(physical: CalibrationResult, data: Measurements, held: np.ndarray,
+                  hyper: Hyperparameters | None = None) -> CalibrationResult:
+    """``physical`` plus a residual fitted on its calibration readings; the metrics are those of the
+    whole model (calibrated: the fit readings, validation: the held-out poses)."""
+    fit = data.select(~np.isin(data.pose, held))
+    start = time.perf_counter()
+    residual = fit_residual(physical.model, _trusted(physical, fit), hyper)
+    model = physical.model
+    metrics = dict(physical.metrics)
+    metrics["calibrated"] = evaluate(model, corrected_readings(model, residual, fit))
+    if held.size:
+        metrics["validation"] = evaluate(model, corrected_readings(model, residual, data.of_poses(held)))
+    solver = physical.solver.model_copy(update={"time_s": physical.solver.time_s + time.perf_counter() - start})
+    return replace(physical, residual=residual, metrics=metrics, solver=solver,
+                   model_name=f"{physical.model_name}+{RESIDUAL}")
+
+
+def _rmse(model: CalibrationResult, residual: ResidualModel | None, data: Measurements) -> float:
+    err = corrected_positions(model.model, residual, data.q, data.smr) - data.xyz
+    return float(np.sqrt(np.mean((err ** 2).sum(axis=1))))
+
+
+def calibrate_combined(nominal, data: Measurements, model: str, *, method: str = "minimax",
+                       holdout: np.ndarray | None = None, qp: str = "osqp",
+                       distance_tol_mm: float | None = None, loss: str = DEFAULT_LOSS,
+                       folds: int = FOLDS, candidates: Sequence[str] = AUTO_CANDIDATES,
+                       on_step: Callable[[str], None] | None = None) -> CalibrationResult:
+    """``model`` = ``<physical>+residual``, or ``auto``: cross-validate ``candidates`` on the
+    calibration poses (``data`` less the ``holdout`` pose ids) and return the chosen one, fitted
+    on all of them, with the ``Selection``. ``on_step`` is told each fit as it starts."""
+    held = np.asarray([] if holdout is None else holdout, dtype=int)
+    names = tuple(candidates) if model == AUTO else (model,)
+    parts = {name: split_model(name) for name in names}
+    physicals = list(dict.fromkeys(p for p, _ in parts.values()))
+    step = on_step or (lambda _: None)
+    started = time.perf_counter()
+    full: dict[str, CalibrationResult] = {}
+    hyper: dict[str, Hyperparameters] = {}
+    for p in physicals:
+        step(f"{p}: fit on the calibration poses")
+        full[p] = calibrate(nominal, data, method, holdout=held, qp=qp, distance_tol_mm=distance_tol_mm,
+                            loss=loss, model=p)
+        if any(r and q == p for q, r in parts.values()):
+            fit = data.select(~np.isin(data.pose, held))
+            hyper[p] = find_hyperparameters(*pose_residuals(full[p].model, _trusted(full[p], fit)))
+    if model != AUTO:
+        physical, _ = parts[model]
+        return with_residual(full[physical], data, held, hyper[physical])
+    fit = data.select(~np.isin(data.pose, held))
+    fold_ids = fold_pose_ids(fit.pose_ids(), folds)
+    rmse = {name: np.empty(folds) for name in names}
+    spent = dict.fromkeys(names, 0.0)
+    for f, ids in enumerate(fold_ids):
+        inside = np.isin(fit.pose, ids)
+        train, test = fit.select(~inside), fit.select(inside)
+        for p in physicals:
+            step(f"{p}: fold {f + 1} of {folds}")
+            t0 = time.perf_counter()
+            r = calibrate(nominal, train, method, holdout=0, qp=qp, distance_tol_mm=distance_tol_mm,
+                          loss=loss, model=p)
+            t_phys = time.perf_counter() - t0
+            for name, (q, with_res) in parts.items():
+                if q != p:
+                    continue
+                t1 = time.perf_counter()
+                residual = fit_residual(r.model, _trusted(r, train), hyper[p]) if with_res else None
+                rmse[name][f] = _rmse(r, residual, test)
+                spent[name] += t_phys + time.perf_counter() - t1
+    finals = {name: (with_residual(full[p], data, held, hyper[p]) if r else full[p])
+              for name, (p, r) in parts.items()}
+    scores = tuple(CandidateScore(
+        model=name, fold_rmse_mm=rmse[name],
+        n_parameters=len(finals[name].identified) + (hyper[parts[name][0]].count if parts[name][1] else 0),
+        effective_parameters=len(finals[name].identified) + (finals[name].residual.effective_parameters  # type: ignore[union-attr]
+                                                             if parts[name][1] else 0.0),
+        time_s=spent[name]) for name in names)
+    chosen, reason = choose(scores)
+    selection = Selection(folds=folds, n_poses=len(fit.pose_ids()), candidates=scores, chosen=chosen,
+                          reason=reason, time_s=time.perf_counter() - started)
+    return replace(finals[chosen], model_name=chosen, selection=selection)
