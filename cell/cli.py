@@ -21,7 +21,7 @@ from rich.table import Table
 
 from cell.record.messages import COMMANDS as CTL_ACTIONS
 from solver.errors import InputError
-from solver.methods import LOSSES, METHODS, MODELS, QP_SOLVER_NAMES
+from solver.methods import LOSSES, METHODS, MODEL_CHOICES, QP_SOLVER_NAMES
 
 if TYPE_CHECKING:
     from solver.calibrate import CalibrationResult
@@ -53,8 +53,10 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--method", choices=METHODS, default="minimax")
     s.add_argument("--qp", choices=sorted(QP_SOLVER_NAMES), default="osqp",
                    help="QP solver of the minimax SQP (default osqp)")
-    s.add_argument("--model", choices=MODELS, default="geometric",
-                   help="geometric (kinematic parameters) or compliance (plus gravity joint deflection)")
+    s.add_argument("--model", choices=MODEL_CHOICES, default="geometric",
+                   help="geometric (kinematic parameters), compliance (plus gravity joint deflection), "
+                        "either +residual (a smooth correction over the joints), or auto "
+                        "(k-fold cross-validation on the calibration poses picks)")
     s.add_argument("--loss", choices=LOSSES, default="outlier",
                    help="outlier (default: least squares, far-off readings down-weighted and listed), linear (plain least squares: turns that off), huber, cauchy")
     s.add_argument("--out", type=Path, help="calibration.yaml to write (default: next to the data)")
@@ -169,7 +171,8 @@ def _solve_options(p: argparse.ArgumentParser) -> None:
     """The solver's choices a campaign stores (no default here: a new campaign takes the
     solver's, a resumed one its own)."""
     p.add_argument("--method", choices=METHODS, help="calibration method at the end (default minimax)")
-    p.add_argument("--model", choices=MODELS, help="geometric (default) or compliance")
+    p.add_argument("--model", choices=MODEL_CHOICES, help="geometric (default), compliance, either "
+                                                          "+residual, or auto (cross-validation picks)")
     p.add_argument("--loss", choices=LOSSES, help="linear (default), huber or cauchy")
 
 
@@ -242,6 +245,22 @@ def _summary(result: CalibrationResult, out: Path, console: Console) -> None:
     if minimax is not None:
         console.print(f"minimax: active SMRs {minimax.active_set}, KKT residual {minimax.kkt_residual:.2e} "
                       f"({minimax.sqp_iterations} SQP iterations, {minimax.qp_solver})", soft_wrap=True)
+    if result.selection is not None:
+        sel = result.selection
+        cv = Table(title=f"--model auto: {sel.folds}-fold cross-validation on {sel.n_poses} calibration poses")
+        for col in ("model", "CV RMSE mm", "spread mm", "params", "effective", "time s"):
+            cv.add_column(col, justify="left" if col == "model" else "right")
+        for c in sel.candidates:
+            cv.add_row(("* " if c.model == sel.chosen else "") + c.model, f"{c.mean_mm:.4f}", f"{c.std_mm:.4f}",
+                       str(c.n_parameters), f"{c.effective_parameters:.1f}", f"{c.time_s:.2f}")
+        console.print(cv)
+        console.print(f"chose {sel.chosen} ({sel.rule} rule): {sel.reason}", soft_wrap=True)
+    if result.residual is not None:
+        h = result.residual.hyper
+        console.print(f"residual: {result.residual.inputs_rad.shape[0]} training poses, "
+                      f"{result.residual.effective_parameters:.1f} effective parameters, "
+                      f"noise {h.noise_mm2 ** 0.5 * 1e3:.1f} um, amplitude {h.amplitude_mm2 ** 0.5 * 1e3:.1f} um",
+                      soft_wrap=True)
     console.print(f"{len(result.identified)} parameters identified, {len(result.fixed)} held "
                   f"(cond {result.condition_number:.3g}); solver {result.solver.time_s * 1e3:.0f} ms, "
                   f"{result.solver.iterations} iterations, converged={result.solver.converged}")
@@ -252,7 +271,18 @@ def cmd_solve(args: argparse.Namespace, console: Console) -> int:
     from solver.calibrate import calibrate
     from solver.result import write_result
     robot, data, out_dir, holdout = _load_data(args)
-    result = calibrate(robot, data, args.method, holdout=holdout, qp=args.qp, loss=args.loss, model=args.model)
+    if args.model == "auto" or "+" in args.model:
+        from rich.progress import Progress
+        from solver.selection import steps
+        with Progress(console=console, transient=True) as progress:
+            task = progress.add_task(f"model {args.model}", total=steps(args.model))
+            def on_step(what: str) -> None:
+                progress.update(task, description=what)
+                progress.advance(task)
+            result = calibrate(robot, data, args.method, holdout=holdout, qp=args.qp, loss=args.loss,
+                               model=args.model, on_step=on_step)
+    else:
+        result = calibrate(robot, data, args.method, holdout=holdout, qp=args.qp, loss=args.loss, model=args.model)
     out = args.out or out_dir / "calibration.yaml"
     write_result(result, out)
     if args.urdf:
@@ -299,12 +329,14 @@ def cmd_report(args: argparse.Namespace, console: Console) -> int:
 
 def cmd_predict(args: argparse.Namespace, console: Console) -> int:
     from solver.fileio import write_text_atomic
-    from solver.kinematics import point_positions
     from solver.measurements import measurements_csv, read_measurements
-    from solver.result import load_calibrated_model
-    model = load_calibrated_model(args.calibration)
+    from solver.calibfile import load_forward_model
+    from solver.residual import corrected_positions
+    model, residual = load_forward_model(args.calibration)
     data = read_measurements(args.measurements, model)
-    text = measurements_csv(data, xyz=point_positions(model, data.q, data.smr))
+    # with a residual part, its 1-sigma per axis (mm) is a column: how sure the correction is
+    extra = None if residual is None else {"sigma_mm": residual.predict(data.q)[1]}
+    text = measurements_csv(data, xyz=corrected_positions(model, residual, data.q, data.smr), extra=extra)
     if args.out:
         write_text_atomic(args.out, text)
         console.print(f"wrote {args.out}", soft_wrap=True)

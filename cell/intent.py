@@ -28,7 +28,7 @@ from annotated_types import Ge, Le
 from pydantic import ValidationError
 
 from solver.errors import InputError
-from solver.methods import LOSSES, METHODS, MODELS
+from solver.methods import LOSSES, METHODS, MODEL_CHOICES
 from solver.schema import Flag, Int, NonNegative, StrictModel, Text
 
 if TYPE_CHECKING:
@@ -44,7 +44,7 @@ Dwell = Annotated[NonNegative, Le(MAX_DWELL_S)]
 TimeScale = Annotated[NonNegative, Le(MAX_TIME_SCALE)]
 Seed = Annotated[Int, Ge(0)]
 Method = Literal[METHODS]       # type: ignore[valid-type]
-Model = Literal[MODELS]         # type: ignore[valid-type]
+Model = Literal[MODEL_CHOICES]  # type: ignore[valid-type]
 Loss = Literal[LOSSES]          # type: ignore[valid-type]
 
 # how each field is spelled on the command line, for messages a person can act on

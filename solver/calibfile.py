@@ -11,6 +11,13 @@ totals, the condition number and ``lm_iterations``, and, written flat into the s
 always were, the robust loss's keys (``loss``, ``downweighted``, ...) and the minimax method's
 (``active_set``, ``kkt_residual``, ...); read back they are the typed ``RobustReport`` and
 ``MinimaxReport``. Keys this version does not know are ignored, so a newer file still reads.
+
+``model`` names the combination fitted (``geometric``, ``compliance+residual``, ...; a file
+without it is geometric or compliance, as its robot says). A model with the residual part carries
+the ``residual:`` block, everything needed to predict with it (``solver.residual``): the kernel,
+its hyperparameters (length scales in degrees, as joints are in files), the training poses'
+joints (deg) and the physical model's residual there (mm, robot base frame). ``--model auto``
+adds the ``selection:`` block: the cross-validation table and why the chosen model won.
 """
 from __future__ import annotations
 
@@ -22,12 +29,17 @@ from pydantic import (BaseModel, ConfigDict, Field, PrivateAttr, StrictFloat, St
                       ValidationError, field_validator, model_serializer, model_validator)
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
+import numpy as np
+
 from solver.calibrate import METHODS, MinimaxReport, NonNegative, RobustReport, SolverReport
 from solver.errors import InputError
 from solver.fileio import plain, write_text_atomic
 from solver.metrics import Metrics
 from solver.model import RobotModel
+from solver.residual import KERNEL, Hyperparameters, ResidualModel
 from solver.robotfile import robot_from_yaml, robot_to_dict
+from solver.schema import Finite, Positive
+from solver.selection import CandidateScore, Selection
 from solver.yamlio import LocatedYaml, load_located
 
 FORMAT: Final = "kincell.calibration/1"
@@ -80,14 +92,103 @@ class SolverBlock(SolverReport):
         return cls.model_construct(**dict(report), condition_number=condition_number)
 
 
+class ResidualBlock(BaseModel):
+    """The ``residual:`` block: a ``solver.residual.ResidualModel`` in file units (deg, mm)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    kernel: Literal["rbf-ard"] = KERNEL
+    frame: Literal["base"] = "base"                 # targets are in the robot base frame
+    amplitude_mm2: Positive
+    noise_mm2: Positive
+    length_scales_deg: Annotated[list[Positive], Field(min_length=1)]
+    effective_parameters: NonNegative | None = None   # informative: the smoother's trace
+    inputs_deg: Annotated[list[list[Finite]], Field(min_length=1)]   # per training pose: q1..qN
+    targets_mm: list[Annotated[list[Finite], Field(min_length=3, max_length=3)]]
+
+    @model_validator(mode="after")
+    def _shapes(self) -> "ResidualBlock":
+        n = len(self.length_scales_deg)
+        for i, row in enumerate(self.inputs_deg):
+            if len(row) != n:
+                raise PydanticCustomError("residual", "training pose {i} has {got} joints, the kernel {n} length scales",
+                                          {"i": i + 1, "got": len(row), "n": n})
+        if len(self.targets_mm) != len(self.inputs_deg):
+            raise PydanticCustomError("residual", "{t} targets for {p} training poses",
+                                      {"t": len(self.targets_mm), "p": len(self.inputs_deg)})
+        return self
+
+    @classmethod
+    def of(cls, residual: ResidualModel) -> "ResidualBlock":
+        h = residual.hyper
+        return cls.model_construct(
+            kernel=residual.kernel, frame="base", amplitude_mm2=float(h.amplitude_mm2), noise_mm2=float(h.noise_mm2),
+            length_scales_deg=[float(v) for v in np.degrees(h.length_scales_rad)],
+            effective_parameters=round(float(residual.effective_parameters), 3),
+            inputs_deg=[[float(v) for v in row] for row in np.degrees(residual.inputs_rad)],
+            targets_mm=[[float(v) for v in row] for row in residual.targets_mm])
+
+    def to_model(self) -> ResidualModel:
+        return ResidualModel(
+            hyper=Hyperparameters(amplitude_mm2=self.amplitude_mm2, noise_mm2=self.noise_mm2,
+                                  length_scales_rad=np.radians(np.asarray(self.length_scales_deg, dtype=float))),
+            inputs_rad=np.radians(np.asarray(self.inputs_deg, dtype=float)),
+            targets_mm=np.asarray(self.targets_mm, dtype=float), kernel=self.kernel)
+
+
+class CandidateBlock(BaseModel):
+    """One row of the cross-validation table."""
+
+    model_config = ConfigDict(frozen=True, extra="ignore")
+
+    model: StrictStr
+    cv_rmse_mm: NonNegative                         # mean over the folds
+    cv_std_mm: NonNegative                          # spread of the fold RMSEs
+    fold_rmse_mm: list[NonNegative]
+    parameters: StrictInt
+    effective_parameters: Annotated[StrictFloat, Field(ge=0)]
+    time_s: NonNegative
+
+    @classmethod
+    def of(cls, c: CandidateScore) -> "CandidateBlock":
+        return cls.model_construct(model=c.model, cv_rmse_mm=c.mean_mm, cv_std_mm=c.std_mm,
+                                   fold_rmse_mm=[float(v) for v in c.fold_rmse_mm], parameters=int(c.n_parameters),
+                                   effective_parameters=round(float(c.effective_parameters), 3), time_s=float(c.time_s))
+
+    @property
+    def cv_se_mm(self) -> float:
+        return self.cv_std_mm / float(np.sqrt(len(self.fold_rmse_mm) or 1))
+
+
+class SelectionBlock(BaseModel):
+    """The ``selection:`` block of ``--model auto`` (``solver.selection.Selection``)."""
+
+    model_config = ConfigDict(frozen=True, extra="ignore")
+
+    rule: StrictStr
+    folds: StrictInt
+    poses: StrictInt                                # calibration poses the folds split
+    chosen: StrictStr
+    reason: StrictStr
+    time_s: NonNegative
+    candidates: Annotated[list[CandidateBlock], Field(min_length=1)]
+
+    @classmethod
+    def of(cls, s: Selection) -> "SelectionBlock":
+        return cls.model_construct(rule=s.rule, folds=int(s.folds), poses=int(s.n_poses), chosen=s.chosen,
+                                   reason=s.reason, time_s=float(s.time_s),
+                                   candidates=[CandidateBlock.of(c) for c in s.candidates])
+
+
 class CalibrationFile(BaseModel):
     """calibration.yaml, as written and as read back. ``model`` is the ``robot`` block parsed (the
     calibrated arm, base filled in); ``path`` is where it was read from."""
 
-    model_config = ConfigDict(frozen=True, extra="ignore")
+    model_config = ConfigDict(frozen=True, extra="ignore", populate_by_name=True)
 
     format: Literal["kincell.calibration/1"] = FORMAT
     method: StrictStr
+    combination: StrictStr | None = Field(default=None, alias="model")   # see the module docstring
     robot: dict[str, Any]                          # robot-file schema (solver.robotfile)
     identified: list[StrictStr]                    # in parameter order; the rest held at nominal
     fixed: dict[StrictStr, StrictStr] = {}         # held parameter -> why
@@ -95,6 +196,8 @@ class CalibrationFile(BaseModel):
     metrics: dict[StrictStr, Metrics]              # nominal, calibrated, validation (if held out)
     solver: SolverBlock
     holdout_poses: list[StrictInt] = []
+    residual: ResidualBlock | None = None
+    selection: SelectionBlock | None = None
     _model: RobotModel = PrivateAttr()
     _path: Path | None = PrivateAttr(default=None)
 
@@ -105,6 +208,18 @@ class CalibrationFile(BaseModel):
     @property
     def path(self) -> Path | None:
         return self._path
+
+    def residual_model(self) -> ResidualModel | None:
+        """The residual part, ready to predict with (None for a physical model only)."""
+        return None if self.residual is None else self.residual.to_model()
+
+    @model_validator(mode="after")
+    def _residual_named(self) -> "CalibrationFile":
+        named = self.combination is not None and "residual" in self.combination.split("+")
+        if named != (self.residual is not None):
+            raise PydanticCustomError("residual", "model {model} but {has} residual block",
+                                      {"model": repr(self.combination), "has": "a" if self.residual else "no"})
+        return self
 
     @field_validator("method")
     @classmethod
@@ -124,18 +239,26 @@ class CalibrationFile(BaseModel):
     @classmethod
     def of(cls, model: RobotModel, *, method: str, identified: list[str], fixed: dict[str, str],
            std: dict[str, float], metrics: dict[str, Metrics], solver: SolverBlock,
-           holdout_poses: list[int]) -> "CalibrationFile":
+           holdout_poses: list[int], combination: str | None = None, residual: ResidualModel | None = None,
+           selection: Selection | None = None) -> "CalibrationFile":
         """A file for a calibration the solver just made. Its parts are typed already and are not
         validated again: they may hold numpy scalars, which writing turns into plain numbers."""
         out = cls.model_construct(format=FORMAT, method=method, robot=robot_to_dict(model, include_base=True),
                                   identified=list(identified), fixed=dict(fixed), std=dict(std),
-                                  metrics=dict(metrics), solver=solver, holdout_poses=list(holdout_poses))
+                                  metrics=dict(metrics), solver=solver, holdout_poses=list(holdout_poses),
+                                  combination=combination,
+                                  residual=None if residual is None else ResidualBlock.of(residual),
+                                  selection=None if selection is None else SelectionBlock.of(selection))
         out._model = model
         return out
 
     def to_dict(self) -> dict[str, Any]:
         """The file's content as plain Python (what yaml.safe_dump writes)."""
-        return plain(self.model_dump(by_alias=True, warnings=False))
+        out = plain(self.model_dump(by_alias=True, warnings=False))
+        for key in ("model", "residual", "selection"):      # absent, not null, when not fitted
+            if out.get(key) is None:
+                out.pop(key, None)
+        return out
 
 
 def write_calibration(calibration: CalibrationFile, path: str | Path) -> None:
@@ -149,6 +272,19 @@ def write_calibration(calibration: CalibrationFile, path: str | Path) -> None:
 def load_calibrated_model(path: str | Path) -> RobotModel:
     """The calibrated robot model of a calibration.yaml; only ``format`` and ``robot`` are needed."""
     return _open(path)[1]
+
+
+def load_forward_model(path: str | Path) -> tuple[RobotModel, ResidualModel | None]:
+    """What ``cell predict`` and ``cell compensate`` evaluate: the calibrated robot and, when the
+    file has one, its residual part (``format``, ``robot`` and ``residual`` are read)."""
+    doc, model = _open(path)
+    if doc.data.get("residual") is None:
+        return model, None
+    block = doc.sub("residual").validate(ResidualBlock)
+    if len(block.length_scales_deg) != model.n_joints:
+        raise doc.error(f"{len(block.length_scales_deg)} length scales but the robot has {model.n_joints} joints",
+                        "residual", "length_scales_deg")
+    return model, block.to_model()
 
 
 def load_calibration(path: str | Path) -> CalibrationFile:
@@ -193,3 +329,6 @@ def _check_parameters(doc: LocatedYaml, calibration: CalibrationFile, model: Rob
     for name in calibration.std:
         if name not in identified:
             raise doc.error(f"{name} is not an identified parameter", "std", name)
+    if calibration.residual is not None and len(calibration.residual.length_scales_deg) != model.n_joints:
+        raise doc.error(f"{len(calibration.residual.length_scales_deg)} length scales but the robot has "
+                        f"{model.n_joints} joints", "residual", "length_scales_deg")

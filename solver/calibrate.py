@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Annotated, Any, Literal, Sequence
+from typing import TYPE_CHECKING, Annotated, Any, Callable, Literal, Sequence
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr, model_serializer
@@ -198,16 +198,17 @@ def _std(jacobian: np.ndarray, residuals: np.ndarray, free: np.ndarray, names: l
 def calibrate(nominal: RobotModel, data: Measurements, method: str = "minimax",
               holdout: int | Sequence[int] = 0, qp: str = "osqp",
               distance_tol_mm: float | None = None, loss: str = DEFAULT_LOSS,
-              model: str = "geometric") -> CalibrationResult:
+              model: str = "geometric", on_step: Callable[[str], None] | None = None) -> CalibrationResult:
     """Calibrate ``nominal`` on ``data`` with ``method``. ``holdout``: a number of poses to keep
     out of the fit for validation (chosen spread over the data), or the pose ids to keep out.
     ``loss``: ``outlier`` (least squares with readings far outside the robust spread
     down-weighted and listed; the default), ``linear`` (plain least squares, the paper's) or
     ``huber`` / ``cauchy``; minimax then runs on the readings the robust fit did not flag. ``model``: ``geometric``
     (the kinematic parameters) or ``compliance`` (plus gravity-induced joint deflection), either
-    with ``+residual`` (``solver.residual``), or ``auto`` (cross-validation picks: ``solver.selection``)."""
+    with ``+residual`` (``solver.residual``), or ``auto`` (cross-validation picks: ``solver.selection``,
+    which tells ``on_step`` each fit it starts)."""
     if model == AUTO or "+" in model:
-        return _combined(nominal, data, method, holdout, qp, distance_tol_mm, loss, model)
+        return _combined(nominal, data, method, holdout, qp, distance_tol_mm, loss, model, on_step)
     # The matrices here are small (readings x ~40); threaded BLAS only adds wake-up latency,
     # measured 10x slower QR and lstsq on two cores.
     with threadpool_limits(limits=1, user_api="blas"):
@@ -221,12 +222,13 @@ def calibrate(nominal: RobotModel, data: Measurements, method: str = "minimax",
 
 
 def _combined(nominal: RobotModel, data: Measurements, method: str, holdout: int | Sequence[int], qp: str,
-              distance_tol_mm: float | None, loss: str, model: str) -> CalibrationResult:
+              distance_tol_mm: float | None, loss: str, model: str,
+              on_step: Callable[[str], None] | None) -> CalibrationResult:
     """A physical model plus the residual, or ``auto``: the physical part is fitted by
     ``calibrate`` above; ``solver.selection`` adds the residual and runs the cross-validation."""
     from solver.selection import calibrate_combined
     return calibrate_combined(nominal, data, model, method=method, holdout=_held_out(data, holdout),
-                              qp=qp, distance_tol_mm=distance_tol_mm, loss=loss)
+                              qp=qp, distance_tol_mm=distance_tol_mm, loss=loss, on_step=on_step)
 
 
 def _held_out(data: Measurements, holdout: int | Sequence[int]) -> np.ndarray:

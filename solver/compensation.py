@@ -10,6 +10,9 @@ Both models are used in their robot base frame (``base`` identity): the tracker 
 existed while calibrating. The solve is damped Gauss-Newton (Levenberg-Marquardt per row) on the
 analytic joint Jacobian from ``chain_frames``, vectorised over all targets; it converges
 quadratically from the nominal solution (the models differ by a few mm) to ~1e-9 mm.
+With a residual part (``solver.residual``) the forward model the IK inverts is the physical
+model plus the residual's translation of the flange, FK_cal(q) + r(q), with its analytic
+Jacobian: the corrected joints then reach the target on the whole calibrated model.
 A solution outside the joint limits is first tried one turn away (the same pose on a joint with
 more than 360 deg of travel); if it is still outside, the row is reported, never clipped.
 """
@@ -27,9 +30,10 @@ from scipy.spatial.transform import Rotation
 from solver.errors import InputError
 from solver.fileio import csv_rows, parse_real, write_text_atomic
 from solver.kinematics import CHAINS, chain_frames
+from solver.calibfile import load_forward_model
 from solver.model import RobotModel
+from solver.residual import ResidualModel
 from solver.robotfile import load_robot
-from solver.result import load_calibrated_model
 
 ROTATION_WEIGHT_MM = 1000.0   # 1 mrad of flange rotation weighs as 1 mm (the solver's scaling)
 TOL_MM = 1e-9                 # convergence: flange position
@@ -86,6 +90,19 @@ def flange_frames(model: RobotModel, q: np.ndarray) -> tuple[np.ndarray, np.ndar
     return f.flange_R, f.flange_t, jac
 
 
+def forward_frames(model: RobotModel, q: np.ndarray,
+                   residual: ResidualModel | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``flange_frames`` of the whole calibrated model: with ``residual``, its mean translation
+    (base frame; ``model`` in its base frame) added to the flange position and its Jacobian to
+    the position rows."""
+    R, t, J = flange_frames(model, q)
+    if residual is None:
+        return R, t, J
+    J = J.copy()
+    J[:, :3, :] += residual.jacobian(q)
+    return R, t + residual.mean(q), J
+
+
 def singularity_margin(model: RobotModel, q: np.ndarray) -> np.ndarray:
     """(N,) smallest singular value of the weighted flange Jacobian, mm per rad (1 mrad of
     flange rotation counted as 1 mm): how far the least effective joint motion moves the flange.
@@ -103,8 +120,9 @@ def _pose_error(R: np.ndarray, t: np.ndarray, R_goal: np.ndarray, t_goal: np.nda
 
 
 def solve_ik(model: RobotModel, target: np.ndarray, q0: np.ndarray,
-             max_iterations: int = MAX_ITERATIONS) -> IKSolution:
-    """q (N, n) rad with FK(q) = ``target`` (N, 4, 4), started from ``q0`` (N, n) rad.
+             max_iterations: int = MAX_ITERATIONS, residual: ResidualModel | None = None) -> IKSolution:
+    """q (N, n) rad with FK(q) = ``target`` (N, 4, 4), started from ``q0`` (N, n) rad; FK is
+    ``model`` plus ``residual`` when given (``forward_frames``).
 
     Levenberg-Marquardt per row: the step solves (J^T W J + mu D) dq = -J^T W e with D the diagonal
     of J^T W J, mu shrinking on success and growing on failure; near a singularity the damping
@@ -116,7 +134,7 @@ def solve_ik(model: RobotModel, target: np.ndarray, q0: np.ndarray,
     w = np.array([1.0, 1.0, 1.0, ROTATION_WEIGHT_MM, ROTATION_WEIGHT_MM, ROTATION_WEIGHT_MM])
     n_rows, n = q.shape
     mu = np.full(n_rows, 1e-9)
-    R, t, J = flange_frames(model, q)
+    R, t, J = forward_frames(model, q, residual)
     e = _pose_error(R, t, R_goal, t_goal)
     cost = ((w * e) ** 2).sum(axis=1)
     iterations = 0
@@ -133,7 +151,7 @@ def solve_ik(model: RobotModel, target: np.ndarray, q0: np.ndarray,
         step = -np.linalg.solve(A, g[..., None])[..., 0]
         step[done] = 0.0
         q_try = q + step
-        R_try, t_try, J_try = flange_frames(model, q_try)
+        R_try, t_try, J_try = forward_frames(model, q_try, residual)
         e_try = _pose_error(R_try, t_try, R_goal, t_goal)
         cost_try = ((w * e_try) ** 2).sum(axis=1)
         better = (cost_try < cost) & ~done
@@ -163,17 +181,19 @@ def _wrap_into_limits(model: RobotModel, q: np.ndarray) -> np.ndarray:
     return np.where(ok, moved, q)
 
 
-def compensate_joints(nominal: RobotModel, calibrated: RobotModel, q: np.ndarray) -> IKSolution:
-    """Corrected joints for nominal targets ``q`` (N, n) rad: the calibrated robot at the result
-    puts its flange where the nominal model says ``q`` puts it (base frame)."""
+def compensate_joints(nominal: RobotModel, calibrated: RobotModel, q: np.ndarray,
+                      residual: ResidualModel | None = None) -> IKSolution:
+    """Corrected joints for nominal targets ``q`` (N, n) rad: the calibrated robot (with its
+    ``residual``) at the result puts its flange where the nominal model says ``q`` puts it."""
     goal = _homogeneous(*flange_frames(base_frame(nominal), q)[:2])
-    return solve_ik(base_frame(calibrated), goal, q)
+    return solve_ik(base_frame(calibrated), goal, q, residual=residual)
 
 
-def compensate_poses(calibrated: RobotModel, poses: np.ndarray, seed_q: np.ndarray) -> IKSolution:
+def compensate_poses(calibrated: RobotModel, poses: np.ndarray, seed_q: np.ndarray,
+                     residual: ResidualModel | None = None) -> IKSolution:
     """Joints that put the calibrated robot's flange at ``poses`` (N, 4, 4), base frame, starting
     from ``seed_q`` (N, n) rad, the controller's own IK solution (it picks the arm's branch)."""
-    return solve_ik(base_frame(calibrated), poses, seed_q)
+    return solve_ik(base_frame(calibrated), poses, seed_q, residual=residual)
 
 
 def _homogeneous(R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -320,7 +340,7 @@ def compensate_file(calibration: str | Path, out: str | Path, joints: str | Path
     if (joints is None) == (poses is None):
         raise InputError(None, "give exactly one of --joints CSV or --poses CSV")
     calibration = Path(calibration)
-    calibrated = load_calibrated_model(calibration)
+    calibrated, residual = load_forward_model(calibration)
     if joints is not None:
         nominal_path = Path(nominal) if nominal is not None else default_nominal_path(calibration)
         if nominal_path is None:
@@ -329,12 +349,12 @@ def compensate_file(calibration: str | Path, out: str | Path, joints: str | Path
         nominal_model = load_robot(nominal_path)
         check_nominal(nominal_model, calibrated, nominal_path)
         table = read_targets(joints, nominal_model, with_poses=False)
-        sol = compensate_joints(nominal_model, calibrated, table.q)
+        sol = compensate_joints(nominal_model, calibrated, table.q, residual)
     else:
         assert poses is not None, "give joints or poses"
         table = read_targets(poses, calibrated, with_poses=True)
         assert table.poses is not None                 # read with_poses
-        sol = compensate_poses(calibrated, table.poses, table.q)
+        sol = compensate_poses(calibrated, table.poses, table.q, residual)
     failures = _failures(table, sol, calibrated)
     if failures:
         shown = failures[:MAX_LISTED] + ([f"... and {len(failures) - MAX_LISTED} more"]

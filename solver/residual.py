@@ -102,6 +102,10 @@ class ResidualModel:
         inv_l = solve_triangular(L, np.eye(L.shape[0]), lower=True)
         return float(L.shape[0] - self.hyper.noise_mm2 * (inv_l * inv_l).sum())
 
+    def mean(self, q: np.ndarray) -> np.ndarray:
+        """Mean correction (N, 3) mm, base frame, at joints ``q`` (N, n) rad."""
+        return self._k(np.atleast_2d(np.asarray(q, dtype=float)), self.inputs_rad) @ self.weights
+
     def predict(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean correction (N, 3) mm, base frame, and its 1-sigma per axis (N,) mm at joints ``q``
         (N, n) rad: the uncertainty of the correction itself, without the noise of a reading."""
@@ -177,7 +181,7 @@ def corrected_positions(model: RobotModel, residual: ResidualModel | None, q: np
     out = point_positions(model, q, smr)
     if residual is None:
         return out
-    return out + residual.predict(q)[0] @ model.base[:3, :3].T
+    return out + residual.mean(q) @ model.base[:3, :3].T
 
 
 def corrected_readings(model: RobotModel, residual: ResidualModel, data: Measurements) -> Measurements:
@@ -185,5 +189,5 @@ def corrected_readings(model: RobotModel, residual: ResidualModel, data: Measure
     error of ``model`` on the result is that of model + residual on ``data`` (the correction is
     one translation per pose, so the SMR triangle and orientation errors are unchanged), which
     lets ``solver.metrics.evaluate`` score the whole model."""
-    shift = residual.predict(data.q)[0] @ model.base[:3, :3].T
+    shift = residual.mean(data.q) @ model.base[:3, :3].T
     return Measurements(data.pose, data.smr, data.q, data.xyz - shift)

@@ -21,7 +21,8 @@ def calibration_file(result: CalibrationResult) -> CalibrationFile:
         fixed={f.name: f.reason for f in result.fixed},
         std={name: layout.file_value(name, v) for name, v in result.std.items()},
         metrics=result.metrics, solver=SolverBlock.of(result.solver, result.condition_number),
-        holdout_poses=list(result.holdout_poses))
+        holdout_poses=list(result.holdout_poses), combination=result.model_name,
+        residual=result.residual, selection=result.selection)
 
 
 def write_result(result: CalibrationResult, path: str | Path) -> None:

@@ -26,11 +26,13 @@ from dataclasses import dataclass, replace
 from typing import Callable, Sequence
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from solver.calibrate import CalibrationResult, calibrate
 from solver.measurements import Measurements
 from solver.methods import AUTO, AUTO_CANDIDATES, DEFAULT_LOSS, RESIDUAL, split_model
 from solver.metrics import evaluate
+from solver.model import RobotModel
 from solver.residual import Hyperparameters, ResidualModel, corrected_positions, corrected_readings, fit_residual, find_hyperparameters, pose_residuals
 
 FOLDS = 5
@@ -144,7 +146,7 @@ def _rmse(model: CalibrationResult, residual: ResidualModel | None, data: Measur
     return float(np.sqrt(np.mean((err ** 2).sum(axis=1))))
 
 
-def calibrate_combined(nominal, data: Measurements, model: str, *, method: str = "minimax",
+def calibrate_combined(nominal: RobotModel, data: Measurements, model: str, *, method: str = "minimax",
                        holdout: np.ndarray | None = None, qp: str = "osqp",
                        distance_tol_mm: float | None = None, loss: str = DEFAULT_LOSS,
                        folds: int = FOLDS, candidates: Sequence[str] = AUTO_CANDIDATES,
@@ -152,6 +154,15 @@ def calibrate_combined(nominal, data: Measurements, model: str, *, method: str =
     """``model`` = ``<physical>+residual``, or ``auto``: cross-validate ``candidates`` on the
     calibration poses (``data`` less the ``holdout`` pose ids) and return the chosen one, fitted
     on all of them, with the ``Selection``. ``on_step`` is told each fit as it starts."""
+    # one BLAS thread, as in solver.calibrate: the kernel matrices are small (<= 1,000 square) and
+    # on a busy two-core machine threaded BLAS measured 2-3x slower for the hyperparameter fit
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _combined(nominal, data, model, method, holdout, qp, distance_tol_mm, loss, folds, candidates, on_step)
+
+
+def _combined(nominal: RobotModel, data: Measurements, model: str, method: str, holdout: np.ndarray | None,
+              qp: str, distance_tol_mm: float | None, loss: str, folds: int, candidates: Sequence[str],
+              on_step: Callable[[str], None] | None) -> CalibrationResult:
     held = np.asarray([] if holdout is None else holdout, dtype=int)
     names = tuple(candidates) if model == AUTO else (model,)
     parts = {name: split_model(name) for name in names}

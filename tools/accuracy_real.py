@@ -3,13 +3,17 @@
 
 DATA_DIR holds the data set's two CSV files (its README gives the layout, read by
 ``solver.measurements.read_deviation_csv``: measured = target + deviation, robot base frame, one
-SMR): the 1,000-pose grid is fitted, the 20 random poses are held out. For each method (geometric
-model) the tool prints the held-out RMSE and mean absolute error (Euclidean, mm), the identified
-parameter count and condition number, how the fit stopped, and the parameters held with why.
-The "as delivered" row is the data set's own deviation (commanded target against measured).
+SMR): the 1,000-pose grid is fitted, the 20 random poses are held out. For each model
+(``solver.methods.MODEL_CHOICES``: geometric, compliance, either +residual, and auto) the tool
+prints the 5-fold cross-validation RMSE on the grid set (``solver.selection``; folds by pose, the
+random poses never in one), the held-out RMSE, mean absolute error and max (Euclidean, mm), the
+parameter count (identified + residual hyperparameters; "effective" adds the residual's degrees
+of freedom), the condition number, how the fit stopped, and the time. The auto row is the whole
+``--model auto`` run, cross-validation included, and names its choice. The "as delivered" row is
+the data set's own deviation (commanded target against measured).
 
-    python tools/accuracy_real.py DATA_DIR [--robot plans/robots/ur5.yaml] [--methods sum minimax]
-                                           [--loss outlier]
+    python tools/accuracy_real.py DATA_DIR [--robot plans/robots/ur5.yaml] [--method sum]
+                                           [--models geometric ... auto] [--loss outlier]
 
 Exit code 2 with a message naming the file (and line) when DATA_DIR or a file in it is unusable.
 """
@@ -17,28 +21,34 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
 from rich.console import Console
+from rich.progress import Progress
 from rich.table import Table
 
-from solver.calibrate import calibrate
+from solver.calibrate import CalibrationResult, calibrate
 from solver.errors import InputError
-from solver.kinematics import point_positions
 from solver.measurements import Measurements, read_deviation_csv
-from solver.methods import DEFAULT_LOSS, LOSSES, METHODS
-from solver.model import RobotModel
+from solver.methods import AUTO, AUTO_CANDIDATES, DEFAULT_LOSS, LOSSES, METHODS, MODEL_CHOICES
+from solver.residual import corrected_positions
 from solver.robotfile import load_robot
+from solver.selection import Selection
 
 ROBOT = Path(__file__).resolve().parent.parent / "plans" / "robots" / "ur5.yaml"
 FIT_FILE = "3D_UR5_uncalibrated_grid_cleaned.csv"
 TEST_FILE = "3D_UR5_uncalibrated_random_cleaned.csv"
 
 
-def errors_mm(model: RobotModel, data: Measurements) -> np.ndarray:
-    """Euclidean position error (N,) mm of ``model``'s predictions at ``data``'s readings."""
-    return np.linalg.norm(point_positions(model, data.q, data.smr) - data.xyz, axis=1)
+def errors_mm(result: CalibrationResult, data: Measurements, nominal: bool = False) -> np.ndarray:
+    """Euclidean position error (N,) mm at ``data``'s readings of the calibrated model (physical
+    parts and residual), or with ``nominal`` of the registered nominal model."""
+    if nominal:
+        return errors_mm(CalibrationResult(**{**result.__dict__, "model": result.nominal, "residual": None}), data)
+    pred = corrected_positions(result.model, result.residual, data.q, data.smr)
+    return np.linalg.norm(pred - data.xyz, axis=1)
 
 
 def raw_errors_mm(path: Path) -> np.ndarray:
@@ -53,10 +63,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("data_dir", type=Path, metavar="DATA_DIR")
     ap.add_argument("--robot", type=Path, default=ROBOT)
-    ap.add_argument("--methods", nargs="+", choices=METHODS, default=["sum", "minimax"])
+    ap.add_argument("--method", choices=METHODS, default="sum")
+    ap.add_argument("--models", nargs="+", choices=MODEL_CHOICES, default=list(MODEL_CHOICES))
     ap.add_argument("--loss", choices=LOSSES, default=DEFAULT_LOSS)
     args = ap.parse_args(argv)
-    console = Console(width=140)
+    console = Console(width=160)
     try:
         if not args.data_dir.is_dir():
             raise InputError(args.data_dir, "no such directory")
@@ -67,35 +78,60 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     table = Table(title=f"{nominal.name}: {len(fit)} poses fitted, {len(test)} held out "
-                        f"(geometric model, loss {args.loss})")
-    for col in ("", "held-out RMSE mm", "mean abs mm", "max mm", "params", "condition", "iterations",
-                "converged", "down-weighted"):
-        table.add_column(col, justify="right")
+                        f"(method {args.method}, loss {args.loss}; CV: 5 folds of the fitted poses)")
+    for col in ("model", "CV RMSE mm", "held-out RMSE mm", "mean abs mm", "max mm", "params", "effective",
+                "condition", "iterations", "converged", "time s"):
+        table.add_column(col, justify="left" if col == "model" else "right")
     raw = raw_errors_mm(args.data_dir / TEST_FILE)
-    table.add_row("as delivered", f"{np.sqrt(np.mean(raw ** 2)):.4f}", f"{raw.mean():.4f}", f"{raw.max():.4f}",
-                  "", "", "", "", "")
-    results = []
-    for method in args.methods:
-        result = calibrate(nominal, fit, method, loss=args.loss)
-        results.append(result)
-        if method == args.methods[0]:
-            e = errors_mm(result.nominal, test)
-            table.add_row("nominal (registered)", f"{np.sqrt(np.mean(e ** 2)):.4f}", f"{e.mean():.4f}",
-                          f"{e.max():.4f}", "", "", "", "", "")
-        e = errors_mm(result.model, test)
+    table.add_row("as delivered", "", f"{np.sqrt(np.mean(raw ** 2)):.4f}", f"{raw.mean():.4f}", f"{raw.max():.4f}",
+                  *[""] * 6)
+    # one cross-validation of every candidate gives each model's CV column; the auto row is its own run
+    with Progress(console=console, transient=True) as progress:
+        task = progress.add_task("cross-validation", total=None)
+        t0 = time.perf_counter()
+        auto = calibrate(nominal, fit, args.method, loss=args.loss, model=AUTO,
+                         on_step=lambda what: progress.update(task, description=what))
+        auto_s = time.perf_counter() - t0
+    selection = auto.selection
+    assert selection is not None, "model auto returns its selection"
+    results: list[tuple[str, CalibrationResult, float]] = []
+    for name in args.models:
+        if name == AUTO:
+            results.append((f"auto -> {auto.model_name}", auto, auto_s))
+            continue
+        t0 = time.perf_counter()
+        results.append((name, calibrate(nominal, fit, args.method, loss=args.loss, model=name),
+                        time.perf_counter() - t0))
+    e = errors_mm(results[0][1], test, nominal=True)
+    table.add_row("nominal (registered)", "", f"{np.sqrt(np.mean(e ** 2)):.4f}", f"{e.mean():.4f}",
+                  f"{e.max():.4f}", *[""] * 6)
+    for label, result, seconds in results:
+        e = errors_mm(result, test)
         s = result.solver
-        flagged = "" if s.robust is None else str(len(s.robust.downweighted))
-        table.add_row(method, f"{np.sqrt(np.mean(e ** 2)):.4f}", f"{e.mean():.4f}", f"{e.max():.4f}",
-                      str(len(result.identified)), f"{result.condition_number:.3g}",
+        cv = _cv(selection, result.model_name)
+        hyper = 0 if result.residual is None else result.residual.hyper.count
+        effective = "" if result.residual is None else f"{len(result.identified) + result.residual.effective_parameters:.1f}"
+        table.add_row(label, cv, f"{np.sqrt(np.mean(e ** 2)):.4f}", f"{e.mean():.4f}", f"{e.max():.4f}",
+                      str(len(result.identified) + hyper), effective, f"{result.condition_number:.3g}",
                       f"{s.lm_iterations}" + ("" if s.minimax is None else f" + {s.minimax.sqp_iterations} SQP"),
-                      str(s.converged), flagged)
+                      str(s.converged), f"{seconds:.2f}")
     console.print(table)
-    for method, result in zip(args.methods, results):
-        console.print(f"{method}: stopped by {result.solver.stop_reason}", markup=False)
-    console.print(f"held ({len(results[0].fixed)}):")
-    for f in results[0].fixed:
+    console.print(f"auto chose {selection.chosen} ({selection.rule} rule, {selection.folds} folds, "
+                  f"{selection.time_s:.1f} s of cross-validation): {selection.reason}", soft_wrap=True, markup=False)
+    for label, result, _ in results:
+        console.print(f"{label}: stopped by {result.solver.stop_reason}", markup=False)
+    console.print(f"held ({len(results[0][1].fixed)}):")
+    for f in results[0][1].fixed:
         console.print(f"  {f.name}: {f.reason}", soft_wrap=True, markup=False)
     return 0
+
+
+def _cv(selection: Selection, model: str) -> str:
+    """The CV RMSE (mean +- spread over the folds) of ``model``, if it was a candidate."""
+    if model not in AUTO_CANDIDATES:
+        return ""
+    c = selection.score(model)
+    return f"{c.mean_mm:.4f} ± {c.std_mm:.4f}"
 
 
 if __name__ == "__main__":
