@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -46,7 +47,7 @@ def errors_mm(result: CalibrationResult, data: Measurements, nominal: bool = Fal
     """Euclidean position error (N,) mm at ``data``'s readings of the calibrated model (physical
     parts and residual), or with ``nominal`` of the registered nominal model."""
     if nominal:
-        return errors_mm(CalibrationResult(**{**result.__dict__, "model": result.nominal, "residual": None}), data)
+        return errors_mm(replace(result, model=result.nominal, residual=None), data)
     pred = corrected_positions(result.model, result.residual, data.q, data.smr)
     return np.linalg.norm(pred - data.xyz, axis=1)
 
@@ -63,7 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("data_dir", type=Path, metavar="DATA_DIR")
     ap.add_argument("--robot", type=Path, default=ROBOT)
-    ap.add_argument("--method", choices=METHODS, default="sum")
+    ap.add_argument("--methods", nargs="+", choices=METHODS, default=["sum", "minimax"],
+                    help="methods of the geometric table")
+    ap.add_argument("--method", choices=METHODS, default="sum", help="method of the per-model table")
     ap.add_argument("--models", nargs="+", choices=MODEL_CHOICES, default=list(MODEL_CHOICES))
     ap.add_argument("--loss", choices=LOSSES, default=DEFAULT_LOSS)
     args = ap.parse_args(argv)
@@ -78,11 +81,36 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     table = Table(title=f"{nominal.name}: {len(fit)} poses fitted, {len(test)} held out "
+                        f"(geometric model, loss {args.loss})")
+    for col in ("", "held-out RMSE mm", "mean abs mm", "max mm", "params", "condition", "iterations",
+                "converged", "down-weighted"):
+        table.add_column(col, justify="right")
+    raw = raw_errors_mm(args.data_dir / TEST_FILE)
+    table.add_row("as delivered", f"{np.sqrt(np.mean(raw ** 2)):.4f}", f"{raw.mean():.4f}", f"{raw.max():.4f}",
+                  "", "", "", "", "")
+    results = []
+    for method in args.methods:
+        result = calibrate(nominal, fit, method, loss=args.loss)
+        results.append(result)
+        if method == args.methods[0]:
+            e = errors_mm(result, test, nominal=True)
+            table.add_row("nominal (registered)", f"{np.sqrt(np.mean(e ** 2)):.4f}", f"{e.mean():.4f}",
+                          f"{e.max():.4f}", "", "", "", "", "")
+        e = errors_mm(result, test)
+        s = result.solver
+        flagged = "" if s.robust is None else str(len(s.robust.downweighted))
+        table.add_row(method, f"{np.sqrt(np.mean(e ** 2)):.4f}", f"{e.mean():.4f}", f"{e.max():.4f}",
+                      str(len(result.identified)), f"{result.condition_number:.3g}",
+                      f"{s.lm_iterations}" + ("" if s.minimax is None else f" + {s.minimax.sqp_iterations} SQP"),
+                      str(s.converged), flagged)
+    console.print(table)
+    for method, result in zip(args.methods, results):
+        console.print(f"{method}: stopped by {result.solver.stop_reason}", markup=False)
+    table = Table(title=f"{nominal.name}: per model "
                         f"(method {args.method}, loss {args.loss}; CV: 5 folds of the fitted poses)")
     for col in ("model", "CV RMSE mm", "held-out RMSE mm", "mean abs mm", "max mm", "params", "effective",
                 "condition", "iterations", "converged", "time s"):
         table.add_column(col, justify="left" if col == "model" else "right")
-    raw = raw_errors_mm(args.data_dir / TEST_FILE)
     table.add_row("as delivered", "", f"{np.sqrt(np.mean(raw ** 2)):.4f}", f"{raw.mean():.4f}", f"{raw.max():.4f}",
                   *[""] * 6)
     # one cross-validation of every candidate gives each model's CV column; the auto row is its own run
@@ -94,18 +122,18 @@ def main(argv: list[str] | None = None) -> int:
         auto_s = time.perf_counter() - t0
     selection = auto.selection
     assert selection is not None, "model auto returns its selection"
-    results: list[tuple[str, CalibrationResult, float]] = []
+    fitted: list[tuple[str, CalibrationResult, float]] = []
     for name in args.models:
         if name == AUTO:
-            results.append((f"auto -> {auto.model_name}", auto, auto_s))
+            fitted.append((f"auto -> {auto.model_name}", auto, auto_s))
             continue
         t0 = time.perf_counter()
-        results.append((name, calibrate(nominal, fit, args.method, loss=args.loss, model=name),
+        fitted.append((name, calibrate(nominal, fit, args.method, loss=args.loss, model=name),
                         time.perf_counter() - t0))
-    e = errors_mm(results[0][1], test, nominal=True)
+    e = errors_mm(fitted[0][1], test, nominal=True)
     table.add_row("nominal (registered)", "", f"{np.sqrt(np.mean(e ** 2)):.4f}", f"{e.mean():.4f}",
                   f"{e.max():.4f}", *[""] * 6)
-    for label, result, seconds in results:
+    for label, result, seconds in fitted:
         e = errors_mm(result, test)
         s = result.solver
         cv = _cv(selection, result.model_name)
@@ -118,10 +146,10 @@ def main(argv: list[str] | None = None) -> int:
     console.print(table)
     console.print(f"auto chose {selection.chosen} ({selection.rule} rule, {selection.folds} folds, "
                   f"{selection.time_s:.1f} s of cross-validation): {selection.reason}", soft_wrap=True, markup=False)
-    for label, result, _ in results:
+    for label, result, _ in fitted:
         console.print(f"{label}: stopped by {result.solver.stop_reason}", markup=False)
-    console.print(f"held ({len(results[0][1].fixed)}):")
-    for f in results[0][1].fixed:
+    console.print(f"held ({len(results[0].fixed)}):")
+    for f in results[0].fixed:
         console.print(f"  {f.name}: {f.reason}", soft_wrap=True, markup=False)
     return 0
 
