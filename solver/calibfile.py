@@ -36,7 +36,7 @@ from solver.errors import InputError
 from solver.fileio import plain, write_text_atomic
 from solver.metrics import Metrics
 from solver.model import RobotModel
-from solver.residual import KERNEL, Hyperparameters, ResidualModel
+from solver.residual import Hyperparameters, ResidualModel
 from solver.robotfile import robot_from_yaml, robot_to_dict
 from solver.schema import Finite, Positive
 from solver.selection import CandidateScore, Selection
@@ -97,7 +97,7 @@ class ResidualBlock(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    kernel: Literal["rbf-ard"] = KERNEL
+    kernel: Literal["rbf-ard"] = "rbf-ard"          # solver.residual.KERNEL
     frame: Literal["base"] = "base"                 # targets are in the robot base frame
     amplitude_mm2: Positive
     noise_mm2: Positive
@@ -122,7 +122,7 @@ class ResidualBlock(BaseModel):
     def of(cls, residual: ResidualModel) -> "ResidualBlock":
         h = residual.hyper
         return cls.model_construct(
-            kernel=residual.kernel, frame="base", amplitude_mm2=float(h.amplitude_mm2), noise_mm2=float(h.noise_mm2),
+            kernel="rbf-ard", frame="base", amplitude_mm2=float(h.amplitude_mm2), noise_mm2=float(h.noise_mm2),
             length_scales_deg=[float(v) for v in np.degrees(h.length_scales_rad)],
             effective_parameters=round(float(residual.effective_parameters), 3),
             inputs_deg=[[float(v) for v in row] for row in np.degrees(residual.inputs_rad)],

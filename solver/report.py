@@ -35,6 +35,7 @@ from solver.measurements import Measurements
 from solver.metrics import Metrics, PoseErrors, evaluate, pose_errors
 from solver.model import RobotModel
 from solver.registration import register
+from solver.residual import corrected_readings
 
 log = logging.getLogger(__name__)
 
@@ -569,6 +570,61 @@ def _solver_tables(c: CalibrationFile) -> tuple[_Table, _Table | None]:
     return _Table(["item", "value"], rows, align="ll"), constraints
 
 
+def _part_base(name: str, known: set[str]) -> tuple[str, str] | None:
+    """The candidate ``name`` adds one part to, and that part: ``compliance+residual`` adds
+    residual to ``compliance``; a physical model other than geometric replaces geometric."""
+    if "+" in name:
+        base, part = name.rsplit("+", 1)
+    elif name != "geometric":
+        base, part = "geometric", name
+    else:
+        return None
+    return (base, part) if base in known else None
+
+
+def _model_section(cal: CalibrationFile) -> dict[str, Any]:
+    """The model section: the combination, auto's cross-validation table with why the chosen
+    one won and what each part contributes (the CV RMSE it takes off its base), the residual."""
+    out: dict[str, Any] = {"name": cal.combination or ("compliance" if cal.model.compliance is not None else "geometric"),
+                           "selection": None, "contributions": None, "reason": "", "rule": "", "residual": None}
+    sel = cal.selection
+    if sel is not None:
+        best = min(c.cv_rmse_mm for c in sel.candidates)
+        out["selection"] = _Table(
+            ["model", "CV RMSE / mm", "spread / mm", "std. error / mm", "folds / mm", "parameters", "effective", "time / s"],
+            [[_Best(c.model) if c.model == sel.chosen else c.model,
+              _Best(f"{c.cv_rmse_mm:.4f}") if c.cv_rmse_mm == best else f"{c.cv_rmse_mm:.4f}",
+              f"{c.cv_std_mm:.4f}", f"{c.cv_se_mm:.4f}", " ".join(f"{v:.4f}" for v in c.fold_rmse_mm),
+              str(c.parameters), f"{c.effective_parameters:.1f}", f"{c.time_s:.2f}"] for c in sel.candidates],
+            align="l")
+        scores = {c.model: c for c in sel.candidates}
+        rows = []
+        for c in sel.candidates:
+            pair = _part_base(c.model, set(scores))
+            if pair is None:
+                continue
+            base = scores[pair[0]]
+            gain = base.cv_rmse_mm - c.cv_rmse_mm
+            se = max(base.cv_se_mm, c.cv_se_mm)
+            rows.append([pair[1], pair[0], f"{base.cv_rmse_mm:.4f} → {c.cv_rmse_mm:.4f}", f"{gain:+.4f}",
+                         _num(gain / se, 3) if se > 0 else "–", str(c.parameters - base.parameters)])
+        out["contributions"] = _Table(["part added", "to", "CV RMSE / mm", "taken off / mm",
+                                       "in standard errors", "parameters added"], rows, align="ll")
+        out["reason"], out["rule"] = sel.reason, f"{sel.rule} rule, {sel.folds} folds of {sel.poses} calibration poses"
+    if cal.residual is not None:
+        r = cal.residual
+        out["residual"] = _Table(["item", "value"], [
+            ["kernel", f"{r.kernel} over the joint angles (Gaussian process), shared by x, y, z"],
+            ["predicts", "a translation of the tool, robot base frame (solver.residual)"],
+            ["training poses", str(len(r.inputs_deg))],
+            ["effective parameters", _num(r.effective_parameters, 4)],
+            ["signal amplitude (1σ)", f"{np.sqrt(r.amplitude_mm2) * 1e3:.1f} µm"],
+            ["noise (1σ per axis)", f"{np.sqrt(r.noise_mm2) * 1e3:.1f} µm"],
+            ["length scales", ", ".join(f"q{i + 1} {v:.3g}°" for i, v in enumerate(r.length_scales_deg))]],
+            align="ll")
+    return out
+
+
 def _write_page(out: Path, nominal: RobotModel, start: RobotModel, data: Measurements, held: np.ndarray,
                 cal: CalibrationFile, rows: list[ParameterRow], facts: CampaignFacts | None) -> list[str]:
     import matplotlib
@@ -585,12 +641,16 @@ def _write_page(out: Path, nominal: RobotModel, start: RobotModel, data: Measure
     index_of = {p: i for i, p in enumerate(order)}
     pose_index = np.array([index_of[int(p)] for p in data.pose])
     held_index = np.array([index_of[int(p)] for p in held], dtype=int)
-    e_before, e_after = pose_errors(start, data), pose_errors(model, data)
+    # with a residual part, "after" is the whole model: its translation taken off the readings
+    # scores model + residual exactly (solver.residual.corrected_readings)
+    residual = cal.residual_model()
+    scored = data if residual is None else corrected_readings(model, residual, data)
+    e_before, e_after = pose_errors(start, data), pose_errors(model, scored)
     complete_index = np.array([index_of[int(p)] for p in e_after.complete_pose_ids], dtype=int)
     fit_complete = ~np.isin(e_after.complete_pose_ids, held)
     before, after = _Set(e_before, fit_rows, fit_complete), _Set(e_after, fit_rows, fit_complete)
-    m_before, m_after = evaluate(start, fit), evaluate(model, fit)
-    m_test = (evaluate(start, test), evaluate(model, test)) if len(test) else None
+    m_before, m_after = evaluate(start, fit), evaluate(model, scored.select(fit_rows))
+    m_test = (evaluate(start, test), evaluate(model, scored.select(~fit_rows))) if len(test) else None
 
     figures: list[_Figure] = []
     table: ComparisonTable | None = None
@@ -645,7 +705,7 @@ def _write_page(out: Path, nominal: RobotModel, start: RobotModel, data: Measure
         facts=None if facts is None else _facts_tables(facts, data, n_smrs),
         prediction=_prediction_table(facts.prediction, facts.search_radius_mm)
         if facts is not None and facts.prediction is not None and facts.prediction.error_mm.size else None,
-        solver=solver, constraints=constraints,
+        solver=solver, constraints=constraints, model_section=_model_section(cal),
         files=[(n, d) for n, d in FILES if (out.parent / n).is_file()])
     (out / "index.html").write_text(page, encoding="utf-8")
     return [f.name for f in figures]

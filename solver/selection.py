@@ -173,7 +173,7 @@ def _combined(nominal: RobotModel, data: Measurements, model: str, method: str, 
     hyper: dict[str, Hyperparameters] = {}
     for p in physicals:
         step(f"{p}: fit on the calibration poses")
-        full[p] = calibrate(nominal, data, method, holdout=held, qp=qp, distance_tol_mm=distance_tol_mm,
+        full[p] = calibrate(nominal, data, method, holdout=held.tolist(), qp=qp, distance_tol_mm=distance_tol_mm,
                             loss=loss, model=p)
         if any(r and q == p for q, r in parts.values()):
             fit = data.select(~np.isin(data.pose, held))

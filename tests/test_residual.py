@@ -281,3 +281,23 @@ def test_accuracy_real_lists_every_model_and_auto(tmp_path: Path) -> None:
     assert float(auto[2]) < 0.6 * float(rows["geometric"][2])        # held-out RMSE
     assert int(rows["geometric+residual"][5]) == int(rows["geometric"][5]) + 8     # + the kernel's 8
 
+
+
+def test_the_report_shows_the_cross_validation_and_scores_the_whole_model(ur5: RobotModel, smooth_case,
+                                                                         tmp_path: Path) -> None:
+    from solver.report import write_outputs
+    fit = smooth_case[0]
+    held = fit.pose_ids()[:20]
+    result = calibrate(ur5, fit, "sum", holdout=held, model="auto")
+    write_result(result, tmp_path / "calibration.yaml")
+    write_outputs(tmp_path, ur5, fit, load_calibration(tmp_path / "calibration.yaml"))
+    page = (tmp_path / "report" / "index.html").read_text()
+    section = page[page.index('<section id="model">'):page.index('<section id="parameters">')]
+    assert f"Model: {result.model_name}" in section and "Cross-validation" in section
+    for c in result.selection.candidates:
+        assert f"<td class=\"l\">{c.model}" in section or f'<span class="best">{c.model}</span>' in section
+        assert f"{c.mean_mm:.4f}" in section
+    assert "What each part contributes" in section and "Residual part" in section
+    assert result.selection.reason.split(";")[0].replace("(", "").split()[0] in section
+    # the held-out card is the whole model's (physical + residual), as calibrate scored it
+    assert f"{result.metrics['validation'].rmse_mm:.3g} mm" in page
