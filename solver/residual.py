@@ -48,6 +48,13 @@ HYPER_SEED = 0                     # the subset is random but reproducible
 LENGTH_BOUNDS_RAD = (1e-2, 1e2)    # 0.6 deg .. far beyond a joint's travel (irrelevant joint)
 NOISE_BOUNDS_MM2 = (1e-8, 1.0)
 AMPLITUDE_BOUNDS_MM2 = (1e-8, 1e2)
+# A "signal" whose length scales are so short that most training poses correlate with no other
+# (median over poses of the largest kernel correlation with another pose below this) is white:
+# on the training poses it is indistinguishable from noise, the likelihood cannot tell the two
+# apart, and taken as signal it would interpolate the readings (calibrated RMSE ~0) while
+# predicting nothing anywhere else. It is counted as noise. A smooth error measured 0.95 on the
+# UR5 grid, white noise on 130 random poses 0.08.
+WHITE_BELOW = 0.5
 
 
 @dataclass(frozen=True)
@@ -149,7 +156,7 @@ def find_hyperparameters(q: np.ndarray, residual_mm: np.ndarray, subset: int = H
     seeded random subset of at most ``subset`` poses (see the module docstring for why)."""
     from sklearn.gaussian_process import GaussianProcessRegressor
     from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
-    q = np.asarray(q, dtype=float)
+    q_all = q = np.asarray(q, dtype=float)
     if q.shape[0] > subset:
         rows = np.random.default_rng(seed).choice(q.shape[0], subset, replace=False)
         q, residual_mm = q[rows], residual_mm[rows]
@@ -160,9 +167,24 @@ def find_hyperparameters(q: np.ndarray, residual_mm: np.ndarray, subset: int = H
         # a hyperparameter at its bound (an irrelevant joint's length scale) is an answer here
         warnings.simplefilter("ignore")
         fitted = GaussianProcessRegressor(kernel, n_restarts_optimizer=0).fit(q, residual_mm).kernel_
-    return Hyperparameters(amplitude_mm2=float(fitted.k1.k1.constant_value),
-                           length_scales_rad=np.atleast_1d(np.asarray(fitted.k1.k2.length_scale, dtype=float)),
-                           noise_mm2=float(fitted.k2.noise_level))
+    hyper = Hyperparameters(amplitude_mm2=float(fitted.k1.k1.constant_value),
+                            length_scales_rad=np.atleast_1d(np.asarray(fitted.k1.k2.length_scale, dtype=float)),
+                            noise_mm2=float(fitted.k2.noise_level))
+    if neighbour_correlation(hyper, q_all) < WHITE_BELOW:
+        hyper = Hyperparameters(amplitude_mm2=AMPLITUDE_BOUNDS_MM2[0], length_scales_rad=hyper.length_scales_rad,
+                                noise_mm2=hyper.noise_mm2 + hyper.amplitude_mm2)
+    return hyper
+
+
+def neighbour_correlation(hyper: Hyperparameters, q: np.ndarray) -> float:
+    """Median over the poses ``q`` (P, n) of the kernel's largest correlation with another pose:
+    near 1 when the signal links neighbours (smooth), near 0 when it is white (``WHITE_BELOW``)."""
+    if q.shape[0] < 2:
+        return 0.0
+    x = q / hyper.length_scales_rad
+    d2 = (x * x).sum(1)[:, None] + (x * x).sum(1)[None, :] - 2.0 * x @ x.T
+    np.fill_diagonal(d2, np.inf)
+    return float(np.median(np.exp(-0.5 * np.maximum(d2.min(axis=1), 0.0))))
 
 
 def fit_residual(model: RobotModel, data: Measurements,

@@ -224,6 +224,11 @@ def test_auto_keeps_geometric_when_geometry_is_the_truth(ur5: RobotModel, world:
                                                                      "geometric+residual", "compliance+residual"]
     assert sel.chosen == "geometric" == result.model_name and result.residual is None
     assert "within one standard error" in sel.reason or "simplest" in sel.reason
+    # with nothing smooth to find, the residual is noise: it does not interpolate the readings
+    # (which would make the calibrated RMSE ~0 and tell nothing about new poses)
+    forced = calibrate(ur5, data, "sum", model="geometric+residual")
+    assert forced.residual is not None and forced.residual.effective_parameters < 1.0
+    assert forced.metrics["calibrated"].rmse_mm > 0.95 * result.metrics["calibrated"].rmse_mm
 
 
 def test_auto_adds_the_residual_for_a_smooth_unmodelled_error(ur5: RobotModel, smooth_case) -> None:
