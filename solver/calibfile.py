@@ -265,7 +265,16 @@ def write_calibration(calibration: CalibrationFile, path: str | Path) -> None:
     """Write ``calibration`` to ``path`` atomically, with a comment header saying the units."""
     header = (f"# kincell calibration: method {calibration.method}. Lengths mm, angles deg.\n"
               "# robot: the calibrated model (robot-file schema); std: 1-sigma per identified parameter.\n")
-    text = yaml.safe_dump(calibration.to_dict(), sort_keys=False, allow_unicode=True, width=100)
+    content = calibration.to_dict()
+    # the residual's per-pose rows one line each (flow style for lists of numbers): 1,000 poses
+    # make ~2,000 lines instead of ~9,000
+    residual = {"residual": content.pop("residual")} if "residual" in content else None
+    selection = {"selection": content.pop("selection")} if "selection" in content else None
+    text = yaml.safe_dump(content, sort_keys=False, allow_unicode=True, width=100)
+    if residual is not None:
+        text += yaml.safe_dump(residual, sort_keys=False, allow_unicode=True, width=200, default_flow_style=None)
+    if selection is not None:
+        text += yaml.safe_dump(selection, sort_keys=False, allow_unicode=True, width=100)
     write_text_atomic(path, header + text)
 
 

@@ -135,8 +135,9 @@ def test_a_damaged_residual_block_is_bad_input_at_its_line(smooth_case, tmp_path
     write_result(smooth_case[4], path)
     text = path.read_text()
     lines = text.splitlines()
-    at = lines.index("  length_scales_deg:") + 2           # the second length scale
-    lines[at] = "  - -1.0"
+    at = next(i for i, line in enumerate(lines) if line.startswith("  length_scales_deg: ["))
+    scales = lines[at].split("[")[1].rstrip("]").split(", ")
+    lines[at] = f"  length_scales_deg: [{scales[0]}, -1.0, {', '.join(scales[2:])}]"   # the second one
     bad = tmp_path / "bad.yaml"
     bad.write_text("\n".join(lines) + "\n")
     for load in (load_forward_model, load_calibration):
