@@ -307,3 +307,15 @@ def test_the_report_shows_the_cross_validation_and_scores_the_whole_model(ur5: R
     assert result.selection.reason.split(";")[0].replace("(", "").split()[0] in section
     # the held-out card is the whole model's (physical + residual), as calibrate scored it
     assert f"{result.metrics['validation'].rmse_mm:.3g} mm" in page
+
+
+def test_campaign_requests_take_every_model_choice() -> None:
+    """``cell run/resume/ctl --model`` go through RunRequest: auto and +residual are accepted
+    there as by ``cell solve``, anything else is refused naming the option."""
+    from cell.intent import RunRequest
+    from solver.methods import MODEL_CHOICES
+    for name in MODEL_CHOICES:
+        assert RunRequest.of({"model": name}).model == name
+    with pytest.raises(InputError) as err:
+        RunRequest.of({"model": "geometric+periodic+bogus"})
+    assert err.value.field == "--model"
