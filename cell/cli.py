@@ -13,7 +13,7 @@ import os
 import sys
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Iterator, Sequence
 
 from rich.console import Console
 from rich.markup import escape
@@ -145,6 +145,27 @@ def _parser() -> argparse.ArgumentParser:
     cp.add_argument("--out", type=Path, required=True, help="CSV of corrected joint targets to write")
     cp.add_argument("--nominal", type=Path, help="nominal robot model the controller uses "
                                                  "(default: robot.yaml beside the calibration)")
+
+    rt = sub.add_parser("router", help="run a Zenoh router that many cells join (docs/fleet.md)")
+    rt.add_argument("--config", type=Path, help="ROUTER.yaml: listen, connect, users_file, tls, acl")
+    ar = sub.add_parser("archive", help="keep a second copy of every campaign of every cell on the router")
+    ar.add_argument("--root", type=Path, required=True, help="directory of the copies: ROOT/<cell>/<campaign>/")
+    ar.add_argument("--config", type=Path, help="config whose bus section joins the router (an observer)")
+    fl = sub.add_parser("fleet", help="every cell on the router: status, recalibration after maintenance")
+    fl_sub = fl.add_subparsers(dest="fleet_command", required=True)
+    fs = fl_sub.add_parser("status", help="one table of every cell seen on the router")
+    fs.add_argument("--config", type=Path, help="config whose bus section joins the router")
+    fs.add_argument("--json", action="store_true")
+    fr = fl_sub.add_parser("recalibrate", help="scripted recalibration on several cells at once")
+    fr.add_argument("--config", type=Path, help="config whose bus section joins the router (an operator)")
+    fr.add_argument("--cells", required=True, help="A,B,...: the cells to recalibrate")
+    fr.add_argument("--plan", required=True, help="the plan's name in each daemon's plan directory")
+    fr.add_argument("--baselines", type=Path, required=True, help="directory of <cell>.yaml baselines")
+    fr.add_argument("--out", type=Path, default=Path("fleet-recalibration"),
+                    help="where each cell's fetched campaign and recalibration.yaml go")
+    fr.add_argument("--tolerance-mm", type=float, default=0.1)
+    fr.add_argument("--timeout", type=float, default=3600.0, help="seconds to wait for the cells")
+    fr.add_argument("--json", action="store_true", help="print the aggregated result as JSON")
 
     rc = sub.add_parser("recalibrate", help="after maintenance: measure PLAN, check the baseline, re-identify")
     rc.add_argument("--plan", type=Path, required=True)
@@ -592,7 +613,72 @@ def cmd_recalibrate(args: argparse.Namespace, console: Console) -> int:
     return rec.exit_code
 
 
-COMMANDS = {"daemon": cmd_daemon, "ctl": cmd_ctl, "run": cmd_run, "resume": cmd_resume, "record": cmd_record, "mcap": cmd_mcap, "plan": cmd_plan,
+def cmd_router(args: argparse.Namespace, console: Console) -> int:
+    from cell.fleet.router import load_router_config, run_router
+    cfg = load_router_config(args.config)
+    console.print(f"kincell router on {', '.join(cfg.listen)}"
+                  + (" (ACL)" if cfg.acl else " (no ACL: loopback only)"), soft_wrap=True)
+    return run_router(cfg)
+
+
+def _fleet_bus(config_path: Path | None, who: str) -> Any:
+    """The fleet tool's session: the config's bus section (a client of the router)."""
+    from cell.config import load_config
+    from cell.record.bus import Bus
+    return Bus(who, load_config(config_path).bus)
+
+
+def cmd_archive(args: argparse.Namespace, console: Console) -> int:
+    import json
+    import signal
+    import threading
+    from cell.fleet.archive import Archive
+    done = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: done.set())
+    with _fleet_bus(args.config, "archive") as bus:
+        archive = Archive(bus, args.root)
+        console.print(f"archiving every cell's campaigns under {args.root}", soft_wrap=True)
+        done.wait()
+        archive.close()
+    print(json.dumps(archive.stats.to_dict()))
+    return 0
+
+
+def cmd_fleet(args: argparse.Namespace, console: Console) -> int:
+    import json
+    from cell.fleet import commands as fc
+    if args.fleet_command == "status":
+        with _fleet_bus(args.config, "fleet") as bus:
+            rows = fc.fleet_status(bus)
+        if args.json:
+            print(json.dumps(rows, indent=2))
+        else:
+            Console().print(fc.status_table(rows))
+        return 0
+    cells = fc.parse_cells(args.cells)
+    from rich.progress import Progress
+    with _fleet_bus(args.config, "fleet") as bus, Progress(console=console, transient=not console.is_terminal) as bar:
+        tasks = {c: bar.add_task(c, total=None) for c in cells}
+
+        def on_progress(cell: str, status: dict) -> None:
+            p = status.get("progress") or {}
+            bar.update(tasks[cell], completed=p.get("done", 0), total=p.get("total"),
+                       description=f"{cell} {status.get('state')}")
+        results = fc.fleet_recalibrate(bus, cells, args.plan, args.baselines, args.out,
+                                       args.tolerance_mm, args.timeout, on_progress)
+    code = fc.aggregate_exit(results)
+    if args.json:
+        print(json.dumps({"exit_code": code, "cells": [r.to_dict() for r in results]}, indent=2))
+    else:
+        for r in results:
+            changed = ", ".join(d["name"] for d in r.significant)
+            console.print(f"{r.cell}: {r.verdict} (exit {r.exit_code})" + (f"; changed: {changed}" if changed else "")
+                          + (f"; {r.detail}" if r.detail else ""), highlight=False, soft_wrap=True)
+    return code
+
+
+COMMANDS = {"router": cmd_router, "archive": cmd_archive, "fleet": cmd_fleet, "daemon": cmd_daemon, "ctl": cmd_ctl, "run": cmd_run, "resume": cmd_resume, "record": cmd_record, "mcap": cmd_mcap, "plan": cmd_plan,
             "solve": cmd_solve, "compare": cmd_compare, "predict": cmd_predict, "simulate": cmd_simulate,
             "report": cmd_report, "compensate": cmd_compensate, "recalibrate": cmd_recalibrate}
 

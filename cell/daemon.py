@@ -1,7 +1,9 @@
 """``cell daemon``: the cell as a long-running service, commanded over Zenoh.
 
 Queryables ``kincell/<cell>/cmd/{start,pause,resume,abort,status}`` (``cell ctl`` is the client),
-a liveliness token ``kincell/<cell>/alive``, progress on ``campaign/progress``. One campaign runs
+a liveliness token ``kincell/<cell>/alive``, progress on ``campaign/progress``; for the fleet
+(``cell.fleet.serve``) ``status`` and ``record/*``, which need no command right. Joined to a
+router (``bus.connect``), the router's ACL decides who reaches which (docs/fleet.md). One campaign runs
 at a time, on a worker thread, holding the campaign's lock. SIGTERM finishes the reading in hand,
 lets the recorder close its segment and exits 0; under systemd it reports READY, STOPPING and
 pets the watchdog while its service loop is alive (a failed campaign is a status, not a reason
@@ -35,6 +37,7 @@ from cell.record import messages as msg
 from cell.record.bus import Bus, RequestRefused, daemon_bus_config
 from cell.record.logbridge import publish_logs
 from cell.config import CellConfig
+from cell.fleet.serve import serve_record, serve_status
 from cell.intent import RunOptions, RunRequest
 from cell.runner import RunHooks, RunResult, resume_campaign, run_campaign, start_campaign
 from cell.sequencer import Sequencer
@@ -78,6 +81,9 @@ class Daemon:
             self._logs.enter_context(publish_logs(self.bus))
             for name in COMMANDS:
                 self.bus.serve(f"{msg.CMD}/{name}", _refusing(getattr(self, f"_cmd_{name}")))
+            # the fleet's view (cell.fleet.serve): status and record, readable without command rights
+            serve_status(self.bus, _refusing(self._cmd_status), config.daemon.campaigns, config.cell)
+            serve_record(self.bus, config.daemon.campaigns)
             self._token = self.bus.alive_token(msg.ALIVE)
         except BaseException:
             self._logs.close()

@@ -46,6 +46,8 @@ from solver.errors import InputError
 KEY_ROOT = "kincell"
 CELL_RE = re.compile(r"^[A-Za-z0-9_-]+$")
 CMD = "cmd"
+STATUS = "status"                 # the daemon's status, readable without command rights
+RECORD = "record"                 # record/index, record/read: a daemon's record for the archive
 JSON = zenoh.Encoding.APPLICATION_JSON
 IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
 HOST_LOCAL_PROTOCOLS = frozenset({"unixsock-stream", "unixpipe"})   # reachable from this host only
@@ -145,18 +147,22 @@ class AclConfig(_Strict):
     @classmethod
     def _driver_keys(cls, drivers: dict[str, list[str]]) -> dict[str, list[str]]:
         for user, suffixes in drivers.items():
-            if not suffixes:
-                raise ValueError(f"driver {user!r}: list the key suffixes it may publish")
-            for suffix in suffixes:
-                _check_suffix(suffix)
-                try:
-                    probe = zenoh.KeyExpr(f"{KEY_ROOT}/c/{suffix}")
-                except zenoh.ZError:
-                    raise ValueError(f"driver {user!r}: {suffix!r} is not a key expression") \
-                        from None
-                if probe.intersects(f"{KEY_ROOT}/c/{CMD}/**"):
-                    raise ValueError(f"driver {user!r}: {suffix!r} reaches the command keys")
+            _check_driver_suffixes(user, suffixes)
         return drivers
+
+
+def _check_driver_suffixes(user: str, suffixes: list[str]) -> None:
+    """ValueError unless ``suffixes`` are key expressions a driver may hold (no command key)."""
+    if not suffixes:
+        raise ValueError(f"driver {user!r}: list the key suffixes it may publish")
+    for suffix in suffixes:
+        _check_suffix(suffix)
+        try:
+            probe = zenoh.KeyExpr(f"{KEY_ROOT}/c/{suffix}")
+        except zenoh.ZError:
+            raise ValueError(f"driver {user!r}: {suffix!r} is not a key expression") from None
+        if probe.intersects(f"{KEY_ROOT}/c/{CMD}/**"):
+            raise ValueError(f"driver {user!r}: {suffix!r} reaches the command keys")
 
 
 class BusConfig(_Strict):
@@ -294,9 +300,145 @@ def acl_config(acl: AclConfig, cell: str) -> dict[str, Any]:
             "subjects": subjects, "policies": policies}
 
 
-def zenoh_config(cfg: BusConfig, cell: str) -> zenoh.Config:
-    """The Zenoh session config for ``cfg`` (holds the password: do not log ``str()`` of it)."""
-    check_exposure(cfg)
+class FleetAcl(_Strict):
+    """Who may do what through a router that many cells share (``fleet_acl_config``).
+
+    ``cells``: each cell's own processes (its daemon, a separate recorder) by username: all of
+    that cell's keys and nothing of another's. ``operators``: a user and the cells it may
+    command; it reads every cell. ``observers`` (people, ``cell fleet status``, the archive)
+    read every cell, its status and its record, and command none. ``drivers``: a user and, per
+    cell, the key suffixes it may publish on (never a command or the durable record).
+    """
+
+    cells: dict[str, list[str]] = {}
+    operators: dict[str, list[str]] = {}
+    observers: list[str] = []
+    drivers: dict[str, dict[str, list[str]]] = {}
+
+    @model_validator(mode="after")
+    def _coherent(self) -> FleetAcl:
+        seen: dict[str, str] = {}
+        roles = [(f"cells.{c}", users) for c, users in self.cells.items()]
+        roles += [("operators", list(self.operators)), ("observers", self.observers),
+                  ("drivers", list(self.drivers))]
+        for role, users in roles:
+            for user in users:
+                if not user or ":" in user:
+                    raise ValueError(f"{role}: {user!r} is not a username")
+                if user in seen:
+                    raise ValueError(f"user {user!r} is in both {seen[user]} and {role}")
+                seen[user] = role
+        for cell in self.cells:
+            if not CELL_RE.match(cell):
+                raise ValueError(f"cells: {cell!r} is not a cell name (letters, digits, '_', '-')")
+        for who, cells in [*self.operators.items(), *self.drivers.items()]:
+            for cell in cells:
+                if cell not in self.cells:
+                    raise ValueError(f"{who!r}: cell {cell!r} is not one of cells "
+                                     f"({', '.join(self.cells) or 'none'})")
+        for user, per_cell in self.drivers.items():
+            for cell, suffixes in per_cell.items():
+                _check_driver_suffixes(user, suffixes)
+                for suffix in suffixes:     # allow rules only here: no deny to carve the record out
+                    if any(zenoh.KeyExpr(f"{KEY_ROOT}/c/{suffix}").intersects(f"{KEY_ROOT}/c/{t}")
+                           for t in BLOCKING_TOPICS):
+                        raise ValueError(f"driver {user!r}: {suffix!r} reaches the durable record")
+        return self
+
+
+class RouterConfig(_Strict):
+    """``cell router --config ROUTER.yaml``: a Zenoh router the cells of a hall join as clients.
+
+    ``connect``: other routers (the plant's), so halls form one network. The exposure rule is
+    the cell's: listening beyond loopback needs ``users_file`` and ``acl``."""
+
+    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
+    connect: tuple[str, ...] = ()
+    users_file: str | None = None
+    tls: TlsConfig | None = None
+    acl: FleetAcl | None = None
+
+    @field_validator("listen", "connect")
+    @classmethod
+    def _endpoints(cls, endpoints: tuple[str, ...]) -> tuple[str, ...]:
+        for endpoint in endpoints:
+            _split_endpoint(endpoint)
+        return endpoints
+
+    @model_validator(mode="after")
+    def _exposure(self) -> RouterConfig:
+        if not self.listen:
+            raise ValueError("listen: a router listens somewhere (e.g. tcp/127.0.0.1:7447)")
+        check_exposure(self.bus_config().model_copy(
+            update={"acl": AclConfig() if self.acl is not None else None}))
+        return self
+
+    def bus_config(self) -> BusConfig:
+        """The router's own session as a ``BusConfig`` (its ACL is the fleet's, set apart)."""
+        return BusConfig.model_construct(mode="router", listen=self.listen, connect=self.connect,
+                                         multicast_scouting=False, user=None, password_file=None,
+                                         users_file=self.users_file, tls=self.tls, acl=None)
+
+
+def fleet_acl_config(acl: FleetAcl) -> dict[str, Any]:
+    """Zenoh ``access_control`` for a router shared by cells: deny unless a role allows.
+
+    Allow rules only (Zenoh's deny beats any allow, so a scoped grant cannot be carved out of a
+    wider deny): a query is allowed when its key is *included* in an allowed key, so an
+    operator's ``kincell/A/cmd/**`` never covers ``kincell/B/cmd/start``, nor a wildcard query
+    on ``kincell/**``. Every role may learn of declarations anywhere (``declarations``): a
+    client's publisher only sends what some subscriber declared.
+    """
+    root = f"{KEY_ROOT}/**"
+    decl = ("declare_subscriber", "declare_liveliness_subscriber", "declare_queryable",
+            "liveliness_token")
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+
+    def rule(rid: str, flows: list[str], messages: tuple[str, ...], keys: list[str]) -> str:
+        rules.append({"id": rid, "permission": "allow", "flows": flows, "messages": list(messages),
+                      "key_exprs": keys})
+        return rid
+
+    def grant(sid: str, users: list[str], rule_ids: list[str]) -> None:
+        if users:     # a subject without usernames would match every remote: never emit one
+            subjects.append({"id": sid, "usernames": list(users)})
+            policies.append({"id": sid, "rules": rule_ids, "subjects": [sid]})
+
+    declarations = rule("declarations", ["egress"], decl, [root])
+    observe = [declarations,
+               rule("see-all", ["egress"], ACL_MESSAGES, [root]),
+               rule("watch-all", ["ingress"], ("declare_subscriber", "declare_liveliness_subscriber",
+                                               "liveliness_query"), [root]),
+               rule("ask-all", ["ingress"], ("query",),
+                    [f"{KEY_ROOT}/*/{STATUS}", f"{KEY_ROOT}/*/{RECORD}/**"])]
+    grant("observers", acl.observers, observe)
+    for user, cells in acl.operators.items():
+        grant(f"operator-{user}", [user], observe + [rule(
+            f"command-{user}", ["ingress"], ("query",), [f"{KEY_ROOT}/{c}/{CMD}/**" for c in cells])])
+    for cell, users in acl.cells.items():
+        grant(f"cell-{cell}", users, [declarations, rule(
+            f"own-{cell}", ["ingress", "egress"], ACL_MESSAGES, [f"{KEY_ROOT}/{cell}/**"])])
+    for user, per_cell in acl.drivers.items():
+        ids = [declarations]
+        for cell, suffixes in per_cell.items():
+            ids.append(rule(f"driver-{user}-{cell}-see", ["egress"], ACL_MESSAGES, [f"{KEY_ROOT}/{cell}/**"]))
+            ids.append(rule(f"driver-{user}-{cell}-watch", ["ingress"],
+                            ("declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"),
+                            [f"{KEY_ROOT}/{cell}/**"]))
+            ids.append(rule(f"driver-{user}-{cell}-write", ["ingress"], WRITE_MESSAGES,
+                            [f"{KEY_ROOT}/{cell}/{s}" for s in suffixes]))
+        grant(f"driver-{user}", [user], ids)
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def zenoh_config(cfg: BusConfig, cell: str, access_control: dict[str, Any] | None = None) -> zenoh.Config:
+    """The Zenoh session config for ``cfg`` (holds the password: do not log ``str()`` of it).
+    ``access_control`` replaces the one ``cfg.acl`` would make (a router's fleet ACL)."""
+    if access_control is None:
+        check_exposure(cfg)
     conf = zenoh.Config()
 
     def put(key: str, value: Any) -> None:
@@ -319,7 +461,9 @@ def zenoh_config(cfg: BusConfig, cell: str) -> zenoh.Config:
         for name, value in cfg.tls.model_dump().items():
             if value is not None:
                 put(f"transport/link/tls/{name}", value)
-    if cfg.acl is not None:
+    if access_control is not None:
+        put("access_control", access_control)
+    elif cfg.acl is not None:
         put("access_control", acl_config(cfg.acl, cell))
     return conf
 
@@ -524,10 +668,13 @@ class Bus:
                 pass
         self._session.close()
 
-    def key(self, suffix: str) -> str:
-        """``kincell/<cell>/<suffix>``; ``suffix`` may hold wildcards where a pattern is taken."""
+    def key(self, suffix: str, cell: str | None = None) -> str:
+        """``kincell/<cell>/<suffix>``; ``suffix`` may hold wildcards where a pattern is taken.
+        ``cell``: another cell's key (``*``: every cell's), for the fleet's tools; else this one's."""
         _check_suffix(suffix)
-        key = f"{self.prefix}/{suffix}"
+        if cell is not None and cell != "*" and not CELL_RE.match(cell):
+            raise ValueError(f"cell {cell!r}: letters, digits, '_' and '-' only")
+        key = f"{self.prefix if cell is None else f'{KEY_ROOT}/{cell}'}/{suffix}"
         try:
             zenoh.KeyExpr(key)
         except zenoh.ZError:
@@ -568,15 +715,15 @@ class Bus:
         except zenoh.ZError as exc:
             raise BusError(f"publish on {key}: {zenoh_reason(exc)}") from None
 
-    def subscribe(self, pattern: str,
-                  callback: Callable[[str, dict[str, Any]], None]) -> zenoh.Subscriber[None]:
+    def subscribe(self, pattern: str, callback: Callable[[str, dict[str, Any]], None],
+                  cell: str | None = None) -> zenoh.Subscriber[None]:
         """Call ``callback(full key, message)`` for each JSON object put on keys matching
         ``pattern``. Non-JSON payloads and payloads over ``MAX_MESSAGE_BYTES`` (not decoded) are
         dropped; a raising callback is logged and the subscription goes on: one bad message must
         not silence a recorder. Each kind of trouble is logged at most once per 10 s per
         subscription, so a flood of bad messages is a few log lines.
         """
-        key = self.key(pattern)
+        key = self.key(pattern, cell)
         throttle = Throttle(_log, 10.0)
 
         def on_sample(sample: zenoh.Sample) -> None:
@@ -649,13 +796,13 @@ class Bus:
         return self._keep(self._session.declare_queryable(key, on_query))
 
     def request(self, suffix: str, payload: dict[str, Any] | None = None,
-                timeout_s: float = 2.0) -> dict[str, Any]:
+                timeout_s: float = 2.0, cell: str | None = None) -> dict[str, Any]:
         """The first OK reply to a query on ``suffix``.
 
         Raises BusError with the server's message on an error reply, BusTimeout when no reply
         came: nothing serves the key, the ACL refused the query, or ``timeout_s`` passed.
         """
-        key = self.key(suffix)
+        key = self.key(suffix, cell)
         try:
             replies = self._session.get(
                 key, payload=None if payload is None else encode_json(payload),
@@ -703,3 +850,12 @@ class Bus:
         except zenoh.ZError as exc:
             raise BusError(f"liveliness query on {key}: {zenoh_reason(exc)}") from None
         return any(reply.ok is not None for reply in replies)
+
+    def alive_cells(self, suffix: str = "alive", timeout_s: float = 1.0) -> list[str]:
+        """The cells whose token on ``suffix`` is present now (a router's whole fleet), sorted."""
+        key = self.key(suffix, "*")
+        try:
+            replies = self._session.liveliness().get(key, timeout=timeout_s)
+        except zenoh.ZError as exc:
+            raise BusError(f"liveliness query on {key}: {zenoh_reason(exc)}") from None
+        return sorted({str(r.ok.key_expr).split("/")[1] for r in replies if r.ok is not None})

@@ -1,0 +1,163 @@
+"""What a daemon serves the fleet: its status without command rights and its record to copy.
+
+``record/index`` lists the campaigns under the daemon's campaign root (segments with their size,
+campaign files with size and mtime); ``record/read`` returns the messages of one segment from a
+given index on, as the segment reader decodes them, so a copy made from the replies holds the
+same messages in the same order; ``record/file`` returns one of the campaign's small files by
+its fixed name. A request names a campaign and a segment by name: anything that is not one plain
+name in the root is refused, so a remote never chooses a path.
+
+Handlers run on Zenoh threads and only read: the cell never waits for the archive (a slow
+reader delays its own replies, not the campaign, whose recorder writes on its own thread).
+A segment is parsed once per size it had (``_SegmentCache``), not once per request.
+"""
+from __future__ import annotations
+
+import datetime as dt
+import re
+import threading
+from collections import OrderedDict
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from cell.record.bus import RECORD, STATUS, Bus, RequestRefused
+from cell.record.segments import SegmentContents, list_segments, read_segment
+
+READ_LIMIT = 500             # messages per record/read reply (the archive asks again from there)
+CAMPAIGN_FILES = ("plan.yaml", "robot.yaml", "run.yaml", "cell.yaml", "campaign.yaml",
+                  "measurements.csv", "calibration.yaml", "recalibration.yaml")
+NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
+SEGMENT = re.compile(r"^\d{4,}\.mcap$")
+
+
+class _SegmentCache:
+    """The last few segments read, keyed by (path, size, mtime): a growing segment is re-read
+    only once it grew, a sealed one once."""
+
+    def __init__(self, size: int = 16) -> None:
+        self._size = size
+        self._lock = threading.Lock()
+        self._entries: OrderedDict[Path, tuple[tuple[int, int], SegmentContents]] = OrderedDict()
+
+    def read(self, path: Path) -> SegmentContents:
+        st = path.stat()
+        stamp = (st.st_size, st.st_mtime_ns)
+        with self._lock:
+            hit = self._entries.get(path)
+            if hit is not None and hit[0] == stamp:
+                self._entries.move_to_end(path)
+                return hit[1]
+        contents = read_segment(path)
+        with self._lock:
+            self._entries[path] = (stamp, contents)
+            self._entries.move_to_end(path)
+            while len(self._entries) > self._size:
+                self._entries.popitem(last=False)
+        return contents
+
+
+def message_to_wire(m: Any) -> dict[str, Any]:
+    return {"topic": m.topic, "schema_name": m.schema_name, "message": m.message,
+            "log_time_ns": m.log_time_ns, "publish_time_ns": m.publish_time_ns,
+            "sequence": m.sequence}
+
+
+class RecordServer:
+    """The record queryables of one daemon, over the campaigns under ``root``."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = Path(root)
+        self._cache = _SegmentCache()
+
+    def _campaign(self, name: Any) -> Path:
+        if not isinstance(name, str) or not NAME.match(name):
+            raise RequestRefused(f"campaign {name!r} is not a campaign name")
+        path = self.root / name
+        if not (path / "log").is_dir() or path.is_symlink():
+            raise RequestRefused(f"no campaign {name!r}")
+        return path
+
+    def index(self, request: dict | None) -> dict:
+        campaigns = []
+        if self.root.is_dir():
+            for directory in sorted(self.root.iterdir()):
+                if directory.is_symlink() or not NAME.match(directory.name) \
+                        or not (directory / "log").is_dir():
+                    continue
+                segments = [{"name": p.name, "size": p.stat().st_size}
+                            for p in list_segments(directory / "log")]
+                files = {}
+                for name in CAMPAIGN_FILES:
+                    f = directory / name
+                    if f.is_file():
+                        st = f.stat()
+                        files[name] = [st.st_size, st.st_mtime_ns]
+                campaigns.append({"name": directory.name, "segments": segments, "files": files})
+        return {"campaigns": campaigns}
+
+    def read(self, request: dict | None) -> dict:
+        request = request or {}
+        directory = self._campaign(request.get("campaign"))
+        segment, start = request.get("segment"), request.get("start", 0)
+        if not isinstance(segment, str) or not SEGMENT.match(segment):
+            raise RequestRefused(f"segment {segment!r} is not a segment name (NNNN.mcap)")
+        if not isinstance(start, int) or isinstance(start, bool) or start < 0:
+            raise RequestRefused(f"start {start!r}: a message index >= 0")
+        path = directory / "log" / segment
+        if not path.is_file():
+            raise RequestRefused(f"no segment {segment} in campaign {directory.name}")
+        contents = self._cache.read(path)
+        chunk = contents.messages[start:start + READ_LIMIT]
+        return {"messages": [message_to_wire(m) for m in chunk], "total": len(contents.messages),
+                "complete": contents.complete, "metadata": [list(m) for m in contents.metadata]}
+
+    def file(self, request: dict | None) -> dict:
+        request = request or {}
+        directory = self._campaign(request.get("campaign"))
+        name = request.get("name")
+        if name not in CAMPAIGN_FILES:
+            raise RequestRefused(f"file {name!r} is not one of {', '.join(CAMPAIGN_FILES)}")
+        path = directory / name
+        if not path.is_file():
+            raise RequestRefused(f"campaign {directory.name} has no {name}")
+        return {"name": name, "text": path.read_text(encoding="utf-8")}
+
+
+def serve_record(bus: Bus, root: Path) -> RecordServer:
+    """Declare ``record/index``, ``record/read`` and ``record/file`` on ``bus`` over ``root``."""
+    server = RecordServer(root)
+    bus.serve(f"{RECORD}/index", server.index)
+    bus.serve(f"{RECORD}/read", server.read)
+    bus.serve(f"{RECORD}/file", server.file)
+    return server
+
+
+def last_results(root: Path) -> dict[str, Any]:
+    """The cell's last calibration (campaign, date) and last recalibration verdict under
+    ``root``, for ``cell fleet status``: newest file of each kind by modification time."""
+    out: dict[str, Any] = {"last_calibration": None, "last_recalibration": None}
+    if not Path(root).is_dir():
+        return out
+    for key, name in (("last_calibration", "calibration.yaml"), ("last_recalibration", "recalibration.yaml")):
+        newest = max(Path(root).glob(f"*/{name}"), key=lambda p: p.stat().st_mtime_ns, default=None)
+        if newest is None:
+            continue
+        entry: dict[str, Any] = {"campaign": newest.parent.name, "date": dt.datetime.fromtimestamp(
+            newest.stat().st_mtime, dt.timezone.utc).isoformat(timespec="seconds")}
+        if name == "recalibration.yaml":
+            try:
+                entry["verdict"] = (yaml.safe_load(newest.read_text(encoding="utf-8")) or {}).get("verdict")
+            except (OSError, yaml.YAMLError):
+                entry["verdict"] = None
+        out[key] = entry
+    return out
+
+
+def serve_status(bus: Bus, status: Any, root: Path, cell: str) -> None:
+    """Declare ``status``: the daemon's own status (``status(None)``, the ``cmd/status`` handler)
+    with the cell's name and last results, readable by observers (no command right needed)."""
+    def handler(request: dict | None) -> dict:
+        return {"cell": cell, **status(None), **last_results(root)}
+    bus.serve(STATUS, handler)
