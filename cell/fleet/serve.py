@@ -115,10 +115,10 @@ class RecordServer:
 
     def file(self, request: dict | None) -> dict:
         request = request or {}
-        directory = self._campaign(request.get("campaign"))
         name = request.get("name")
         if name not in CAMPAIGN_FILES:
             raise RequestRefused(f"file {name!r} is not one of {', '.join(CAMPAIGN_FILES)}")
+        directory = self._campaign(request.get("campaign"))
         path = directory / name
         if not path.is_file():
             raise RequestRefused(f"campaign {directory.name} has no {name}")

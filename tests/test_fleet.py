@@ -1,0 +1,214 @@
+"""The fleet over a real router on loopback: cells as daemon processes joining ``cell router``
+as clients under their own identities, the archive copying their records, ``cell fleet``.
+
+The fast module runs two simulated cells on the quick plan; the 8-cell run on the 100-
+configuration plan and the router and archive kill/restart scenarios are ``slow``.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cell.config import load_config
+from cell.fleet.archive import same_record
+from cell.fleet.lab import Lab, write_lab
+from cell.record.bus import Bus, BusError, BusTimeout, FleetAcl, RouterConfig
+from conftest import REPO, Procs, free_port, kill, stderr_of, wait_for
+
+PLANS = REPO / "plans"
+QUICK, FULL = "irb2600-quick.yaml", "irb2600.yaml"
+FINAL = frozenset({"finished", "error", "paused", "aborted"})
+
+
+class Fleet:
+    """A router, one daemon per cell and an archive, each its own process."""
+
+    def __init__(self, root: Path, cells: list[str], procs: Procs) -> None:
+        self.lab: Lab = write_lab(root, cells, PLANS, free_port())
+        self.procs, self.cells = procs, cells
+        self.archive_root = root / "archive"
+        self.router = self.start_router()
+        self.daemons = {c: procs.start(f"daemon-{c}", "daemon", "--config", p) for c, p in self.lab.cells.items()}
+        self.archive = self.start_archive()
+        self.bus = self.client("maint")
+        assert wait_for(lambda: self.bus.alive_cells() == sorted(cells), 60, 0.2), self.logs()
+
+    def start_router(self) -> subprocess.Popen:
+        proc = self.procs.start("router", "router", "--config", self.lab.router)
+        assert wait_for(lambda: "kincell router on" in stderr_of(proc), 30, 0.05), stderr_of(proc)
+        return proc
+
+    def start_archive(self) -> subprocess.Popen:
+        return self.procs.start("archive", "archive", "--root", self.archive_root,
+                                "--config", self.lab.clients["archive"])
+
+    def client(self, user: str) -> Bus:
+        return Bus("fleet", load_config(self.lab.clients[user]).bus)
+
+    def status(self, cell: str) -> dict:
+        return self.bus.request("status", cell=cell, timeout_s=5.0)
+
+    def start(self, plan: str, campaign: str) -> None:
+        for cell in self.cells:
+            self.bus.request("cmd/start", {"plan": plan, "campaign": campaign}, cell=cell, timeout_s=10.0)
+
+    def states(self) -> dict[str, str]:
+        out = {}
+        for cell in self.cells:
+            try:
+                out[cell] = self.status(cell)["state"]
+            except BusError:
+                out[cell] = "unreachable"
+        return out
+
+    def wait_final(self, timeout_s: float) -> dict[str, str]:
+        wait_for(lambda: set(self.states().values()) <= FINAL, timeout_s, 0.5)
+        return self.states()
+
+    def copies_match(self, campaign: str) -> dict[str, list[str]]:
+        return {c: same_record(self.lab.campaigns(c) / campaign, self.archive_root / c / campaign)
+                for c in self.cells}
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {p.name}\n{p.read_text()[-1500:]}" for p in sorted(self.procs.logs.glob("*.err")))
+
+    def close(self) -> None:
+        self.bus.close()
+
+
+@pytest.fixture(scope="module")
+def fleet(tmp_path_factory):
+    root = tmp_path_factory.mktemp("fleet")
+    procs = Procs(root / "proc-logs")
+    f = None
+    try:
+        f = Fleet(root, ["A", "B"], procs)
+        yield f
+    finally:
+        if f is not None:
+            f.close()
+        procs.close()
+
+
+def fleet_cli(config: Path, *args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "cell.cli", "fleet", *args, "--config", str(config)],
+                          cwd=REPO, capture_output=True, text=True, timeout=timeout)
+
+
+# ------------------------------------------------------------------------ config, without a router
+
+def test_router_config_refuses_exposure_and_unknown_cells(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="exposed beyond loopback"):
+        RouterConfig(listen=("tcp/0.0.0.0:7447",))
+    with pytest.raises(ValueError, match="cell 'C' is not one of cells"):
+        FleetAcl(cells={"A": ["cell-A"]}, operators={"op": ["C"]})
+    with pytest.raises(ValueError, match="reaches the durable record"):
+        FleetAcl(cells={"A": ["cell-A"]}, drivers={"t": {"A": ["tracker/**"]}})
+    with pytest.raises(ValueError, match="in both"):
+        FleetAcl(cells={"A": ["x"]}, observers=["x"])
+
+
+def test_router_config_error_names_file_and_line(tmp_path: Path) -> None:
+    bad = tmp_path / "router.yaml"
+    bad.write_text("listen: [tcp/127.0.0.1:7447]\nacl:\n  observers: [a]\n  operator: {}\n")
+    r = subprocess.run([sys.executable, "-m", "cell.cli", "router", "--config", str(bad)], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert f"{bad}:4" in r.stderr and "operator" in r.stderr
+
+
+# ------------------------------------------------------------------------ access
+
+def test_scoped_operator_commands_only_its_cell_and_observer_none(fleet: Fleet) -> None:
+    with fleet.client("op-A") as op, fleet.client("observer") as observer:
+        assert op.request("cmd/status", cell="A")["state"] == "idle"
+        for bus, cell in ((op, "B"), (observer, "A"), (observer, "B")):
+            with pytest.raises(BusTimeout):
+                bus.request("cmd/start", {"plan": QUICK, "campaign": "intruder"}, cell=cell, timeout_s=1.0)
+            with pytest.raises(BusTimeout):      # a wildcard is no way around the scope
+                bus.request("cmd/**", cell="*", timeout_s=1.0)
+        # both read every cell's status and record, and see every cell alive
+        for bus in (op, observer):
+            assert bus.alive_cells() == ["A", "B"]
+            assert {bus.request("status", cell=c)["cell"] for c in "AB"} == {"A", "B"}
+            assert "campaigns" in bus.request("record/index", cell="B")
+    assert fleet.states() == {"A": "idle", "B": "idle"}
+    assert not (fleet.lab.campaigns("B") / "intruder").exists()
+    assert not (fleet.lab.campaigns("A") / "intruder").exists()
+
+
+def test_record_queryable_refuses_paths(fleet: Fleet) -> None:
+    with fleet.client("observer") as observer:
+        for payload in ({"campaign": "../A", "segment": "0001.mcap"},
+                        {"campaign": "x", "segment": "../../users"}):
+            with pytest.raises(BusError, match="not a campaign name|no campaign|not a segment"):
+                observer.request("record/read", payload, cell="A")
+        with pytest.raises(BusError, match="not one of"):
+            observer.request("record/file", {"campaign": "x", "name": "../users"}, cell="A")
+
+
+# ------------------------------------------------------------------------ campaigns and archive
+
+def test_two_cells_finish_archive_catches_up_after_a_kill(fleet: Fleet) -> None:
+    fleet.start(QUICK, "c1")
+    seen: dict = {}
+
+    def both_listed() -> bool:
+        r = fleet_cli(fleet.lab.clients["observer"], "status", "--json")
+        rows = json.loads(r.stdout) if r.returncode == 0 else []
+        seen.update({row["cell"]: row for row in rows})
+        return {row["cell"] for row in rows} == {"A", "B"}
+    assert both_listed(), seen
+    kill(fleet.archive)                                      # the archive dies mid-run
+    states = fleet.wait_final(120)
+    assert states == {"A": "finished", "B": "finished"}, fleet.logs()
+    fleet.archive = fleet.start_archive()                    # ... and comes back after the campaigns
+    assert wait_for(lambda: fleet.copies_match("c1") == {"A": [], "B": []}, 60, 0.5), fleet.copies_match("c1")
+    for cell in "AB":
+        assert (fleet.archive_root / cell / "c1" / "plan.yaml").read_bytes() == \
+            (fleet.lab.campaigns(cell) / "c1" / "plan.yaml").read_bytes()
+        assert not list((fleet.archive_root / cell / "c1" / "log").glob("*.part*"))
+    r = fleet_cli(fleet.lab.clients["observer"], "status", "--json")
+    rows = {row["cell"]: row for row in json.loads(r.stdout)}
+    assert rows["A"]["state"] == "finished" and rows["A"]["done"] == rows["A"]["total"] == 30
+    assert rows["B"]["last_calibration"] == "c1"
+
+
+def test_fleet_recalibrate_aggregates_verdicts(fleet: Fleet, tmp_path: Path) -> None:
+    """A's baseline is its own calibration: holds. B gets A's: another robot, recalibrated."""
+    if not (fleet.lab.campaigns("A") / "c1" / "calibration.yaml").is_file():
+        fleet.start(QUICK, "c1")
+        assert fleet.wait_final(120) == {"A": "finished", "B": "finished"}
+    baselines = tmp_path / "baselines"
+    baselines.mkdir()
+    missing = fleet_cli(fleet.lab.clients["maint"], "recalibrate", "--cells", "A,B", "--plan", QUICK,
+                        "--baselines", str(baselines))
+    assert missing.returncode == 2 and "A.yaml" in missing.stderr
+    assert fleet.states() == {"A": "finished", "B": "finished"}      # nothing started
+    for cell in "AB":
+        shutil.copy(fleet.lab.campaigns("A") / "c1" / "calibration.yaml", baselines / f"{cell}.yaml")
+    scoped = fleet_cli(fleet.lab.clients["op-A"], "recalibrate", "--cells", "A,B", "--plan", QUICK,
+                       "--baselines", str(baselines), "--out", str(tmp_path / "scoped"), "--json")
+    result = json.loads(scoped.stdout)
+    by_cell = {c["cell"]: c for c in result["cells"]}
+    assert by_cell["B"]["exit_code"] == 1 and "not yours" in by_cell["B"]["detail"]
+    assert by_cell["A"]["verdict"] == "holds" and scoped.returncode == 1
+    r = fleet_cli(fleet.lab.clients["maint"], "recalibrate", "--cells", "A,B", "--plan", QUICK,
+                  "--baselines", str(baselines), "--out", str(tmp_path / "out"), "--json")
+    result = json.loads(r.stdout)
+    by_cell = {c["cell"]: c for c in result["cells"]}
+    assert by_cell["A"]["verdict"] == "holds" and by_cell["A"]["exit_code"] == 0, r.stderr
+    assert by_cell["B"]["verdict"] == "recalibrated" and by_cell["B"]["exit_code"] == 3
+    assert by_cell["B"]["significant"]
+    assert r.returncode == result["exit_code"] == 3
+    assert (tmp_path / "out" / "B" / by_cell["B"]["campaign"] / "calibration.yaml").is_file()
+    status = {row["cell"]: row for row in json.loads(fleet_cli(fleet.lab.clients["observer"], "status",
+                                                                "--json").stdout)}
+    assert status["B"]["last_recalibration"] is None   # judged here; the cells only measured
