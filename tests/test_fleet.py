@@ -212,3 +212,64 @@ def test_fleet_recalibrate_aggregates_verdicts(fleet: Fleet, tmp_path: Path) -> 
     status = {row["cell"]: row for row in json.loads(fleet_cli(fleet.lab.clients["observer"], "status",
                                                                 "--json").stdout)}
     assert status["B"]["last_recalibration"] is None   # judged here; the cells only measured
+
+
+# ------------------------------------------------------------------------ the closing scenarios (slow)
+
+EIGHT = [f"cell{i}" for i in range(1, 9)]
+
+
+@pytest.fixture
+def eight(tmp_path: Path, procs: Procs):
+    f = Fleet(tmp_path, EIGHT, procs)
+    try:
+        yield f
+    finally:
+        f.close()
+
+
+def mid_run(fleet: Fleet, at_least: int = 5) -> None:
+    """Wait until every cell has finished a few configurations (and none all of them)."""
+    def done() -> list[int]:
+        return [(fleet.status(c).get("progress") or {}).get("done", 0) for c in fleet.cells]
+    assert wait_for(lambda: min(done()) >= at_least, 60, 0.05), done()
+
+
+@pytest.mark.slow
+def test_eight_cells_on_one_router_all_finish_and_are_archived(eight: Fleet) -> None:
+    eight.start(FULL, "c1")
+    r = fleet_cli(eight.lab.clients["observer"], "status", "--json")
+    rows = json.loads(r.stdout)
+    assert [row["cell"] for row in rows] == EIGHT
+    assert any(row["state"] == "running" for row in rows), rows
+    assert eight.wait_final(600) == dict.fromkeys(EIGHT, "finished"), eight.logs()
+    assert wait_for(lambda: all(not p for p in eight.copies_match("c1").values()), 120, 1.0), \
+        eight.copies_match("c1")
+
+
+@pytest.mark.slow
+def test_router_killed_and_restarted_mid_run_loses_nothing(eight: Fleet) -> None:
+    eight.start(FULL, "c1")
+    mid_run(eight)
+    kill(eight.router)
+    time.sleep(1.0)
+    eight.router = eight.start_router()
+    assert eight.wait_final(600) == dict.fromkeys(EIGHT, "finished"), eight.logs()
+    for cell in EIGHT:      # nothing lost at the cells: every configuration measured
+        assert (eight.lab.campaigns(cell) / "c1" / "measurements.csv").is_file()
+        assert eight.status(cell)["progress"]["done"] == 100
+    assert wait_for(lambda: all(not p for p in eight.copies_match("c1").values()), 120, 1.0), \
+        eight.copies_match("c1")
+
+
+@pytest.mark.slow
+def test_archive_killed_mid_run_catches_up(eight: Fleet) -> None:
+    eight.start(FULL, "c1")
+    mid_run(eight)
+    kill(eight.archive)
+    parts = list(eight.archive_root.glob("*/c1/log/*.part"))
+    eight.archive = eight.start_archive()
+    assert eight.wait_final(600) == dict.fromkeys(EIGHT, "finished"), eight.logs()
+    assert wait_for(lambda: all(not p for p in eight.copies_match("c1").values()), 120, 1.0), \
+        (eight.copies_match("c1"), parts)
+    assert not list(eight.archive_root.glob("*/c1/log/*.part*"))
