@@ -3,8 +3,8 @@
 
 Each cell is its own daemon process, a client of ``cell router`` on loopback with the fleet's
 ACL, running a campaign of the plan at time scale 0 (so the figures are the cell's and the
-bus's own cost, not motion or dwell); ``cell archive`` copies every record. Measured per fleet
-size: campaign wall time (ratio to one cell), messages per second delivered by the router to
+bus's own cost, not motion or dwell; each cell then solves and reports, as a daemon does); ``cell archive`` copies every record. Measured per fleet
+size: campaign wall time (ratio to one cell) and the part until every configuration was measured, messages per second delivered by the router to
 one observer and copied by the archive, how long the archive trails the last cell, the router's
 and archive's CPU (seconds and share of one core) and peak memory, and the record per campaign.
 Then the cell's orchestration overhead per configuration, pipelined against one-at-a-time
@@ -111,12 +111,18 @@ def run_fleet(n: int, plan: str, root: Path) -> dict:
             for cell in cells:
                 bus.request("cmd/start", {"plan": plan, "campaign": "c1"}, cell=cell, timeout_s=10.0)
             states: dict[str, str] = {}
+            measured: dict[str, float] = {}        # when a cell's last configuration was done
             while True:
                 for cell in cells:
                     try:
-                        states[cell] = bus.request("status", cell=cell, timeout_s=5.0)["state"]
+                        status = bus.request("status", cell=cell, timeout_s=5.0)
                     except BusError:
                         states[cell] = "unreachable"
+                        continue
+                    states[cell] = status["state"]
+                    progress = status.get("progress") or {}
+                    if cell not in measured and progress.get("total") and progress.get("done") == progress["total"]:
+                        measured[cell] = time.monotonic()
                 if set(states.values()) <= FINAL:
                     break
                 time.sleep(0.1)
@@ -135,6 +141,7 @@ def run_fleet(n: int, plan: str, root: Path) -> dict:
         seg_bytes = sum(s.stat().st_size for s in segments)
         files_bytes = sum(f.stat().st_size for c in cells for f in (lab.campaigns(c) / "c1").rglob("*") if f.is_file())
         return {"cells": n, "states": sorted(set(states.values())), "wall_s": t1 - t0,
+                "measured_s": max(measured.values(), default=t1) - t0,
                 "archive_done_s": t2 - t0, "archive_lag_s": t2 - t1,
                 "router_msgs_per_s": delivered / (t1 - t0), "router_kb_per_s": delivered_bytes / 1024 / (t1 - t0),
                 "archive_msgs_per_s": messages / (t2 - t0),
@@ -199,11 +206,11 @@ def main() -> None:
         return
     one = fleets[0]["wall_s"]
     table = Table(title=f"kincell fleet benchmark ({args.plan.name}, time scale 0, one router, loopback)")
-    for col in ("cells", "wall s (x 1st)", "router msg/s (kB/s)", "archive msg/s", "archive lag s",
+    for col in ("cells", "wall s (x 1st)", "measuring s", "router msg/s (kB/s)", "archive msg/s", "archive lag s",
                 "router CPU s (core)", "archive CPU s (core)", "peak MB router / archive", "record / campaign"):
         table.add_column(col)
     for f in fleets:
-        table.add_row(str(f["cells"]), f"{f['wall_s']:.2f} ({f['wall_s'] / one:.2f})",
+        table.add_row(str(f["cells"]), f"{f['wall_s']:.2f} ({f['wall_s'] / one:.2f})", f"{f['measured_s']:.2f}",
                       f"{f['router_msgs_per_s']:.0f} ({f['router_kb_per_s']:.0f})", f"{f['archive_msgs_per_s']:.0f}",
                       f"{f['archive_lag_s']:.2f}", f"{f['router_cpu_s']:.2f} ({f['router_cpu_share']:.0%})",
                       f"{f['archive_cpu_s']:.2f} ({f['archive_cpu_share']:.0%})",
