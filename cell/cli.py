@@ -151,6 +151,8 @@ def _parser() -> argparse.ArgumentParser:
     ar = sub.add_parser("archive", help="keep a second copy of every campaign of every cell on the router")
     ar.add_argument("--root", type=Path, required=True, help="directory of the copies: ROOT/<cell>/<campaign>/")
     ar.add_argument("--config", type=Path, help="config whose bus section joins the router (an observer)")
+    ar.add_argument("--solve", action="store_true",
+                    help="solve and report here the finished campaigns a cell did not solve")
     fl = sub.add_parser("fleet", help="every cell on the router: status, recalibration after maintenance")
     fl_sub = fl.add_subparsers(dest="fleet_command", required=True)
     fs = fl_sub.add_parser("status", help="one table of every cell seen on the router")
@@ -637,7 +639,7 @@ def cmd_archive(args: argparse.Namespace, console: Console) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     with _fleet_bus(args.config, "archive") as bus:
-        archive = Archive(bus, args.root)
+        archive = Archive(bus, args.root, solve=args.solve)
         console.print(f"archiving every cell's campaigns under {args.root}", soft_wrap=True)
         done.wait()
         archive.close()

@@ -30,7 +30,8 @@ FINAL = frozenset({"finished", "error", "paused", "aborted"})
 class Fleet:
     """A router, one daemon per cell and an archive, each its own process."""
 
-    def __init__(self, root: Path, cells: list[str], procs: Procs) -> None:
+    def __init__(self, root: Path, cells: list[str], procs: Procs, solve: bool = False) -> None:
+        self.solve = solve
         self.lab: Lab = write_lab(root, cells, PLANS, free_port())
         self.procs, self.cells = procs, cells
         self.archive_root = root / "archive"
@@ -47,7 +48,7 @@ class Fleet:
 
     def start_archive(self) -> subprocess.Popen:
         return self.procs.start("archive", "archive", "--root", self.archive_root,
-                                "--config", self.lab.clients["archive"])
+                                "--config", self.lab.clients["archive"], *(["--solve"] if self.solve else []))
 
     def client(self, user: str) -> Bus:
         return Bus("fleet", load_config(self.lab.clients[user]).bus)
@@ -273,3 +274,21 @@ def test_archive_killed_mid_run_catches_up(eight: Fleet) -> None:
     assert wait_for(lambda: all(not p for p in eight.copies_match("c1").values()), 120, 1.0), \
         (eight.copies_match("c1"), parts)
     assert not list(eight.archive_root.glob("*/c1/log/*.part*"))
+
+
+@pytest.mark.slow
+def test_archive_solves_and_reports_what_the_cells_did_not(tmp_path: Path, procs: Procs) -> None:
+    f = Fleet(tmp_path, ["A", "B"], procs, solve=True)
+    try:
+        for cell in f.cells:
+            f.bus.request("cmd/start", {"plan": QUICK, "campaign": "m1", "no_solve": True}, cell=cell,
+                          timeout_s=10.0)
+        assert f.wait_final(120) == {"A": "finished", "B": "finished"}, f.logs()
+        for cell in f.cells:
+            copy = f.archive_root / cell / "m1"
+            assert wait_for(lambda: (copy / "report" / "index.html").is_file(), 180, 0.5), f.logs()
+            assert (copy / "calibration.yaml").is_file()
+            assert not (f.lab.campaigns(cell) / "m1" / "calibration.yaml").exists()
+            assert f.copies_match("m1")[cell] == []       # solving added files, not messages
+    finally:
+        f.close()

@@ -9,7 +9,12 @@ copy ends with the same messages in the same order as the cell's segment. The ce
 it answers queries from what is on its disk.
 
 Layout: ``ROOT/<cell>/<campaign>/`` as on the cell (``log/NNNN.mcap`` plus the campaign's
-files). A segment being copied is ``NNNN.mcap.part`` (fsynced after each batch); it becomes
+files). With ``solve``, a finished campaign the cell did not solve (``--no-solve``, a recalibration's
+measuring run) is solved and reported centrally once its copy is complete: ``cell solve`` then
+``cell report`` on the copy, with the campaign's own method, in a child process one at a time
+(a solve's numerics never hold up copying, a crash of one costs only its campaign).
+
+A segment being copied is ``NNNN.mcap.part`` (fsynced after each batch); it becomes
 ``NNNN.mcap`` when the cell's segment is complete and every message is in. A ``.part`` left by
 a killed archive is set aside (``.part.old``) and fetched again from the start, then dropped.
 """
@@ -17,6 +22,9 @@ from __future__ import annotations
 
 import logging
 import os
+import queue
+import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -66,8 +74,11 @@ class ArchiveStats:
 class Archive:
     """Keeps ``root`` a copy of every cell's campaigns; ``close()`` stops and closes the copies."""
 
-    def __init__(self, bus: Bus, root: Path, poll_s: float = POLL_S) -> None:
+    def __init__(self, bus: Bus, root: Path, poll_s: float = POLL_S, solve: bool = False) -> None:
         self._bus, self.root, self._poll_s = bus, Path(root), poll_s
+        self._solve = solve
+        self._solve_queue: queue.Queue[Path | None] = queue.Queue()
+        self._solved: set[Path] = set()
         self.root.mkdir(parents=True, exist_ok=True)
         self._copies: dict[tuple[str, str, str], _Copy] = {}
         self._files: dict[tuple[str, str, str], list[int]] = {}
@@ -81,6 +92,8 @@ class Archive:
         bus.subscribe(msg.EVENT, self._on_news, cell="*")
         self._thread = threading.Thread(target=self._loop, name="archive", daemon=True)
         self._thread.start()
+        self._solver = threading.Thread(target=self._solve_loop, name="archive-solve", daemon=True)
+        self._solver.start()
 
     # ------------------------------------------------------------------ wake-ups (Zenoh threads)
     def _on_news(self, key: str, message: dict) -> None:
@@ -125,10 +138,32 @@ class Archive:
             directory = self.root / cell / name
             (directory / "log").mkdir(parents=True, exist_ok=True)
             self._sync_files(cell, name, directory, campaign.get("files") or {})
+            complete = True
             for segment in campaign.get("segments", []):
                 if isinstance(segment.get("name"), str) and SEGMENT.match(segment["name"]):
                     copied += self._sync_segment(cell, name, directory, segment["name"], segment.get("size"))
+                    complete &= self._copies[(cell, name, segment["name"])].complete
+            if self._solve and complete and directory not in self._solved and _unsolved_finished(directory):
+                self._solved.add(directory)
+                self._solve_queue.put(directory)
         return copied
+
+    def _solve_loop(self) -> None:
+        """Solve and report the queued copies, one child process at a time."""
+        while True:
+            directory = self._solve_queue.get()
+            if directory is None:
+                return
+            method = _run_options(directory).get("method")
+            for args in (["solve", str(directory)] + (["--method", method] if isinstance(method, str) else []),
+                         ["report", str(directory)]):
+                done = subprocess.run([sys.executable, "-m", "cell.cli", *args], capture_output=True, text=True)
+                if done.returncode != 0:
+                    log.error("archive: cell %s failed on %s: %s", args[0], directory,
+                              (done.stderr.strip().splitlines() or ["no message"])[-1])
+                    break
+            else:
+                log.info("archive: solved and reported %s centrally", directory)
 
     def _sync_files(self, cell: str, campaign: str, directory: Path, files: dict) -> None:
         for fname, stamp in files.items():
@@ -214,10 +249,32 @@ class Archive:
         self._stop.set()
         self._wake.set()
         self._thread.join()
+        self._solve_queue.put(None)
+        self._solver.join()
         for copy in self._copies.values():
             if copy.writer is not None:
                 copy.writer.close()     # stays .part: the next run fetches it again
                 copy.writer = None
+
+
+def _run_options(directory: Path) -> dict:
+    import yaml
+    try:
+        data = yaml.safe_load((directory / "run.yaml").read_text(encoding="utf-8"))
+    except (OSError, yaml.YAMLError):
+        return {}
+    return data if isinstance(data, dict) else {}
+
+
+def _unsolved_finished(directory: Path) -> bool:
+    """A finished campaign with its measurements and no calibration (the cell did not solve)."""
+    import yaml
+    try:
+        info = yaml.safe_load((directory / "campaign.yaml").read_text(encoding="utf-8")) or {}
+    except (OSError, yaml.YAMLError):
+        return False
+    return isinstance(info, dict) and info.get("state") == "finished" and \
+        (directory / "measurements.csv").is_file() and not (directory / "calibration.yaml").exists()
 
 
 def same_record(cell_campaign: Path, archive_campaign: Path) -> list[str]:
