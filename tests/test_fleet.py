@@ -176,6 +176,8 @@ def test_two_cells_finish_archive_catches_up_after_a_kill(fleet: Fleet) -> None:
         assert (fleet.archive_root / cell / "c1" / "plan.yaml").read_bytes() == \
             (fleet.lab.campaigns(cell) / "c1" / "plan.yaml").read_bytes()
         assert not list((fleet.archive_root / cell / "c1" / "log").glob("*.part*"))
+        for segment in (fleet.lab.campaigns(cell) / "c1" / "log").glob("*.mcap"):   # even the bytes
+            assert (fleet.archive_root / cell / "c1" / "log" / segment.name).read_bytes() == segment.read_bytes()
     r = fleet_cli(fleet.lab.clients["observer"], "status", "--json")
     rows = {row["cell"]: row for row in json.loads(r.stdout)}
     assert rows["A"]["state"] == "finished" and rows["A"]["done"] == rows["A"]["total"] == 30
@@ -255,6 +257,8 @@ def test_router_killed_and_restarted_mid_run_loses_nothing(eight: Fleet) -> None
     kill(eight.router)
     time.sleep(1.0)
     eight.router = eight.start_router()
+    # the clients reconnect and redeclare their liveliness tokens by themselves
+    assert wait_for(lambda: eight.bus.alive_cells() == sorted(EIGHT), 60, 0.2)
     assert eight.wait_final(600) == dict.fromkeys(EIGHT, "finished"), eight.logs()
     for cell in EIGHT:      # nothing lost at the cells: every configuration measured
         assert (eight.lab.campaigns(cell) / "c1" / "measurements.csv").is_file()
