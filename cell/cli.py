@@ -627,7 +627,11 @@ def _fleet_bus(config_path: Path | None, who: str) -> Any:
     """The fleet tool's session: the config's bus section (a client of the router)."""
     from cell.config import load_config
     from cell.record.bus import Bus
-    return Bus(who, load_config(config_path).bus)
+    bus = load_config(config_path).bus
+    if not bus.connect:
+        raise InputError(config_path, f"cell {who} joins a router: give --config with bus.connect "
+                                      f"(and user, password_file)", field="bus.connect")
+    return Bus(who, bus)
 
 
 def cmd_archive(args: argparse.Namespace, console: Console) -> int:

@@ -201,6 +201,11 @@ class Archive:
                 copy.count += len(messages)
                 copied += len(messages)
                 self.stats.messages += len(messages)
+            if copy.count > reply.get("total", 0):     # the cell's segment shrank: rewritten there
+                log.warning("archive: %s has %d messages, the cell's %s/%s/%s now %d: left as it is",
+                            copy.path, copy.count, cell, campaign, segment, reply.get("total"))
+                copy.seen_size = size
+                return copied
             if copy.count >= reply.get("total", 0):
                 break
         if reply.get("complete") and copy.count == reply.get("total"):

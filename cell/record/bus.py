@@ -21,6 +21,11 @@ Zenoh matches ACL rules by *inclusion*: a rule on ``cmd/**`` does not catch a qu
 ``Bus.serve`` therefore answers only queries on exactly its key, so a wildcard query that the
 ACL let through never reaches a command handler.
 
+A fleet (docs/fleet.md) is many cells on one router: ``RouterConfig`` is the router's config
+and ``fleet_acl_config`` its ACL (each cell's identities on their own keys only, operators
+scoped to cells, observers reading all). The fleet's tools name another cell's keys with
+``cell=`` (``"*"`` for all) and list the cells present with ``alive_cells``.
+
 Payloads are ``cell.record.codec`` JSON, the encoding the MCAP segments store.
 """
 from __future__ import annotations
