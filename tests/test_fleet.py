@@ -296,3 +296,54 @@ def test_archive_solves_and_reports_what_the_cells_did_not(tmp_path: Path, procs
             assert f.copies_match("m1")[cell] == []       # solving added files, not messages
     finally:
         f.close()
+
+
+def test_fleet_tools_need_a_router_in_their_config(tmp_path: Path) -> None:
+    for args in (["fleet", "status"], ["archive", "--root", str(tmp_path / "a")]):
+        r = subprocess.run([sys.executable, "-m", "cell.cli", *args], cwd=REPO, capture_output=True,
+                           text=True, timeout=60)
+        assert r.returncode == 2 and "bus.connect" in r.stderr, r.stderr
+    assert not (tmp_path / "a").exists()
+
+
+def _certificates(tmp_path: Path) -> tuple[Path, Path, Path]:
+    """A CA and a router certificate for 127.0.0.1 signed by it (openssl)."""
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed")
+    ca, ca_key, cert, key = (tmp_path / n for n in ("ca.pem", "ca.key", "router.pem", "router.key"))
+    ext = tmp_path / "san.ext"
+    ext.write_text("subjectAltName=IP:127.0.0.1\nbasicConstraints=CA:FALSE\n")
+
+    def openssl(*args: object) -> None:
+        subprocess.run(["openssl", *map(str, args)], check=True, capture_output=True, timeout=60)
+    openssl("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", ca_key, "-out", ca, "-days", "2",
+            "-subj", "/CN=kincell test CA")
+    openssl("req", "-newkey", "rsa:2048", "-nodes", "-keyout", key, "-out", tmp_path / "router.csr",
+            "-subj", "/CN=127.0.0.1")
+    openssl("x509", "-req", "-in", tmp_path / "router.csr", "-CA", ca, "-CAkey", ca_key, "-CAcreateserial",
+            "-out", cert, "-days", "2", "-extfile", ext)
+    return ca, cert, key
+
+
+def test_router_over_tls(tmp_path: Path) -> None:
+    from cell.fleet.router import open_router
+    from cell.record.bus import BusConfig, BusUnreachable, TlsConfig
+    ca, cert, key = _certificates(tmp_path)
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    router = open_router(RouterConfig(listen=(endpoint,), tls=TlsConfig(
+        listen_certificate=str(cert), listen_private_key=str(key))))
+    try:
+        trusted = BusConfig(mode="client", connect=(endpoint,), tls=TlsConfig(root_ca_certificate=str(ca)))
+        with Bus("A", trusted) as cell, Bus("fleet", trusted) as client:
+            cell.serve("status", lambda request: {"cell": "A"})
+
+            def answered() -> bool:
+                try:
+                    return client.request("status", cell="A", timeout_s=0.5) == {"cell": "A"}
+                except BusError:          # the queryable's declaration may not have reached us yet
+                    return False
+            assert wait_for(answered, 10, 0.1)
+        with pytest.raises(BusUnreachable):       # without the CA, the router's certificate is refused
+            Bus("fleet", BusConfig(mode="client", connect=(endpoint,))).close()
+    finally:
+        router.close()
