@@ -5,7 +5,7 @@ Each cell is its own daemon process, a client of ``cell router`` on loopback wit
 ACL, running a campaign of the plan at time scale 0 (so the figures are the cell's and the
 bus's own cost, not motion or dwell; each cell then solves and reports, as a daemon does); ``cell archive`` copies every record. Measured per fleet
 size: campaign wall time (ratio to one cell) and the part until every configuration was measured, messages per second delivered by the router to
-one observer and copied by the archive, how long the archive trails the last cell, the router's
+one observer and copied by the archive, how long ``cell fleet status`` takes mid-run, how long the archive trails the last cell, the router's
 and archive's CPU (seconds and share of one core) and peak memory, and the record per campaign.
 Then the cell's orchestration overhead per configuration, pipelined against one-at-a-time
 acknowledgements on the same disk in the same run (``tools/bench_cell.cell_overhead`` where it
@@ -35,6 +35,7 @@ from rich.table import Table
 
 from cell.config import load_config
 from cell.fleet.archive import same_record
+from cell.fleet.commands import fleet_status
 from cell.fleet.lab import write_lab
 from cell.record.bus import Bus, BusError
 from cell.record.segments import read_segment
@@ -110,6 +111,9 @@ def run_fleet(n: int, plan: str, root: Path) -> dict:
             t0 = time.monotonic()
             for cell in cells:
                 bus.request("cmd/start", {"plan": plan, "campaign": "c1"}, cell=cell, timeout_s=10.0)
+            s0 = time.monotonic()
+            listed = len(fleet_status(bus))          # what `cell fleet status` does, mid-run
+            status_s = time.monotonic() - s0
             states: dict[str, str] = {}
             measured: dict[str, float] = {}        # when a cell's last configuration was done
             while True:
@@ -142,6 +146,7 @@ def run_fleet(n: int, plan: str, root: Path) -> dict:
         files_bytes = sum(f.stat().st_size for c in cells for f in (lab.campaigns(c) / "c1").rglob("*") if f.is_file())
         return {"cells": n, "states": sorted(set(states.values())), "wall_s": t1 - t0,
                 "measured_s": max(measured.values(), default=t1) - t0,
+                "fleet_status_s": status_s, "fleet_status_cells": listed,
                 "archive_done_s": t2 - t0, "archive_lag_s": t2 - t1,
                 "router_msgs_per_s": delivered / (t1 - t0), "router_kb_per_s": delivered_bytes / 1024 / (t1 - t0),
                 "archive_msgs_per_s": messages / (t2 - t0),
@@ -206,11 +211,12 @@ def main() -> None:
         return
     one = fleets[0]["wall_s"]
     table = Table(title=f"kincell fleet benchmark ({args.plan.name}, time scale 0, one router, loopback)")
-    for col in ("cells", "wall s (x 1st)", "measuring s", "router msg/s (kB/s)", "archive msg/s", "archive lag s",
+    for col in ("cells", "wall s (x 1st)", "measuring s", "fleet status s", "router msg/s (kB/s)", "archive msg/s", "archive lag s",
                 "router CPU s (core)", "archive CPU s (core)", "peak MB router / archive", "record / campaign"):
         table.add_column(col)
     for f in fleets:
         table.add_row(str(f["cells"]), f"{f['wall_s']:.2f} ({f['wall_s'] / one:.2f})", f"{f['measured_s']:.2f}",
+                      f"{f['fleet_status_s']:.2f} ({f['fleet_status_cells']} listed)",
                       f"{f['router_msgs_per_s']:.0f} ({f['router_kb_per_s']:.0f})", f"{f['archive_msgs_per_s']:.0f}",
                       f"{f['archive_lag_s']:.2f}", f"{f['router_cpu_s']:.2f} ({f['router_cpu_share']:.0%})",
                       f"{f['archive_cpu_s']:.2f} ({f['archive_cpu_share']:.0%})",
