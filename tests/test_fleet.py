@@ -145,6 +145,23 @@ def test_scoped_operator_commands_only_its_cell_and_observer_none(fleet: Fleet) 
     assert not (fleet.lab.campaigns("A") / "intruder").exists()
 
 
+def test_a_driver_publishes_only_its_own_keys(fleet: Fleet) -> None:
+    received: list[str] = []
+    driver_cfg = load_config(fleet.lab.clients["drv-A"]).bus
+    with fleet.client("observer") as observer, Bus("A", driver_cfg) as driver, Bus("B", driver_cfg) as other:
+        observer.subscribe("**", lambda key, message: received.append(key), cell="*")
+
+        def publish_all() -> bool:
+            driver.publish("robot/state", {"n": 1})
+            driver.publish("tracker/measurement", {"n": 1})     # the durable record: not a driver's
+            driver.publish("campaign/event", {"n": 1})
+            other.publish("robot/state", {"n": 1})              # another cell's key
+            return "kincell/A/robot/state" in received
+        assert wait_for(publish_all, 10, 0.1)
+        time.sleep(0.3)
+    assert set(received) == {"kincell/A/robot/state"}, received
+
+
 def test_record_queryable_refuses_paths(fleet: Fleet) -> None:
     with fleet.client("observer") as observer:
         for payload in ({"campaign": "../A", "segment": "0001.mcap"},

@@ -4,7 +4,8 @@ For demonstrations, ``tools/bench_fleet.py`` and the tests: ``write_lab`` lays o
 directory a router listening on loopback with the fleet's ACL, one cell config per cell (a
 simulated cell joining the router as a client under its own identity) and one client config
 per person: ``maint`` may command every cell, ``op-<first cell>`` only that one, ``observer``
-and ``archive`` read every cell. Passwords are random, in files readable by this user only.
+and ``archive`` read every cell; ``drv-<first cell>`` is a driver of that cell that may publish
+on its ``robot/state`` only. Passwords are random, in files readable by this user only.
 """
 from __future__ import annotations
 
@@ -39,7 +40,7 @@ def write_lab(root: Path, cells: list[str], plans: Path, port: int, drift: dict[
     root.mkdir(parents=True, exist_ok=True)
     endpoint = f"tcp/127.0.0.1:{port}"
     services = {c: f"cell-{c}" for c in cells}
-    people = ["maint", f"op-{cells[0]}", "observer", "archive"]
+    people = ["maint", f"op-{cells[0]}", "observer", "archive", f"drv-{cells[0]}"]
     passwords = {user: secrets.token_hex(12) for user in [*services.values(), *people]}
     users = root / "users"
     users.touch(mode=0o600)
@@ -56,7 +57,8 @@ def write_lab(root: Path, cells: list[str], plans: Path, port: int, drift: dict[
         "listen": [endpoint], "users_file": str(users),
         "acl": {"cells": {c: [u] for c, u in services.items()},
                 "operators": {"maint": list(cells), f"op-{cells[0]}": [cells[0]]},
-                "observers": ["observer", "archive"]}})
+                "observers": ["observer", "archive"],
+                "drivers": {f"drv-{cells[0]}": {cells[0]: ["robot/state"]}}}})
     lab = Lab(root, endpoint, router)
     (root / "cells").mkdir(exist_ok=True)
     for i, cell in enumerate(cells):
