@@ -158,6 +158,9 @@ def _parser() -> argparse.ArgumentParser:
     fs = fl_sub.add_parser("status", help="one table of every cell seen on the router")
     fs.add_argument("--config", type=Path, help="config whose bus section joins the router")
     fs.add_argument("--json", action="store_true")
+    fs.add_argument("--recalibrations", type=Path, default=Path("fleet-recalibration"),
+                    help="where `cell fleet recalibrate --out` wrote its verdicts (the newer of those and "
+                         "the cell's own is shown)")
     fr = fl_sub.add_parser("recalibrate", help="scripted recalibration on several cells at once")
     fr.add_argument("--config", type=Path, help="config whose bus section joins the router (an operator)")
     fr.add_argument("--cells", required=True, help="A,B,...: the cells to recalibrate")
@@ -656,7 +659,7 @@ def cmd_fleet(args: argparse.Namespace, console: Console) -> int:
     from cell.fleet import commands as fc
     if args.fleet_command == "status":
         with _fleet_bus(args.config, "fleet") as bus:
-            rows = fc.fleet_status(bus)
+            rows = fc.fleet_status(bus, recalibrations=args.recalibrations)
         if args.json:
             print(json.dumps(rows, indent=2))
         else:

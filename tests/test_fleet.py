@@ -232,6 +232,9 @@ def test_fleet_recalibrate_aggregates_verdicts(fleet: Fleet, tmp_path: Path) -> 
     status = {row["cell"]: row for row in json.loads(fleet_cli(fleet.lab.clients["observer"], "status",
                                                                 "--json").stdout)}
     assert status["B"]["last_recalibration"] is None   # judged here; the cells only measured
+    status = {row["cell"]: row for row in json.loads(fleet_cli(
+        fleet.lab.clients["observer"], "status", "--json", "--recalibrations", str(tmp_path / "out")).stdout)}
+    assert (status["A"]["last_recalibration"], status["B"]["last_recalibration"]) == ("holds", "recalibrated")
 
 
 # ------------------------------------------------------------------------ the closing scenarios (slow)

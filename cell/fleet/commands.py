@@ -25,8 +25,13 @@ EXIT_HOLDS, EXIT_FAILED, EXIT_BAD_INPUT, EXIT_RECALIBRATED = 0, 1, 2, 3
 RUNNING = frozenset({"running", "pausing", "aborting", "solving"})
 
 
-def fleet_status(bus: Bus, timeout_s: float = 3.0) -> list[dict[str, Any]]:
-    """One row per cell seen on the router: state, campaign, done/total, ETA, last results."""
+def fleet_status(bus: Bus, timeout_s: float = 3.0, recalibrations: Path | None = None) -> list[dict[str, Any]]:
+    """One row per cell seen on the router: state, campaign, done/total, ETA, last results.
+
+    A cell knows the recalibrations run on it (``cell recalibrate``); the ones ``fleet
+    recalibrate`` judged here are in its ``--out`` directory, ``recalibrations``: the newer wins.
+    """
+    from cell.fleet.serve import last_results
     rows = []
     for cell in bus.alive_cells():
         try:
@@ -36,6 +41,10 @@ def fleet_status(bus: Bus, timeout_s: float = 3.0) -> list[dict[str, Any]]:
             continue
         progress = s.get("progress") or {}
         calib, recal = s.get("last_calibration") or {}, s.get("last_recalibration") or {}
+        if recalibrations is not None:
+            here = last_results(Path(recalibrations) / cell)["last_recalibration"] or {}
+            if here.get("date", "") > recal.get("date", ""):
+                recal = here
         rows.append({"cell": cell, "state": s.get("state"),
                      "campaign": Path(s["campaign"]).name if s.get("campaign") else None,
                      "done": progress.get("done"), "total": progress.get("total"),
