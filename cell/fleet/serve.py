@@ -59,6 +59,7 @@ class _SegmentCache:
 
 
 def message_to_wire(m: Any) -> dict[str, Any]:
+    """A ``SegmentMessage`` as JSON: everything a copy needs to write it again as it was."""
     return {"topic": m.topic, "schema_name": m.schema_name, "message": m.message,
             "log_time_ns": m.log_time_ns, "publish_time_ns": m.publish_time_ns,
             "sequence": m.sequence}
