@@ -18,10 +18,11 @@ from pydantic.types import AllowInfNan
 from threadpoolctl import threadpool_limits
 
 from solver.compliance import compliance_for
+from solver.joint_errors import backlash_for, periodic_for
 from solver.identifiability import FixedParameter, Identifiability, analyse
 from solver.robust import RobustFit, robust_fit
 from solver.measurements import Measurements
-from solver.methods import DEFAULT_LOSS, METHODS, MODELS
+from solver.methods import DEFAULT_LOSS, METHODS, MODELS, parse_model
 from solver.metrics import Metrics, evaluate
 from solver.minimax import DistanceConstraints, minimax_sqp
 from solver.model import MAX_SMRS, RobotModel
@@ -197,17 +198,29 @@ def calibrate(nominal: RobotModel, data: Measurements, method: str = "minimax",
     ``loss``: ``outlier`` (least squares with readings far outside the robust spread
     down-weighted and listed; the default), ``linear`` (plain least squares, the paper's) or
     ``huber`` / ``cauchy``; minimax then runs on the readings the robust fit did not flag. ``model``: ``geometric``
-    (the kinematic parameters) or ``compliance`` (plus gravity-induced joint deflection)."""
+    (the kinematic parameters) plus any parts of ``solver.methods.MODEL_PARTS`` joined by "+"
+    (``compliance``: gravity deflection, ``periodic``: harmonic joint errors, ``backlash``:
+    per-joint hysteresis; ``solver.joint_errors``), e.g. ``compliance+periodic``."""
     # The matrices here are small (readings x ~40); threaded BLAS only adds wake-up latency,
     # measured 10x slower QR and lstsq on two cores.
     with threadpool_limits(limits=1, user_api="blas"):
-        if model not in MODELS:
-            raise ValueError(f"unknown model {model!r}; expected one of {', '.join(MODELS)}")
-        if model == "compliance" and nominal.compliance is None:
-            # compliant joints chosen from the configurations the fit sees, held-out poses excluded
-            seen = data.select(~np.isin(data.pose, _held_out(data, holdout)))
-            nominal = replace(nominal, compliance=compliance_for(nominal, seen.q))
+        nominal = with_model(nominal, data, parse_model(model), holdout)
         return _calibrate(nominal, data, method, holdout, qp, distance_tol_mm, loss)
+
+
+def with_model(nominal: RobotModel, data: Measurements, parts: tuple[str, ...],
+               holdout: int | Sequence[int] = 0) -> RobotModel:
+    """``nominal`` with a zero term for each of the model ``parts`` it does not have yet (a
+    calibrated model keeps its identified terms); the compliant joints are chosen from the
+    configurations the fit sees, held-out poses excluded."""
+    if "compliance" in parts and nominal.compliance is None:
+        seen = data.select(~np.isin(data.pose, _held_out(data, holdout)))
+        nominal = replace(nominal, compliance=compliance_for(nominal, seen.q))
+    if "periodic" in parts and nominal.periodic is None:
+        nominal = replace(nominal, periodic=periodic_for(nominal))
+    if "backlash" in parts and nominal.backlash is None:
+        nominal = replace(nominal, backlash=backlash_for(nominal))
+    return nominal
 
 
 def _held_out(data: Measurements, holdout: int | Sequence[int]) -> np.ndarray:
@@ -221,7 +234,7 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
                qp: str, distance_tol_mm: float | None, loss: str) -> CalibrationResult:
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
-    if not (np.isfinite(data.q).all() and np.isfinite(data.xyz).all()):
+    if not (np.isfinite(data.q).all() and np.isfinite(data.approach).all() and np.isfinite(data.xyz).all()):
         # NaN or inf would reach LAPACK (registration's SVD), which may never return on them
         raise ValueError("the readings hold NaN or infinite values")
     held = _held_out(data, holdout)

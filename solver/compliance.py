@@ -21,6 +21,9 @@ too, shoulder and elbow alone leave ~3.3x the Cramér–Rao floor (tests/test_co
 Pivoted QR in the fit then holds the coefficients the data cannot separate. Without readings
 (a template for a robot file) the fallback is the arm's joints (the first n - 3) whose axes are
 horizontal at home. Gravity is -z of the robot base frame, g = 9.81 N/kg.
+
+A compliance is one of the joint-error terms (``solver.joint_errors``), block ``comp.*``; it acts
+on the joints (its torques are joint torques), even when the robot file declares a transmission.
 """
 from __future__ import annotations
 
@@ -41,11 +44,17 @@ MASSES_SCALE = 1e-6          # rad/(N·m): ~1 mrad under a typical shoulder torq
 
 @dataclass(frozen=True)
 class Compliance:
+    """Gravity deflection, linear in ``coefficients`` (a ``solver.joint_errors.JointErrorTerm``)."""
+
     kind: Literal["lumped", "masses"]
     joints: tuple[int, ...]                  # 0-based compliant joints
     coefficients: np.ndarray                 # in ``names`` order
     link_mass_kg: np.ndarray | None = None   # masses: per body (n,)
     link_com_mm: np.ndarray | None = None    # masses: per body (n, 3), link frame
+
+    prefix = "comp"
+    angular = False          # rad/(N·m) or kg·m/(N·m): no file unit
+    needs_frames = True
 
     def names(self, n_joints: int) -> list[str]:
         if self.kind == "masses":
@@ -93,6 +102,12 @@ class Compliance:
                 col += 4
         return phi
 
+    def joint_design(self, model: RobotModel, frames: ChainFrames | None, q: np.ndarray,
+                     approach: np.ndarray) -> np.ndarray:
+        """``design`` as every joint-error term gives it (``solver.joint_errors``)."""
+        assert frames is not None, "compliance needs the frames at the readings"
+        return self.design(model, frames)
+
     def deflection(self, model: RobotModel, frames: ChainFrames) -> np.ndarray:
         """dq (N, n) rad at the readings whose (deflection-free) frames are ``frames``."""
         return self.design(model, frames) @ self.coefficients
@@ -102,11 +117,11 @@ def default_compliant_joints(model: RobotModel, q_rad: np.ndarray | None = None)
     """Joints whose gravity torque varies over the configurations ``q_rad`` (N, n) enough to be
     identified; without them, the arm's joints (the first n - 3 of a 6R) horizontal at home."""
     if q_rad is None:
-        home = chain_frames(replace(model, base=np.eye(4), compliance=None), np.zeros((1, model.n_joints)))
+        home = chain_frames(_rigid(replace(model, base=np.eye(4))), np.zeros((1, model.n_joints)))
         arm = range(max(model.n_joints - 3, 1))
         return tuple(i for i in arm if abs(home.joint_axes[0, i, 2]) < 0.5)
     every = _template(model, tuple(range(model.n_joints)))
-    rigid = replace(model, compliance=None)
+    rigid = _rigid(model)
     phi = every.design(rigid, chain_frames(rigid, np.atleast_2d(np.asarray(q_rad, dtype=float))))
     columns = phi.sum(axis=1) * every.scale()        # each coefficient deflects one joint only
     spread = np.linalg.norm(columns - columns.mean(axis=0), axis=0)
@@ -115,6 +130,11 @@ def default_compliant_joints(model: RobotModel, q_rad: np.ndarray | None = None)
     if not per_joint.max() > 0:
         return ()
     return tuple(int(i) for i in np.flatnonzero(per_joint > RESOLVABLE_PIVOT * per_joint.max()))
+
+
+def _rigid(model: RobotModel) -> RobotModel:
+    """``model`` without joint errors: the frames every compliance design is computed from."""
+    return replace(model, compliance=None, periodic=None, backlash=None)
 
 
 def compliance_for(model: RobotModel, q_rad: np.ndarray | None = None) -> Compliance:

@@ -14,6 +14,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from solver import joint_errors
 from solver.model import RobotModel
 
 # (parameter, kind, local axis) in chain order; kind "R" rotation, "T" translation
@@ -61,7 +62,8 @@ class ChainFrames:
     joint_axes: np.ndarray     # (N, n, 3) axis of joint i's rotation (for gravity torques)
     joint_pivots: np.ndarray   # (N, n, 3) a point on joint i's axis
     joint_R: np.ndarray        # (N, n, 3, 3) rotation of the frame after joint i (body i)
-    deflection: np.ndarray | None = None   # (N, n) rad added to the readings (compliance)
+    deflection: np.ndarray | None = None   # (N, n) rad added to the readings (joint errors)
+    error_design: np.ndarray | None = None # (N, n, C) Phi of the joint errors (deflection = Phi c)
 
     @property
     def axes(self) -> np.ndarray:
@@ -72,17 +74,23 @@ class ChainFrames:
         return np.moveaxis(self.motion_origins, 2, 0)
 
 
-def chain_frames(model: RobotModel, q: np.ndarray) -> ChainFrames:
-    """Walk the kinematic chain for joint readings ``q`` (N, n) in radians. A model with a
-    compliance walks it twice: at the readings, to get the gravity deflection, then at the
-    deflected joints (``deflection`` records what was added)."""
+def chain_frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None = None) -> ChainFrames:
+    """Walk the kinematic chain for joint readings ``q`` (N, n) in radians, each approached from
+    ``approach`` (N, n) (None: from itself; only backlash reads it). A model with joint errors
+    (``solver.joint_errors``) walks it at the readings plus their deflection dq = Phi c, and
+    first at the readings alone when a term (compliance) needs those frames; ``deflection`` and
+    ``error_design`` record dq and Phi."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if q.shape[1] != model.n_joints:
         raise ValueError(f"q has {q.shape[1]} joints, model has {model.n_joints}")
-    if model.compliance is None:
+    terms = model.joint_errors
+    if not terms:
         return _walk(model, q)
-    dq = model.compliance.deflection(model, _walk(model, q))
-    return replace(_walk(model, q + dq), deflection=dq)
+    if approach is not None:
+        approach = np.atleast_2d(np.asarray(approach, dtype=float))
+    phi = joint_errors.design(model, q, approach, _walk(model, q) if any(t.needs_frames for t in terms) else None)
+    dq = phi @ np.concatenate([t.coefficients for t in terms])
+    return replace(_walk(model, q + dq), deflection=dq, error_design=phi)
 
 
 def _walk(model: RobotModel, q: np.ndarray) -> ChainFrames:
@@ -116,9 +124,9 @@ def _walk(model: RobotModel, q: np.ndarray) -> ChainFrames:
                        np.stack(pivots, axis=1), np.stack(rotations, axis=1))
 
 
-def flange_poses(model: RobotModel, q: np.ndarray) -> np.ndarray:
+def flange_poses(model: RobotModel, q: np.ndarray, approach: np.ndarray | None = None) -> np.ndarray:
     """Tracker<-flange transforms (N, 4, 4) for joint readings ``q`` (N, n) in radians."""
-    f = chain_frames(model, q)
+    f = chain_frames(model, q, approach)
     out = np.zeros((f.flange_t.shape[0], 4, 4))
     out[:, :3, :3] = f.flange_R
     out[:, :3, 3] = f.flange_t
@@ -126,30 +134,34 @@ def flange_poses(model: RobotModel, q: np.ndarray) -> np.ndarray:
     return out
 
 
-def smr_positions(model: RobotModel, q: np.ndarray) -> np.ndarray:
+def smr_positions(model: RobotModel, q: np.ndarray, approach: np.ndarray | None = None) -> np.ndarray:
     """Tracker-frame position of every SMR at every pose, (N, k, 3) mm."""
-    f = chain_frames(model, q)
+    f = chain_frames(model, q, approach)
     return f.flange_t[:, None, :] + np.einsum("nij,kj->nki", f.flange_R, model.smrs)
 
 
-def point_positions(model: RobotModel, q: np.ndarray, smr: np.ndarray) -> np.ndarray:
-    """Position (M, 3) of SMR ``smr[m]`` (0-based) at joint readings ``q[m]``."""
-    f = chain_frames(model, q)
+def point_positions(model: RobotModel, q: np.ndarray, smr: np.ndarray,
+                    approach: np.ndarray | None = None) -> np.ndarray:
+    """Position (M, 3) of SMR ``smr[m]`` (0-based) at joint readings ``q[m]`` (approached from
+    ``approach[m]``, see ``chain_frames``)."""
+    f = chain_frames(model, q, approach)
     return f.flange_t + np.einsum("mij,mj->mi", f.flange_R, model.smrs[np.asarray(smr)])
 
 
 def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
-                            pose_of_row: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                            pose_of_row: np.ndarray | None = None,
+                            approach: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Points (M, 3) and their Jacobian (M, 3, P), columns in ``model.layout`` order.
 
     Row m is SMR ``smr[m]`` (0-based) at joint readings ``q[m]`` (radians), or at
-    ``q[pose_of_row[m]]`` when given (the chain is then walked once per pose, not per reading).
+    ``q[pose_of_row[m]]`` when given (the chain is then walked once per pose, not per reading);
+    ``approach`` (like ``q``): where each configuration was approached from (backlash).
     Base columns are for the right perturbation B · [Exp(r) | t] that ``RobotModel.retract`` applies.
     """
     smr = np.asarray(smr)
     if pose_of_row is None:
         pose_of_row = np.arange(smr.shape[0])
-    f = chain_frames(model, q)
+    f = chain_frames(model, q, approach)
     n_pose, n_smr = f.flange_t.shape[0], model.n_smrs
     # everything on the (pose, SMR) grid, parameter-major; the readings are picked at the end
     p = f.flange_t[:, None, :] + np.einsum("pij,kj->pki", f.flange_R, model.smrs)     # (P, K, 3)
@@ -174,14 +186,9 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     Jt[layout.base_rotation] = _cross(base_R.T[:, None, None, :], (p - base_t)[None])   # d p / d r
     for k, block in enumerate(layout.smr_blocks):
         Jt[block, :, k, :] = f.flange_R.transpose(2, 0, 1)                             # d p / d s_k
-    if model.compliance is not None:
+    if f.error_design is not None:
         # dq_i = Phi_i(q) c: d p / d c = (d p / d q_i) Phi_i, and d p / d q_i is joint i's theta column
-        phi = model.compliance.design(model, _walk(model, np.atleast_2d(np.asarray(q, dtype=float))))
-        theta_cols = layout.joint_columns["theta"]
-        first = layout.compliance.start
-        for c in range(phi.shape[2]):
-            for i in np.nonzero(np.abs(phi[:, :, c]).max(axis=0) > 0)[0]:
-                Jt[first + c] += Jt[theta_cols[i]] * phi[:, i, c][:, None, None]
+        Jt[layout.joint_errors] = np.einsum("ipkx,pic->cpkx", Jt[layout.joint_columns["theta"]], f.error_design)
     rows = (pose_of_row, smr)
     return p[rows], np.moveaxis(Jt, 0, -1)[rows]
 

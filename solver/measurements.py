@@ -1,8 +1,12 @@
 """SMR readings: the measurements CSV (docs/design.md) and its in-memory form.
 
-CSV: one row per SMR reading, ``pose,smr,q1..qN,x,y,z``; smr is 1-based, joints in degrees,
-x y z in mm in the tracker frame. Extra columns are allowed and ignored. In memory joints are
-radians and smr is 0-based, as everywhere inside the solver.
+CSV: one row per SMR reading, ``pose,smr,q1..qN,x,y,z[,from_q1..from_qN]``; smr is 1-based, joints
+in degrees, x y z in mm in the tracker frame. ``from_q1..from_qN`` (degrees, optional, all or
+none): the joint values the robot came from to reach the pose (its approach, which backlash
+depends on). Without them the file is taken to be in measurement order: each pose approached
+from the pose of the row before it, the first from itself (no backlash information). Extra
+columns are allowed and ignored. In memory joints are radians and smr is 0-based, as everywhere
+inside the solver.
 
 The reader is bounded (``solver.fileio``: regular files only, size and line length limited, a
 UTF-8 byte-order mark accepted) and refuses values no instrument can produce, so that nothing it
@@ -14,7 +18,7 @@ from __future__ import annotations
 
 import csv
 import io
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -37,12 +41,23 @@ MIN_SMR_SEPARATION_MM = 5.0
 
 @dataclass(frozen=True)
 class Measurements:
-    """N SMR readings. Rows of one pose share ``pose`` and ``q``."""
+    """N SMR readings. Rows of one pose share ``pose``, ``q`` and ``approach``.
+
+    ``approach`` not given: the readings are in measurement order (``in_order_approach``); it is
+    fixed at construction, so a selection keeps each pose's approach.
+    """
 
     pose: np.ndarray   # (N,) int, pose id as in the CSV
     smr: np.ndarray    # (N,) int, 0-based SMR index
     q: np.ndarray      # (N, n) rad, joint readings
     xyz: np.ndarray    # (N, 3) mm, tracker frame
+    approach: np.ndarray = field(default=None)   # type: ignore[assignment]  # (N, n) rad, came from
+
+    def __post_init__(self) -> None:
+        if self.approach is None:
+            object.__setattr__(self, "approach", in_order_approach(self.pose, self.q))
+        elif np.shape(self.approach) != np.shape(self.q):
+            raise ValueError(f"approach has shape {np.shape(self.approach)}, q {np.shape(self.q)}")
 
     def __len__(self) -> int:
         return int(self.pose.shape[0])
@@ -62,9 +77,14 @@ class Measurements:
         _, first, inverse = np.unique(self.pose, return_index=True, return_inverse=True)
         return self.q[first], inverse
 
+    def approach_by_pose(self) -> np.ndarray:
+        """The approach once per distinct pose (P, n), rows as ``joints_by_pose``'s."""
+        _, first = np.unique(self.pose, return_index=True)
+        return self.approach[first]
+
     def select(self, rows: np.ndarray) -> "Measurements":
         """The readings at boolean mask or indices ``rows``."""
-        return Measurements(self.pose[rows], self.smr[rows], self.q[rows], self.xyz[rows])
+        return Measurements(self.pose[rows], self.smr[rows], self.q[rows], self.xyz[rows], self.approach[rows])
 
     def of_poses(self, pose_ids: np.ndarray) -> "Measurements":
         return self.select(np.isin(self.pose, pose_ids))
@@ -83,6 +103,23 @@ class Measurements:
         xyz[rows, self.smr] = self.xyz
         return ids, q, xyz
 
+    def approach_table(self) -> np.ndarray:
+        """The approach per pose (P, n), rows as ``pose_table``'s."""
+        _, first = np.unique(self.pose, return_index=True)
+        return self.approach[np.sort(first)]
+
+
+def in_order_approach(pose: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """The approach of readings in measurement order: each pose from the pose before it (in order
+    of first appearance), the first from itself."""
+    q = np.asarray(q, dtype=float)
+    if q.ndim != 2 or len(pose) == 0:
+        return q.copy()
+    _, first, inverse = np.unique(pose, return_index=True, return_inverse=True)
+    rank = np.argsort(np.argsort(first))               # each distinct pose's place in the order
+    by_rank = q[np.sort(first)]                        # joints of the k-th pose measured
+    previous = by_rank[np.maximum(rank - 1, 0)]        # of the one before it (the first: itself)
+    return previous[inverse.ravel()]
 
 def read_measurements(path: str | Path, model: RobotModel | None = None) -> Measurements:
     """Read and check a measurements CSV. With ``model``, joints must lie within its limits and
@@ -105,10 +142,21 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
     if model is not None and n_joints != model.n_joints:
         raise InputError(path, f"{n_joints} joint columns but the robot has {model.n_joints} joints",
                          line=1, field=f"q{min(n_joints, model.n_joints) + 1}")
-    col = {name: header.index(name) for name in need}
-    poses, smrs, qs, xyzs, lines = [], [], [], [], []
+    approach_cols = [f"from_q{i + 1}" for i in range(n_joints)]
+    given = [c for c in approach_cols if c in header]
+    if given and len(given) < n_joints:
+        absent = next(c for c in approach_cols if c not in header)
+        raise InputError(path, f"missing column {absent!r}; the approach columns are all of "
+                               f"from_q1..from_q{n_joints} or none", line=1, field=absent)
+    if not given and any(h.startswith("from_q") for h in header):
+        stray = next(h for h in header if h.startswith("from_q"))
+        raise InputError(path, f"column {stray!r} without the approach columns from_q1..from_q{n_joints}",
+                         line=1, field=stray)
+    col = {name: header.index(name) for name in need + given}
+    poses, smrs, qs, xyzs, lines, froms = [], [], [], [], [], []
     seen: dict[tuple[int, int], int] = {}
     first_q: dict[int, tuple[list[float], int]] = {}
+    first_from: dict[int, tuple[list[float], int]] = {}
     for line, row in rows:
         if not row or all(not c.strip() for c in row):
             continue
@@ -136,13 +184,21 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
             raise InputError(path, f"pose {pose} has other joint values than on line {first_q[pose][1]}",
                              line=line, field="q")
         first_q.setdefault(pose, (q, line))
+        if given:
+            came = [parse_real(path, line, c, row[col[c]], MAX_JOINT_DEG, "deg") for c in approach_cols]
+            if pose in first_from and np.abs(np.subtract(first_from[pose][0], came)).max() > 1e-9:
+                raise InputError(path, f"pose {pose} has another approach than on line {first_from[pose][1]}",
+                                 line=line, field="from_q")
+            first_from.setdefault(pose, (came, line))
+            froms.append(came)
         xyz = [parse_real(path, line, c, row[col[c]], MAX_COORDINATE_MM, "mm") for c in "xyz"]
         poses.append(pose); smrs.append(smr - 1); qs.append(q); xyzs.append(xyz); lines.append(line)
     if not poses:
         raise InputError(path, "no readings after the header", line=2)
     _check_geometry(path, np.asarray(poses), np.asarray(smrs), np.asarray(xyzs, dtype=float), np.asarray(lines))
     return Measurements(np.asarray(poses, dtype=np.int64), np.asarray(smrs, dtype=int),
-                        np.radians(np.asarray(qs, dtype=float)), np.asarray(xyzs, dtype=float))
+                        np.radians(np.asarray(qs, dtype=float)), np.asarray(xyzs, dtype=float),
+                        np.radians(np.asarray(froms, dtype=float)) if given else None)
 
 
 def _check_geometry(path: Path, pose: np.ndarray, smr: np.ndarray, xyz: np.ndarray, lines: np.ndarray) -> None:
@@ -183,16 +239,23 @@ def _integer(path: Path, line: int, field: str, text: str) -> int:
 
 def measurements_csv(data: Measurements, xyz: np.ndarray | None = None,
                      extra: dict[str, np.ndarray] | None = None) -> str:
-    """CSV text of ``data``; ``xyz`` replaces the positions (predictions), ``extra`` adds columns."""
+    """CSV text of ``data``; ``xyz`` replaces the positions (predictions), ``extra`` adds columns.
+    The approach columns ``from_q*`` are written when they say more than the row order does
+    (``in_order_approach``), so a file in measurement order keeps the plain layout and either
+    form reads back to the same approach."""
     xyz = data.xyz if xyz is None else xyz
     extra = extra or {}
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
-    writer.writerow(["pose", "smr", *[f"q{i + 1}" for i in range(data.n_joints)], "x", "y", "z", *extra])
-    q_deg = np.degrees(data.q)
+    n = data.n_joints
+    with_approach = not np.array_equal(data.approach, in_order_approach(data.pose, data.q))
+    writer.writerow(["pose", "smr", *[f"q{i + 1}" for i in range(n)], "x", "y", "z",
+                     *([f"from_q{i + 1}" for i in range(n)] if with_approach else []), *extra])
+    q_deg, from_deg = np.degrees(data.q), np.degrees(data.approach)
     for m in range(len(data)):
         writer.writerow([int(data.pose[m]), int(data.smr[m]) + 1,
                          *(repr(float(v)) for v in q_deg[m]), *(f"{v:.6f}" for v in xyz[m]),
+                         *((repr(float(v)) for v in from_deg[m]) if with_approach else ()),
                          *(repr(float(col[m])) for col in extra.values())])
     return out.getvalue()
 

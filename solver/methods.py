@@ -7,9 +7,37 @@ Each name is defined here once; the modules that implement them import the names
 from __future__ import annotations
 
 METHODS: tuple[str, ...] = ("sum", "single-1", "single-2", "single-3", "pose", "minimax")
-MODELS: tuple[str, ...] = ("geometric", "compliance")
+# A model is ``geometric`` (the kinematic parameters, always included) plus any combination of
+# these parts, joined by "+": ``compliance``, ``periodic+backlash``, ``geometric+compliance`` ...
+MODEL_PARTS: tuple[str, ...] = ("compliance", "periodic", "backlash")
+GEOMETRIC = "geometric"
+# The single-word choices (what ``--help`` lists); ``parse_model`` accepts every combination.
+MODELS: tuple[str, ...] = (GEOMETRIC, *MODEL_PARTS)
 LOSSES: tuple[str, ...] = ("outlier", "linear", "huber", "cauchy")
 # The default: least squares, but readings far outside the robust spread (mis-locks) are
 # down-weighted and listed; ``linear`` is plain least squares (``solver.robust``).
 DEFAULT_LOSS = "outlier"
 QP_SOLVER_NAMES: tuple[str, ...] = ("osqp", "primal-dual")
+
+
+def parse_model(text: str) -> tuple[str, ...]:
+    """The parts (``MODEL_PARTS`` order, no repeats) of a model combination such as
+    ``compliance+periodic``; ``geometric`` alone or as a part adds nothing. ValueError naming the
+    bad part for anything else, so the CLI, plans and ``calibrate()`` refuse the same things."""
+    if not isinstance(text, str) or not text.strip():
+        raise ValueError(f"empty model; expected {GEOMETRIC} or parts of {', '.join(MODEL_PARTS)} joined by '+'")
+    words = [w.strip() for w in text.split("+")]
+    for w in words:
+        if w != GEOMETRIC and w not in MODEL_PARTS:
+            raise ValueError(f"unknown model part {w!r} in {text!r}; expected {GEOMETRIC} or "
+                             f"{', '.join(MODEL_PARTS)}, joined by '+'")
+    repeated = sorted({w for w in words if words.count(w) > 1})
+    if repeated:
+        raise ValueError(f"model part {repeated[0]!r} is given twice in {text!r}")
+    return tuple(p for p in MODEL_PARTS if p in words)
+
+
+def model_name(parts: tuple[str, ...] | list[str]) -> str:
+    """The canonical name of a combination: ``geometric`` or its parts in ``MODEL_PARTS`` order."""
+    ordered = [p for p in MODEL_PARTS if p in parts]
+    return "+".join(ordered) if ordered else GEOMETRIC

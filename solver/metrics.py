@@ -46,7 +46,7 @@ class PoseErrors:
 
 
 def pose_errors(model: RobotModel, data: Measurements) -> PoseErrors:
-    err = np.linalg.norm(point_positions(model, data.q, data.smr) - data.xyz, axis=1)
+    err = np.linalg.norm(point_positions(model, data.q, data.smr, data.approach) - data.xyz, axis=1)
     if model.n_smrs != 3:
         return PoseErrors(err, np.empty(0), np.empty((0, 3)), np.empty(0, dtype=int))
     ids, q, measured = data.pose_table(3)
@@ -54,7 +54,7 @@ def pose_errors(model: RobotModel, data: Measurements) -> PoseErrors:
     if not full.any():
         return PoseErrors(err, np.empty(0), np.empty((0, 3)), np.empty(0, dtype=int))
     R_m = triangle_frames(measured[full])
-    R_c = triangle_frames(smr_positions(model, q[full]))
+    R_c = triangle_frames(smr_positions(model, q[full], data.approach_table()[full]))
     return PoseErrors(err, log_angle(R_m, R_c), euler_deviation(R_m, R_c), ids[full])
 
 

@@ -112,7 +112,7 @@ class MinimaxProblem:
 
     def linearise(self, model: RobotModel) -> Linearisation:
         q_pose, pose_of_row = self.data.joints_by_pose()
-        p, J = identification_jacobian(model, q_pose, self.data.smr, pose_of_row)
+        p, J = identification_jacobian(model, q_pose, self.data.smr, pose_of_row, self.data.approach_by_pose())
         r = p - self.data.xyz
         scale = self.scale(model)
         F, grads, hessians = [], [], []

@@ -9,7 +9,10 @@ The model's parameters, in the fixed order every solver vector uses (``Parameter
   ``base.x, base.y, base.z, base.rx, base.ry, base.rz``: a perturbation of the tracker<-base frame,
   applied on the right, B <- B · [Exp(r) | t], so it rotates about the robot's own base axes;
   ``smr<k>.x, smr<k>.y, smr<k>.z``: SMR k's position in the flange frame;
-  ``comp.*``: the compliance coefficients, when the model has a compliance (``solver.compliance``).
+  then the joint-error terms (``solver.joint_errors``), each one block, in this order:
+  ``comp.*``: the compliance coefficients, when the model has a compliance (``solver.compliance``);
+  ``per.j<i>.s1/c1/s2/c2``: periodic joint errors (``per.m<i>.*`` on a motor);
+  ``bl.j<i>``: backlash, half the play of joint i (``bl.m<i>`` on a motor).
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from solver.compliance import Compliance
+    from solver.joint_errors import Backlash, JointErrorTerm, Periodic
 
 Convention = Literal["dh", "mdh"]
 CONVENTIONS: tuple[str, ...] = ("dh", "mdh")
@@ -46,7 +50,7 @@ class ParameterLayout:
     indices, blocks, the angle mask, the scaling and the file units.
 
     Built once per model *structure* (``ParameterLayout.of``: convention, declared betas, SMR
-    count, compliance coefficients) and shared by every model of that structure, so the solver's
+    count, joint-error blocks) and shared by every model of that structure, so the solver's
     hot loops index arrays instead of walking names. Arrays are read-only.
     """
 
@@ -63,6 +67,9 @@ class ParameterLayout:
     smr_blocks: tuple[slice, ...]              # SMR k's x, y, z
     smrs: slice                                # every SMR coordinate, SMR-major
     compliance: slice                          # comp.* (empty without a compliance)
+    periodic: slice                            # per.* (empty without periodic errors)
+    backlash: slice                            # bl.* (empty without backlash)
+    joint_errors: slice                        # every joint-error coefficient: comp, per, bl
     angle_mask: np.ndarray                     # (P,) bool: radians inside, degrees in files
     scale: np.ndarray                          # (P,) 1 mm ~ 1 mrad ~ one compliance unit
     units: tuple[str, ...]                     # file unit per parameter: "mm", "deg" or ""
@@ -70,10 +77,10 @@ class ParameterLayout:
     @staticmethod
     def of(model: "RobotModel") -> "ParameterLayout":
         """The layout of ``model``'s structure (cached: one object per structure)."""
-        comp = model.compliance
+        blocks = {t.prefix: (tuple(t.names(model.n_joints)), float(t.scale()), bool(t.angular))
+                  for t in model.joint_errors}
         return _layout(model.convention, tuple(bool(b) for b in model.has_beta), model.n_smrs,
-                       () if comp is None else tuple(comp.names(model.n_joints)),
-                       1.0 if comp is None else float(comp.scale()))
+                       tuple(blocks.get(prefix, ((), 1.0, False)) for prefix in ERROR_BLOCKS))
 
     def __reduce__(self) -> tuple[Any, ...]:
         return _layout, self.structure            # unpickles to the cached object
@@ -110,10 +117,14 @@ class ParameterLayout:
         return np.where(self.angle_mask, np.degrees(values), values)
 
 
+ERROR_BLOCKS = ("comp", "per", "bl")       # the joint-error blocks, in layout order
+
+
 @cache
-def _layout(convention: str, has_beta: tuple[bool, ...], n_smrs: int, compliance_names: tuple[str, ...],
-            compliance_scale: float) -> ParameterLayout:
-    """The layout of one structure, walked once: joints (beta where declared), base, SMRs, compliance."""
+def _layout(convention: str, has_beta: tuple[bool, ...], n_smrs: int,
+            error_blocks: tuple[tuple[tuple[str, ...], float, bool], ...]) -> ParameterLayout:
+    """The layout of one structure, walked once: joints (beta where declared), base, SMRs, and
+    the joint-error blocks (``ERROR_BLOCKS`` order, each (names, scale, angular))."""
     names: list[str] = []
     rows: dict[str, list[int]] = {k: [] for k in JOINT_KEYS}
     columns: dict[str, list[int]] = {k: [] for k in JOINT_KEYS}
@@ -131,23 +142,30 @@ def _layout(convention: str, has_beta: tuple[bool, ...], n_smrs: int, compliance
     smr_blocks = tuple(slice(first_smr + 3 * k, first_smr + 3 * k + 3) for k in range(n_smrs))
     names += [f"smr{k + 1}.{c}" for k in range(n_smrs) for c in "xyz"]
     first_comp = len(names)
-    names += compliance_names
+    error_slices, error_scales, error_angular = [], [], []
+    for block_names, block_scale, angular in error_blocks:
+        error_slices.append(slice(len(names), len(names) + len(block_names)))
+        names += block_names
+        error_scales += [block_scale] * len(block_names)
+        error_angular += [angular] * len(block_names)
     angle = np.zeros(len(names), dtype=bool)
     for key in ANGLE_KEYS:
         angle[columns[key]] = True
     angle[base + 3:base + 6] = True
+    angle[first_comp:] = error_angular
     scale = np.where(angle, ANGLE_SCALE, LENGTH_SCALE)
-    scale[first_comp:] = compliance_scale
-    units = tuple("" if i >= first_comp else "deg" if angle[i] else "mm" for i in range(len(names)))
+    scale[first_comp:] = error_scales
+    units = tuple("deg" if angle[i] else "" if i >= first_comp else "mm" for i in range(len(names)))
     return ParameterLayout(
-        structure=(convention, has_beta, n_smrs, compliance_names, compliance_scale),
+        structure=(convention, has_beta, n_smrs, error_blocks),
         convention=convention, names=tuple(names),
         index=MappingProxyType({n: i for i, n in enumerate(names)}),
         joint_rows=MappingProxyType({k: _frozen(v, int) for k, v in rows.items()}),
         joint_columns=MappingProxyType({k: _frozen(v, int) for k, v in columns.items()}),
         joint_blocks=tuple(blocks), base=slice(base, base + 6), base_translation=slice(base, base + 3),
         base_rotation=slice(base + 3, base + 6), smr_blocks=smr_blocks,
-        smrs=slice(first_smr, first_comp), compliance=slice(first_comp, len(names)),
+        smrs=slice(first_smr, first_comp), compliance=error_slices[0], periodic=error_slices[1],
+        backlash=error_slices[2], joint_errors=slice(first_comp, len(names)),
         angle_mask=_frozen(angle, bool), scale=_frozen(scale, float), units=units)
 
 
@@ -169,6 +187,8 @@ class RobotModel:
     base_given: bool = False   # the file carried a base.matrix (only a guess; nothing needs it)
     extra: dict[str, Any] = field(default_factory=dict)  # other top-level keys, kept on save
     compliance: "Compliance | None" = None   # gravity deflection model (solver.compliance)
+    periodic: "Periodic | None" = None       # periodic joint errors (solver.joint_errors)
+    backlash: "Backlash | None" = None       # backlash (solver.joint_errors)
 
     @property
     def n_joints(self) -> int:
@@ -177,6 +197,11 @@ class RobotModel:
     @property
     def n_smrs(self) -> int:
         return int(self.smrs.shape[0])
+
+    @property
+    def joint_errors(self) -> "tuple[JointErrorTerm, ...]":
+        """The joint-error terms the model has, in layout order (compliance, periodic, backlash)."""
+        return tuple(t for t in (self.compliance, self.periodic, self.backlash) if t is not None)
 
     @cached_property
     def layout(self) -> ParameterLayout:
@@ -198,8 +223,9 @@ class RobotModel:
         for key in JOINT_KEYS:
             out[layout.joint_columns[key]] = getattr(self, key)[layout.joint_rows[key]]
         out[layout.smrs] = self.smrs.ravel()
-        if self.compliance is not None:
-            out[layout.compliance] = self.compliance.coefficients
+        for _, term, block in self._error_blocks():
+            if term is not None:
+                out[block] = term.coefficients
         return out
 
     def retract(self, step: np.ndarray) -> "RobotModel":
@@ -213,10 +239,15 @@ class RobotModel:
             joints[key] = values
         base = self.base @ se3_exp(step[layout.base_rotation], step[layout.base_translation])
         smrs = self.smrs + step[layout.smrs].reshape(-1, 3)
-        compliance = self.compliance
-        if compliance is not None:
-            compliance = compliance.with_coefficients(compliance.coefficients + step[layout.compliance])
-        return replace(self, **joints, base=base, smrs=smrs, compliance=compliance)
+        terms = {field: term.with_coefficients(term.coefficients + step[block])
+                 for field, term, block in self._error_blocks() if term is not None}
+        return replace(self, **joints, base=base, smrs=smrs, **terms)
+
+    def _error_blocks(self) -> "list[tuple[str, JointErrorTerm | None, slice]]":
+        """(field, term or None, its layout block) for each joint-error field, in layout order."""
+        layout = self.layout
+        return [("compliance", self.compliance, layout.compliance), ("periodic", self.periodic, layout.periodic),
+                ("backlash", self.backlash, layout.backlash)]
 
     def with_base(self, base: np.ndarray) -> "RobotModel":
         return replace(self, base=np.asarray(base, dtype=float), base_given=True)

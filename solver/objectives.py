@@ -18,9 +18,10 @@ from solver.orientation import frame_rotation_jacobian, log_vector, triangle_fra
 
 def point_residuals(data: Measurements) -> ResidualFn:
     q_pose, pose_of_row = data.joints_by_pose()
+    approach = data.approach_by_pose()
 
     def fn(model: RobotModel) -> tuple[np.ndarray, np.ndarray]:
-        p, J = identification_jacobian(model, q_pose, data.smr, pose_of_row)
+        p, J = identification_jacobian(model, q_pose, data.smr, pose_of_row, approach)
         return (p - data.xyz).ravel(), J.reshape(-1, J.shape[2])
     return fn
 
@@ -32,16 +33,23 @@ def complete_poses(data: Measurements, n_smrs: int) -> tuple[np.ndarray, np.ndar
     return q[full], xyz[full]
 
 
+def complete_approach(data: Measurements, n_smrs: int) -> np.ndarray:
+    """The approach (N, n) of the poses ``complete_poses`` gives, in its order."""
+    _, _, xyz = data.pose_table(n_smrs)
+    return data.approach_table()[~np.isnan(xyz).any(axis=(1, 2))]
+
+
 def pose_residuals(data: Measurements, n_smrs: int) -> ResidualFn:
     q, measured = complete_poses(data, n_smrs)
     if n_smrs != 3 or q.shape[0] == 0:
         raise ValueError("the pose method needs three SMRs read together at some poses")
     R_measured = triangle_frames(measured)
+    approach = complete_approach(data, n_smrs)
     smr = np.tile(np.arange(3), q.shape[0])
     pose_of_row = np.repeat(np.arange(q.shape[0]), 3)
 
     def fn(model: RobotModel) -> tuple[np.ndarray, np.ndarray]:
-        p, J = identification_jacobian(model, q, smr, pose_of_row)
+        p, J = identification_jacobian(model, q, smr, pose_of_row, approach)
         P = p.reshape(-1, 3, 3)
         Jp = J.reshape(-1, 9, J.shape[2])                      # (N, 9, P)
         weight = np.sqrt(((model.smrs - model.smrs.mean(axis=0)) ** 2).sum(axis=1).mean())

@@ -28,7 +28,7 @@ def predicted_rms_mm(model: RobotModel, free: np.ndarray, cov: np.ndarray, data:
     """RMS position error the parameter covariance implies at the readings of ``data``:
     sqrt(mean over readings of trace(J_m cov J_m^T))."""
     q_pose, rows = data.joints_by_pose()
-    _, J = identification_jacobian(model, q_pose, data.smr, rows)
+    _, J = identification_jacobian(model, q_pose, data.smr, rows, data.approach_by_pose())
     Jf = J[:, :, free]
     return float(np.sqrt(np.einsum("mip,pq,miq->", Jf, cov, Jf) / len(data)))
 
@@ -40,6 +40,6 @@ def cramer_rao_rms_mm(model: RobotModel, identified: list[str], fit: Measurement
     accuracy study compares a calibration's error against the truth with."""
     free = np.array([model.parameter_names().index(n) for n in identified])
     q_pose, rows = fit.joints_by_pose()
-    _, J = identification_jacobian(model, q_pose, fit.smr, rows)
+    _, J = identification_jacobian(model, q_pose, fit.smr, rows, fit.approach_by_pose())
     crb = covariance(J[:, :, free].reshape(-1, free.size), sigma=np.repeat(np.asarray(sigma_mm, dtype=float), 3))
     return predicted_rms_mm(model, free, crb, held)
