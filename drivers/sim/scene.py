@@ -29,12 +29,21 @@ class SimScene:
         n = world.true.n_joints
         self._joints = np.zeros(n) if joints_deg is None else np.asarray(joints_deg, dtype=float).copy()
         self._moving = False
+        self._came_from = self._joints.copy()     # where the arm rested before its last move
 
     def set_joints(self, joints_deg: np.ndarray, moving: bool = False) -> None:
-        """Where the arm's joints physically are (deg, as the encoders read them)."""
+        """Where the arm's joints physically are (deg, as the encoders read them). A move starting
+        (the first ``moving`` update after rest) records where it started: the approach."""
         with self._lock:
+            if moving and not self._moving:
+                self._came_from = self._joints.copy()
             self._joints = np.asarray(joints_deg, dtype=float).copy()
             self._moving = moving
+
+    def approach(self) -> np.ndarray:
+        """Where the arm came from (deg): its rest position before the last move (backlash)."""
+        with self._lock:
+            return self._came_from.copy()
 
     def joints(self) -> tuple[np.ndarray, bool]:
         """Current joint positions (deg) and whether the arm is moving."""

@@ -48,6 +48,7 @@ class _PoseGeometry:
     q_rad: np.ndarray          # joint readings (n,) rad
     true_mm: np.ndarray        # true position (k, 3) mm of every SMR, tracker frame
     flange_R: np.ndarray       # true flange rotation (3, 3) in the tracker frame
+    approach_rad: np.ndarray   # where the arm came from (n,) rad (backlash)
 
 
 @dataclass(frozen=True)
@@ -57,7 +58,8 @@ class _Sight:
     pose_key: int
     q_rad: np.ndarray          # joint readings (n,) rad
     true_mm: np.ndarray        # true SMR position (3,) mm, tracker frame
-    incidence_deg: float       # angle between the SMR's normal and the direction to the tracker
+    incidence_deg: float
+    approach_rad: np.ndarray   # where the arm came from (n,) rad       # angle between the SMR's normal and the direction to the tracker
 
 
 class SimTrackerOptions(DriverOptions):
@@ -180,7 +182,7 @@ class SimTracker(TrackerDriver):
         if self._scene.joints()[1] or self._scene.pose_key() != sight.pose_key:
             return self._failure(target, attempt, TrackerFailureKind.BEAM_BROKEN,
                                  "the arm moved during the measurement", 0.0, duration)
-        xyz, sigma = self._world.measure(sight.pose_key, target - 1, sight.q_rad, attempt)
+        xyz, sigma = self._world.measure(sight.pose_key, target - 1, sight.q_rad, attempt, sight.approach_rad)
         return TrackerReading(target=target, xyz_mm=(float(xyz[0]), float(xyz[1]), float(xyz[2])),
                               sigma_mm=float(sigma), timestamp_s=time.time(), attempt=attempt,
                               offset_mm=offset, duration_s=duration)
@@ -190,22 +192,24 @@ class SimTracker(TrackerDriver):
         """Where SMR ``target`` truly is now and how squarely it faces the tracker (at the origin)."""
         joints_deg, _ = self._scene.joints()
         key = self._scene.pose_key()
-        if self._seen is None or self._seen.pose_key != key:
-            self._seen = self._pose_geometry(key, np.radians(joints_deg))
+        came = np.radians(self._scene.approach())
+        if self._seen is None or self._seen.pose_key != key or not np.array_equal(self._seen.approach_rad, came):
+            self._seen = self._pose_geometry(key, np.radians(joints_deg), came)
         pose = self._seen
         true_mm = pose.true_mm[target - 1]
         normal = pose.flange_R @ self._normals[target - 1]
         to_tracker = -true_mm / np.linalg.norm(true_mm)
         incidence = math.degrees(math.acos(float(np.clip(normal @ to_tracker, -1.0, 1.0))))
-        return _Sight(key, pose.q_rad, true_mm, incidence)
+        return _Sight(key, pose.q_rad, true_mm, incidence, pose.approach_rad)
 
-    def _pose_geometry(self, pose_key: int, q_rad: np.ndarray) -> _PoseGeometry:
-        """The true SMR positions and flange rotation at readings ``q_rad`` (true kinematics and
-        gravity sag): computed once per pose, since all SMRs and retries there share them."""
+    def _pose_geometry(self, pose_key: int, q_rad: np.ndarray, approach_rad: np.ndarray) -> _PoseGeometry:
+        """The true SMR positions and flange rotation at readings ``q_rad`` reached from
+        ``approach_rad`` (true kinematics, gravity sag and joint faults): computed once per pose,
+        since all SMRs and retries there share them."""
         k = self._world.true.n_smrs
-        true_mm = self._world.true_points(np.tile(q_rad, (k, 1)), np.arange(k))
-        rotation = flange_poses(self._world.true, self._world.true_joint_angles(q_rad))[0, :3, :3]
-        return _PoseGeometry(pose_key, q_rad, true_mm, rotation)
+        true_mm = self._world.true_points(np.tile(q_rad, (k, 1)), np.arange(k), np.tile(approach_rad, (k, 1)))
+        rotation = flange_poses(self._world.true, self._world.true_joint_angles(q_rad, approach_rad[None]))[0, :3, :3]
+        return _PoseGeometry(pose_key, q_rad, true_mm, rotation, approach_rad)
 
     def _search_time(self, radius_mm: float) -> float:
         """Seconds a spiral search takes to cover out to ``radius_mm`` (it covers area)."""

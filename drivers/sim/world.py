@@ -5,7 +5,8 @@ here, and later the simulated robot and tracker drivers, are views on the same w
 
 * the robot driver reports the *commanded* joint readings (what a controller would log);
 * the tracker driver asks ``measure`` for the reading of one SMR at one pose, which is the true
-  position (true geometry, optionally gravity sag) plus tracker noise.
+  position (true geometry, optionally gravity sag, periodic joint errors and backlash) plus
+  tracker noise. Backlash depends on where the robot came from (the approach).
 
 Noise is keyed, not streamed: the draw for (seed, pose, smr, attempt) comes from its own
 ``SeedSequence``, so a resumed campaign, or one that measures poses in another order, sees exactly
@@ -26,7 +27,7 @@ import yaml
 
 from solver.kinematics import CHAINS, ChainFrames, chain_frames, point_positions, smr_positions
 from solver.fileio import write_text_atomic
-from solver.measurements import Measurements, measurements_csv
+from solver.measurements import Measurements, in_order_approach, measurements_csv
 from solver.model import RobotModel, se3_exp
 from solver.robotfile import robot_to_dict
 
@@ -223,6 +224,60 @@ def sample_configurations(model: RobotModel, n: int, rng: np.random.Generator) -
     return np.concatenate(kept or [np.empty((0, model.n_joints))])[:n]
 
 
+# ---------------------------------------------------------------------- periodic errors, backlash
+
+@dataclass(frozen=True)
+class JointFaults:
+    """Joint errors a geometric model cannot see, besides gravity: gear/encoder eccentricity
+    (a periodic error of each joint's angle) and backlash (play).
+
+    For joint (or, with ``transmission``, motor) i with angle x_i approached from x_from_i:
+      periodic  e_i = A1_i sin(x_i + p1_i) + A2_i sin(2 x_i + p2_i)
+      backlash  b_i = -play_i / 2 * sign(x_i - x_from_i)   (0 if it did not move: it lags behind)
+    and the joint is off by e + b, or by T^-1 (e + b) when they act on the motors
+    (motor = ``transmission`` @ joint, a coupled drive). Degrees, as a person states them.
+    """
+
+    periodic_deg: tuple[tuple[float, float, float, float], ...] = ()   # per joint: A1, p1, A2, p2
+    play_deg: tuple[float, ...] = ()                                    # per joint (or motor)
+    transmission: tuple[tuple[float, ...], ...] | None = None           # faults act on motors
+
+    def _check(self, model: RobotModel) -> None:
+        n = model.n_joints
+        for name, size in (("periodic_deg", len(self.periodic_deg)), ("play_deg", len(self.play_deg))):
+            if size not in (0, n):
+                raise ValueError(f"{name} is for {size} joints, the robot has {n}")
+        if self.transmission is not None and np.shape(self.transmission) != (n, n):
+            raise ValueError(f"transmission must be {n} x {n}")
+
+    def error(self, q_rad: np.ndarray, approach_rad: np.ndarray) -> np.ndarray:
+        """Joint error (N, n) rad at readings ``q_rad`` approached from ``approach_rad``."""
+        q = np.atleast_2d(q_rad)
+        t = None if self.transmission is None else np.asarray(self.transmission, dtype=float)
+        x = q if t is None else q @ t.T
+        came = np.broadcast_to(approach_rad, q.shape)
+        x_from = came if t is None else came @ t.T
+        out = np.zeros_like(x)
+        if self.periodic_deg:
+            a1, p1, a2, p2 = np.radians(np.asarray(self.periodic_deg, dtype=float)).T
+            out += a1 * np.sin(x + p1) + a2 * np.sin(2 * x + p2)
+        if self.play_deg:
+            moved = x - x_from
+            out += -0.5 * np.radians(np.asarray(self.play_deg, dtype=float)) * np.sign(np.where(
+                np.abs(moved) > 1e-9, moved, 0.0))
+        return out if t is None else out @ np.linalg.inv(t).T
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        if self.periodic_deg:
+            out["periodic_deg"] = [[float(v) for v in row] for row in self.periodic_deg]
+        if self.play_deg:
+            out["play_deg"] = [float(v) for v in self.play_deg]
+        if self.transmission is not None:
+            out["transmission"] = [[float(v) for v in row] for row in self.transmission]
+        return out
+
+
 # ---------------------------------------------------------------------------------- the world
 
 @dataclass(frozen=True)
@@ -237,6 +292,7 @@ class SimWorld:
     noise: TrackerNoise
     compliance: JointCompliance | None
     seed: int
+    faults: JointFaults | None = None        # periodic joint errors and backlash
 
     # ---- the robot
     def joint_deflection(self, q_rad: np.ndarray) -> np.ndarray:
@@ -246,18 +302,22 @@ class SimWorld:
             return np.zeros_like(q)
         return self.compliance.deflection(self.true, q)
 
-    def true_joint_angles(self, q_rad: np.ndarray) -> np.ndarray:
-        """Where the joints really are (N, n) rad when the controller reads ``q_rad``."""
+    def true_joint_angles(self, q_rad: np.ndarray, approach_rad: np.ndarray | None = None) -> np.ndarray:
+        """Where the joints really are (N, n) rad when the controller reads ``q_rad``, having come
+        from ``approach_rad`` (None: from there itself, so backlash leaves no mark)."""
         q = np.atleast_2d(np.asarray(q_rad, dtype=float))
-        return q + self.joint_deflection(q)
+        out = q + self.joint_deflection(q)
+        if self.faults is not None:
+            out = out + self.faults.error(q, q if approach_rad is None else np.asarray(approach_rad, dtype=float))
+        return out
 
-    def true_smr_positions(self, q_rad: np.ndarray) -> np.ndarray:
+    def true_smr_positions(self, q_rad: np.ndarray, approach_rad: np.ndarray | None = None) -> np.ndarray:
         """Noise-free tracker-frame position of every SMR (N, k, 3) mm at readings ``q_rad``."""
-        return smr_positions(self.true, self.true_joint_angles(q_rad))
+        return smr_positions(self.true, self.true_joint_angles(q_rad, approach_rad))
 
-    def true_points(self, q_rad: np.ndarray, smrs: np.ndarray) -> np.ndarray:
+    def true_points(self, q_rad: np.ndarray, smrs: np.ndarray, approach_rad: np.ndarray | None = None) -> np.ndarray:
         """Noise-free position (M, 3) mm of SMR ``smrs[m]`` (0-based) at readings ``q_rad[m]``."""
-        return point_positions(self.true, self.true_joint_angles(q_rad), np.asarray(smrs, dtype=int))
+        return point_positions(self.true, self.true_joint_angles(q_rad, approach_rad), np.asarray(smrs, dtype=int))
 
     def tracker_position_base(self) -> np.ndarray:
         """The tracker's position (3,) mm in the robot base frame."""
@@ -266,20 +326,23 @@ class SimWorld:
 
     # ---- the tracker
     def measure(self, pose_id: int, smr: int, q_rad: np.ndarray,
-                attempt: int = 0) -> tuple[np.ndarray, float]:
-        """One tracker reading of SMR ``smr`` (0-based) at readings ``q_rad`` (n,) rad.
+                attempt: int = 0, approach_rad: np.ndarray | None = None) -> tuple[np.ndarray, float]:
+        """One tracker reading of SMR ``smr`` (0-based) at readings ``q_rad`` (n,) rad, reached
+        from ``approach_rad`` (n,) (None: from there).
 
         Returns the measured position (3,) mm and its 1-sigma per axis. The noise depends only on
         (seed, pose_id, smr, attempt), never on what was measured before.
         """
-        xyz, sigma = self.measure_many([pose_id], [smr], np.asarray(q_rad, dtype=float)[None, :], [attempt])
+        came = None if approach_rad is None else np.asarray(approach_rad, dtype=float)[None, :]
+        xyz, sigma = self.measure_many([pose_id], [smr], np.asarray(q_rad, dtype=float)[None, :], [attempt], came)
         return xyz[0], float(sigma[0])
 
     def measure_many(self, pose_ids: Sequence[int] | np.ndarray, smrs: Sequence[int] | np.ndarray,
-                     q_rad: np.ndarray, attempts: int | Sequence[int] | np.ndarray = 0
-                     ) -> tuple[np.ndarray, np.ndarray]:
-        """Readings (M, 3) mm and sigmas (M,) for rows (pose_ids[m], smrs[m], q_rad[m], attempts[m]);
-        bit-identical to calling ``measure`` row by row. ``q_rad`` may be (n,) for all rows."""
+                     q_rad: np.ndarray, attempts: int | Sequence[int] | np.ndarray = 0,
+                     approach_rad: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Readings (M, 3) mm and sigmas (M,) for rows (pose_ids[m], smrs[m], q_rad[m], attempts[m]),
+        each reached from ``approach_rad[m]`` (None: from there); bit-identical to calling
+        ``measure`` row by row. ``q_rad`` (and ``approach_rad``) may be (n,) for all rows."""
         pose = np.asarray(pose_ids, dtype=np.int64).ravel()
         smr = np.asarray(smrs, dtype=np.int64).ravel()
         m = pose.shape[0]
@@ -293,7 +356,8 @@ class SimWorld:
             raise ValueError(f"SMR index outside 0..{self.true.n_smrs - 1}")
         if m == 0:
             return np.empty((0, 3)), np.empty(0)
-        truth = self.true_points(q, smr)
+        came = None if approach_rad is None else np.broadcast_to(np.atleast_2d(approach_rad), q.shape)
+        truth = self.true_points(q, smr, came)
         sigma = self.noise.sigma_mm(truth)
         draws = [self._unit_draw(int(p), int(s), int(a)) for p, s, a in zip(pose, smr, attempt)]
         unit = np.stack([d[0] for d in draws])
@@ -335,20 +399,22 @@ class SimWorld:
         pose = np.repeat(ids, which.shape[0])
         smr = np.tile(which, n_poses)
         q_rows = np.repeat(q, which.shape[0], axis=0)
-        xyz, _ = self.measure_many(pose, smr, q_rows)
-        return Measurements(pose, smr, q_rows, xyz), self.true_points(q_rows, smr)
+        came = in_order_approach(pose, q_rows)             # measured in order, one pose after another
+        xyz, _ = self.measure_many(pose, smr, q_rows, 0, came)
+        return Measurements(pose, smr, q_rows, xyz, came), self.true_points(q_rows, smr, came)
 
 
 def make_world(nominal: RobotModel, seed: int, length_sigma_mm: float = 0.5, angle_sigma_deg: float = 0.05,
                smr_sigma_mm: float = 0.2, compliance: bool | JointCompliance = False,
                tracker_distance_mm: float = 3000.0, noise: TrackerNoise | None = None,
                layout_guess: np.ndarray | None = None, layout_sigma_mm: float = 20.0,
-               layout_sigma_deg: float = 0.5) -> SimWorld:
+               layout_sigma_deg: float = 0.5, faults: JointFaults | None = None) -> SimWorld:
     """A world around ``nominal``: every a, d (N(0, length_sigma)), theta, alpha and declared beta
     (N(0, angle_sigma)) and every SMR coordinate (N(0, smr_sigma)) perturbed, and a tracker
     ``tracker_distance_mm`` from the base origin at about mid-workspace height, its x axis turned
     roughly towards the robot, slightly tilted. All of it deterministic from ``seed``.
     ``compliance=True`` uses the default ``JointCompliance``; pass one to choose its numbers.
+    ``faults``: periodic joint errors and backlash (``JointFaults``), none by default.
     With ``layout_guess`` (tracker <- base, as a plan states the installed layout) the tracker
     stands there instead, off by N(0, layout_sigma) per axis as a real installation is.
     """
@@ -375,9 +441,11 @@ def make_world(nominal: RobotModel, seed: int, length_sigma_mm: float = 0.5, ang
                                                                layout_sigma_mm * off[3:])
     model = JointCompliance() if compliance is True else (compliance or None)
     world = SimWorld(nominal=nominal, true=true.with_base(base), noise=noise or TrackerNoise(),
-                     compliance=model, seed=int(seed))
+                     compliance=model, seed=int(seed), faults=faults)
     if model is not None:
         model._check(world.true)
+    if faults is not None:
+        faults._check(world.true)
     return world
 
 
@@ -455,6 +523,8 @@ def _sim_block(world: SimWorld) -> dict[str, Any]:
     }
     if world.compliance is not None:
         block["compliance_model"] = world.compliance.to_dict()
+    if world.faults is not None:
+        block["joint_faults"] = world.faults.to_dict()
     return block
 
 

@@ -1,0 +1,146 @@
+"""Joint-space errors beyond gravity: periodic (gear/encoder eccentricity) and backlash terms,
+the model combinations that choose them, and the approach each reading carries."""
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.sim.world import JointFaults, make_world
+from solver.calibrate import calibrate, with_model
+from solver.compliance import compliance_for
+from solver.errors import InputError
+from solver.joint_errors import BACKLASH_RAMP_RAD, backlash_for, direction, periodic_for
+from solver.kinematics import identification_jacobian, point_positions
+from solver.measurements import Measurements, in_order_approach, measurements_csv, read_measurements
+from solver.methods import MODEL_PARTS, model_name, parse_model
+from solver.model import se3_exp
+from solver.uncertainty import cramer_rao_rms_mm
+
+# An IRB 2600 with gear eccentricity on joints 1-3 and play in shoulder and elbow (deg):
+# per joint A1, phase1, A2, phase2; play is the full dead band (the joint lags by half of it).
+FAULTS = JointFaults(periodic_deg=((0.01, 30, 0.005, -40), (0.015, 80, 0, 0), (0.01, -60, 0.004, 10),
+                                   (0, 0, 0, 0), (0, 0, 0, 0), (0, 0, 0, 0)),
+                     play_deg=(0, 0.03, 0.04, 0, 0, 0))
+
+
+def held_out_error_mm(model, held: Measurements, true_held: np.ndarray) -> float:
+    predicted = point_positions(model, held.q, held.smr, held.approach)
+    return float(np.sqrt(np.mean(np.sum((predicted - true_held) ** 2, axis=1))))
+
+
+def test_joint_error_columns_of_the_jacobian_are_exact(nominal) -> None:
+    rng = np.random.default_rng(7)
+    model = replace(nominal, compliance=compliance_for(nominal), periodic=periodic_for(nominal),
+                    backlash=backlash_for(nominal))
+    names = model.parameter_names()
+    assert {"per.j3.s1", "per.j3.c2", "bl.j2"} <= set(names)
+    model = model.retract(rng.normal(0, 1e-2, len(names)) * model.parameter_scale() * 1e3)
+    model = model.with_base(se3_exp(np.array([0.1, 0.2, 1.0]), np.array([3000.0, 200.0, -500.0])))
+    q = rng.uniform(-2, 2, (30, 6))
+    approach = q + rng.choice([-1.0, 1.0], q.shape) * rng.uniform(0.3, 2.0, q.shape) * BACKLASH_RAMP_RAD
+    smr = rng.integers(0, 3, 30)
+    _, J = identification_jacobian(model, q, smr, approach=approach)
+    for c in (i for i, n in enumerate(names) if n.split(".")[0] in ("comp", "per", "bl")):
+        step = np.zeros(len(names))
+        step[c] = 1e-3 * model.parameter_scale()[c]
+        fd = (point_positions(model.retract(step), q, smr, approach)
+              - point_positions(model.retract(-step), q, smr, approach)) / (2 * step[c])
+        assert np.abs(fd - J[:, :, c]).max() <= 1e-6 * max(np.abs(J[:, :, c]).max(), 1e-12), names[c]
+
+
+def test_backlash_design_is_zero_without_a_move_and_ramps_tiny_ones() -> None:
+    moves = np.radians([0.0, 1e-4, 0.025, -0.025, 0.05, -3.0])
+    assert direction(moves).tolist() == pytest.approx([0.0, 1e-4 / 0.05, 0.5, -0.5, 1.0, -1.0])
+
+
+def test_layout_names_and_units_of_the_joint_error_blocks(nominal) -> None:
+    model = with_model(nominal, Measurements(np.zeros(1, int), np.zeros(1, int), np.zeros((1, 6)), np.zeros((1, 3))),
+                       parse_model("periodic+backlash"))
+    layout = model.layout
+    assert layout.names[layout.periodic][:4] == ("per.j1.s1", "per.j1.c1", "per.j1.s2", "per.j1.c2")
+    assert layout.names[layout.backlash] == tuple(f"bl.j{i}" for i in range(1, 7))
+    assert layout.joint_errors == slice(layout.periodic.start, layout.backlash.stop)
+    assert layout.unit("bl.j2") == "deg" and layout.unit("per.j3.s1") == "deg"
+    assert layout.file_value("bl.j2", np.radians(0.02)) == pytest.approx(0.02)
+    assert layout.scale[layout.backlash] == pytest.approx(1e-3)     # one milliradian
+    assert model.compliance is None and layout.compliance.stop == layout.compliance.start
+
+
+@pytest.mark.parametrize("text, parts", [
+    ("geometric", ()), ("compliance", ("compliance",)), ("periodic+backlash", ("periodic", "backlash")),
+    ("backlash+compliance+periodic", MODEL_PARTS), ("geometric+periodic", ("periodic",)),
+])
+def test_model_combinations_parse_to_their_parts(text: str, parts: tuple[str, ...]) -> None:
+    assert parse_model(text) == parts
+    assert parse_model(model_name(parts)) == parts
+
+
+@pytest.mark.parametrize("text, word", [("periodc", "periodc"), ("periodic+periodic", "twice"),
+                                        ("", "empty"), ("compliance+", "''")])
+def test_bad_model_combinations_are_refused_by_name(nominal, text: str, word: str) -> None:
+    with pytest.raises(ValueError, match=word):
+        parse_model(text)
+    data = Measurements(np.zeros(1, int), np.zeros(1, int), np.zeros((1, 6)), np.zeros((1, 3)))
+    with pytest.raises(ValueError, match=word):
+        calibrate(nominal, data, "sum", model=text)
+
+
+def test_geometric_fit_leaves_periodic_and_backlash_errors_and_the_right_model_reaches_the_floor(nominal) -> None:
+    """Truth with eccentricity on joints 1-3 and play in joints 2-3: the geometric model stays
+    far above the tracker's Cramér–Rao floor, each part alone too, and periodic+backlash reaches
+    it and finds the play (h = -play / 2)."""
+    world = make_world(nominal, seed=0, faults=FAULTS)
+    fit, true_fit = world.dataset(150, 0)
+    held, true_held = world.dataset(300, 50, first_pose=10_001)
+    sigma = world.noise.sigma_mm(true_fit)
+    errors, floors = {}, {}
+    for model in ("geometric", "periodic", "backlash", "periodic+backlash"):
+        result = calibrate(nominal, fit, "sum", model=model)
+        errors[model] = held_out_error_mm(result.model, held, true_held)
+        floors[model] = cramer_rao_rms_mm(result.model, result.identified, fit, sigma, held)
+    assert errors["geometric"] >= 30 * floors["geometric"], (errors, floors)
+    assert min(errors["periodic"], errors["backlash"]) >= 10 * floors["periodic+backlash"], (errors, floors)
+    assert errors["periodic+backlash"] <= 1.3 * floors["periodic+backlash"], (errors, floors)
+    h = np.degrees(result.model.backlash.coefficients)
+    assert h[1:3] == pytest.approx([-0.015, -0.02], abs=2e-3)
+    assert np.abs(h[[0, 3, 4]]).max() < 3e-3
+
+
+def test_csv_without_approach_columns_is_in_measurement_order(tmp_path: Path) -> None:
+    rows = ["pose,smr,q1,q2,x,y,z",
+            "5,1,10,20,100,0,0", "5,2,10,20,0,100,0", "3,1,11,19,100,0,0", "9,1,12,25,100,0,0"]
+    (tmp_path / "m.csv").write_text("\n".join(rows) + "\n")
+    data = read_measurements(tmp_path / "m.csv")
+    assert np.degrees(data.approach).round(9).tolist() == [[10, 20], [10, 20], [10, 20], [11, 19]]
+    # a selection keeps each pose's approach (fixed when the file is read)
+    assert np.degrees(data.of_poses([9]).approach).round(9).tolist() == [[11, 19]]
+
+
+def test_approach_columns_round_trip_and_are_all_or_none(tmp_path: Path) -> None:
+    q = np.radians([[10.0, 20.0], [11.0, 19.0]])
+    came = np.radians([[0.0, 0.0], [12.0, 18.0]])       # a start position and a resumed campaign
+    data = Measurements(np.array([1, 2]), np.array([0, 0]), q, np.array([[100.0, 0, 0], [0, 100.0, 0]]), came)
+    text = measurements_csv(data)
+    assert text.splitlines()[0] == "pose,smr,q1,q2,x,y,z,from_q1,from_q2"
+    (tmp_path / "m.csv").write_text(text)
+    assert np.allclose(read_measurements(tmp_path / "m.csv").approach, came, atol=1e-12)
+    plain = Measurements(data.pose, data.smr, q, data.xyz)           # in order: the plain layout
+    assert measurements_csv(plain).splitlines()[0] == "pose,smr,q1,q2,x,y,z"
+    (tmp_path / "bad.csv").write_text("pose,smr,q1,q2,x,y,z,from_q1\n1,1,10,20,100,0,0,3\n")
+    with pytest.raises(InputError) as err:
+        read_measurements(tmp_path / "bad.csv")
+    assert err.value.line == 1 and err.value.field == "from_q2" and "bad.csv" in str(err.value)
+    (tmp_path / "split.csv").write_text("pose,smr,q1,q2,x,y,z,from_q1,from_q2\n"
+                                        "1,1,10,20,100,0,0,3,4\n1,2,10,20,0,100,0,3,5\n")
+    with pytest.raises(InputError) as err:
+        read_measurements(tmp_path / "split.csv")
+    assert err.value.line == 3 and "approach" in str(err.value)
+
+
+def test_in_order_approach_follows_first_appearance() -> None:
+    pose = np.array([4, 4, 2, 7, 2])
+    q = np.array([[1.0], [1.0], [2.0], [3.0], [2.0]])
+    assert in_order_approach(pose, q).ravel().tolist() == [1.0, 1.0, 1.0, 2.0, 1.0]
