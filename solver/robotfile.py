@@ -10,8 +10,13 @@ file may carry; anything else is refused, so a typo never silently drops a block
 - ``name``, ``convention`` (dh | mdh), ``joints`` ({a, d, theta, alpha, [beta], limits}), ``smrs``
   (1 to 3 [x, y, z] in the flange frame), ``base`` ({matrix}: a rigid tracker <- base guess);
 - ``compliance``: the identified compliance of a calibrated model (calibration.yaml's robot);
+  ``periodic`` and ``backlash`` ({joints, side, coefficients in degrees}): its identified
+  periodic joint errors and backlash (``solver.joint_errors``);
 - ``compliant_joints`` and ``links`` ({mass, com} per body): the gravity-compliance inputs
   (``solver.compliance``);
+- ``transmission`` (n x n, motor angles = T @ joint angles, invertible): a coupled drive (cable,
+  differential wrist); ``joint_errors_on`` (joint | motor, default motor with a transmission):
+  where the periodic and backlash terms act;
 - ``collision``: the planner's clearance model (``cell.planning.clearance``);
 - ``smr_normals``: the direction each SMR faces, flange frame (default +z);
 - ``sim``: what the simulated world was (truth.yaml of ``cell simulate``), informational.
@@ -31,6 +36,7 @@ from annotated_types import Ge, Len
 from pydantic import field_validator, model_validator
 
 from solver.compliance import Compliance, compliance_for
+from solver.joint_errors import Backlash, Periodic, backlash_for, periodic_for
 from solver.model import CONVENTIONS, MAX_SMRS, Convention, RobotModel
 from solver.schema import (Direction, Finite, Int, NonNegative, PerJointNonNegative, Shape, StrictModel, Text,
                            Transform, Vec3, located)
@@ -78,6 +84,17 @@ class CalibratedCompliance(StrictModel):
     coefficients: dict[str, Finite] | None = None    # by name (comp.j2, comp.j2.l3.wx, ...); missing: 0
 
 
+class CalibratedJointTerm(StrictModel):
+    """Identified periodic joint errors or backlash of a calibrated model (``solver.joint_errors``)."""
+
+    joints: tuple[JointNumber, ...]
+    side: Literal["joint", "motor"] = "joint"
+    coefficients: dict[str, Finite] | None = None    # by name (per.j2.s1, bl.j3 ...), degrees; missing: 0
+
+
+# A transmission's matrix this ill-conditioned is not a drive (a typo, or a missing row).
+MAX_TRANSMISSION_CONDITION = 1e8
+
 
 class Collision(StrictModel):
     """The planner's capsule model of the arm (``cell.planning.clearance``); mm."""
@@ -113,6 +130,12 @@ class RobotFile(StrictModel):
                     Shape(f"must list 1 to {MAX_SMRS} SMR positions [x, y, z] in mm", item="must be [x, y, z] in mm")]
     base: Transform | None = None    # tracker <- base, only a guess: nothing needs it
     compliance: CalibratedCompliance | None = None
+    periodic: CalibratedJointTerm | None = None
+    backlash: CalibratedJointTerm | None = None
+    transmission: Annotated[tuple[tuple[Finite, ...], ...] | None,
+                            Shape("must be an n x n matrix [[...], ...]: motor angles = T @ joint angles",
+                                  item="must be a row [t1, ..., tn]")] = None
+    joint_errors_on: Literal["joint", "motor"] | None = None
     compliant_joints: tuple[JointNumber, ...] | None = None
     links: tuple[Link, ...] | None = None
     collision: Collision | None = None
@@ -136,6 +159,12 @@ class RobotFile(StrictModel):
             (("compliant_joints", i), j) for i, j in enumerate(self.compliant_joints or ())]
         if self.compliance is not None:
             numbered += [(("compliance", "joints", i), j) for i, j in enumerate(self.compliance.joints)]
+        for key in ("periodic", "backlash"):
+            term = getattr(self, key)
+            if term is not None:
+                numbered += [((key, "joints", i), j) for i, j in enumerate(term.joints)]
+                if term.side == "motor" and self.transmission is None:
+                    raise located("motor-side terms need a transmission", key, "side")
         for where, j in numbered:
             if j > n:
                 raise located(f"joint {j} does not exist; the robot has joints 1..{n}", *where)
@@ -148,10 +177,21 @@ class RobotFile(StrictModel):
                 raise located(str(err), "collision", "radii_mm") from None
         if self.smr_normals is not None and len(self.smr_normals) != k:
             raise located(f"{len(self.smr_normals)} normals for the {k} SMRs", "smr_normals")
+        if self.transmission is not None:
+            for r, row in enumerate(self.transmission):
+                if len(row) != n:
+                    raise located(f"row has {len(row)} entries; the robot has {n} joints", "transmission", r)
+            if len(self.transmission) != n:
+                raise located(f"{len(self.transmission)} rows; the robot has {n} joints (n x n)", "transmission")
+            if not np.linalg.cond(np.asarray(self.transmission, dtype=float)) < MAX_TRANSMISSION_CONDITION:
+                raise located("is not invertible: the joint angles must follow from the motor angles",
+                              "transmission")
+        if self.joint_errors_on == "motor" and self.transmission is None:
+            raise located("motor needs a transmission (motor angles = T @ joint angles)", "joint_errors_on")
         return self
 
 
-EXTRA_BLOCKS = ("compliant_joints", "links", "collision", "smr_normals", "sim")   # kept in RobotModel.extra
+EXTRA_BLOCKS = ("compliant_joints", "links", "collision", "smr_normals", "sim", "transmission", "joint_errors_on")   # kept in RobotModel.extra
 
 
 def load_robot(path: str | Path) -> RobotModel:
@@ -179,7 +219,26 @@ def robot_from_yaml(doc: LocatedYaml) -> RobotModel:
     )
     if spec.compliance is not None:
         model = replace(model, compliance=_compliance_from(doc, spec.compliance, model))
+    if spec.periodic is not None:
+        model = replace(model, periodic=_term_from(doc, "periodic", spec.periodic, model))
+    if spec.backlash is not None:
+        model = replace(model, backlash=_term_from(doc, "backlash", spec.backlash, model))
     return model
+
+
+def _term_from(doc: LocatedYaml, key: str, block: CalibratedJointTerm, model: RobotModel) -> Periodic | Backlash:
+    """An identified periodic or backlash term of a calibrated model, coefficients by name (deg)."""
+    joints = tuple(j - 1 for j in block.joints)
+    blank = periodic_for(model) if key == "periodic" else backlash_for(model)
+    template = replace(blank, joints=joints, side=block.side,
+                       coefficients=np.zeros((4 if key == "periodic" else 1) * len(joints)))
+    names = template.names(model.n_joints)
+    coefficients = block.coefficients or {}
+    unknown = sorted(set(coefficients) - set(names))
+    if unknown:
+        raise doc.error(f"unknown coefficient {unknown[0]!r} for the {key} term of joints "
+                        f"{', '.join(map(str, block.joints))} ({block.side} side)", key, "coefficients", unknown[0])
+    return template.with_coefficients(np.radians([coefficients.get(name, 0.0) for name in names]))
 
 
 def _compliance_from(doc: LocatedYaml, block: CalibratedCompliance, model: RobotModel) -> Compliance:
@@ -219,4 +278,10 @@ def robot_to_dict(model: RobotModel, include_base: bool | None = None) -> dict[s
         c = model.compliance
         out["compliance"] = {"model": c.kind, "joints": [i + 1 for i in c.joints],
                              "coefficients": {n: float(v) for n, v in zip(c.names(model.n_joints), c.coefficients)}}
+    layout = model.layout
+    for key, term in (("periodic", model.periodic), ("backlash", model.backlash)):
+        if term is not None:
+            names = term.names(model.n_joints)
+            out[key] = {"joints": [i + 1 for i in term.joints], "side": term.side,
+                        "coefficients": {n: layout.file_value(n, float(v)) for n, v in zip(names, term.coefficients)}}
     return out

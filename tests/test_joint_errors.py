@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from drivers.sim.world import JointFaults, make_world
 from solver.calibrate import calibrate, with_model
@@ -17,7 +18,11 @@ from solver.kinematics import identification_jacobian, point_positions
 from solver.measurements import Measurements, in_order_approach, measurements_csv, read_measurements
 from solver.methods import MODEL_PARTS, model_name, parse_model
 from solver.model import se3_exp
+from solver.result import load_calibrated_model, write_result
+from solver.robotfile import load_robot
 from solver.uncertainty import cramer_rao_rms_mm
+
+ROBOT = Path(__file__).resolve().parents[1] / "plans" / "robots" / "irb2600.yaml"
 
 # An IRB 2600 with gear eccentricity on joints 1-3 and play in shoulder and elbow (deg):
 # per joint A1, phase1, A2, phase2; play is the full dead band (the joint lags by half of it).
@@ -144,3 +149,39 @@ def test_in_order_approach_follows_first_appearance() -> None:
     pose = np.array([4, 4, 2, 7, 2])
     q = np.array([[1.0], [1.0], [2.0], [3.0], [2.0]])
     assert in_order_approach(pose, q).ravel().tolist() == [1.0, 1.0, 1.0, 2.0, 1.0]
+
+
+def test_calibrated_periodic_and_backlash_round_trip_through_calibration_yaml(nominal, tmp_path: Path) -> None:
+    world = make_world(nominal, seed=3, faults=FAULTS)
+    fit, _ = world.dataset(80, 3)
+    result = calibrate(nominal, fit, "sum", model="compliance+periodic+backlash")
+    write_result(result, tmp_path / "calibration.yaml")
+    loaded = load_calibrated_model(tmp_path / "calibration.yaml")
+    assert loaded.parameter_names() == result.model.parameter_names()
+    assert np.allclose(loaded.parameter_vector()[loaded.layout.joint_errors],
+                       result.model.parameter_vector()[result.model.layout.joint_errors], rtol=0, atol=1e-15)
+    expected = point_positions(result.model, fit.q, fit.smr, fit.approach)
+    assert np.abs(point_positions(loaded, fit.q, fit.smr, fit.approach) - expected).max() < 1e-9
+    doc = yaml.safe_load((tmp_path / "calibration.yaml").read_text())
+    h = doc["robot"]["backlash"]["coefficients"]["bl.j3"]              # degrees, as a person reads it
+    assert h == pytest.approx(np.degrees(result.model.backlash.coefficients[2]))
+
+
+@pytest.mark.parametrize("block, where, words", [
+    ("transmission: [[1, 0], [0, 1]]\n", "transmission", "row has 2"),
+    ("transmission: [[1, 0, 0, 0, 0, 0]]\n", "transmission", "1 rows"),
+    ("transmission: [[1, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0], [0, 0, 1, 0, 0, 0], [0, 0, 0, 1, 0, 0], "
+     "[0, 0, 0, 1, 1, 0], [0, 0, 0, 2, 2, 0]]\n", "transmission", "not invertible"),
+    ("transmission: [[1, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0], [0, 0, 1, 0, 0, 0], [0, 0, 0, 1, 0, 0], "
+     "[0, 0, 0, 0, 1, 0], [0, 0, 0, 1, 1]]\n", "transmission", "row has 5"),
+    ("joint_errors_on: motor\n", "joint_errors_on", "transmission"),
+    ("joint_errors_on: gears\n", "joint_errors_on", "joint"),
+])
+def test_bad_transmission_names_its_line(tmp_path: Path, block: str, where: str, words: str) -> None:
+    path = tmp_path / "robot.yaml"
+    text = ROBOT.read_text()
+    path.write_text(text + block)
+    with pytest.raises(InputError) as err:
+        load_robot(path)
+    line = len(text.splitlines()) + 1
+    assert f"{path}:{line}" in str(err.value) and where in str(err.value) and words in str(err.value), str(err.value)
