@@ -185,3 +185,27 @@ def test_bad_transmission_names_its_line(tmp_path: Path, block: str, where: str,
         load_robot(path)
     line = len(text.splitlines()) + 1
     assert f"{path}:{line}" in str(err.value) and where in str(err.value) and words in str(err.value), str(err.value)
+
+
+def test_coupled_wrist_backlash_is_found_on_the_motors(nominal) -> None:
+    """A differential wrist (motor 5 turns joints 4 and 5, motor 6 all three) whose motors have
+    play: the motor-side backlash model reaches the Cramér–Rao floor and finds the play; the
+    same model on the joints cannot express it and stays >= 5x worse."""
+    coupling = np.eye(6)
+    coupling[4, 3] = coupling[5, 3] = coupling[5, 4] = 1.0
+    rows = [[float(v) for v in row] for row in coupling]
+    coupled = replace(nominal, extra={**nominal.extra, "transmission": rows})
+    on_joints = replace(coupled, extra={**coupled.extra, "joint_errors_on": "joint"})
+    world = make_world(coupled, seed=0, faults=JointFaults(play_deg=(0, 0, 0, 0.04, 0.05, 0.06),
+                                                           transmission=tuple(map(tuple, rows))))
+    fit, true_fit = world.dataset(150, 0)
+    held, true_held = world.dataset(300, 50, first_pose=10_001)
+    motor = calibrate(coupled, fit, "sum", model="backlash")
+    joint = calibrate(on_joints, fit, "sum", model="backlash")
+    assert motor.model.backlash.side == "motor" and "bl.m5" in motor.identified
+    assert joint.model.backlash.side == "joint" and "bl.j5" in joint.identified
+    floor = cramer_rao_rms_mm(motor.model, motor.identified, fit, world.noise.sigma_mm(true_fit), held)
+    errors = {label: held_out_error_mm(r.model, held, true_held) for label, r in (("motor", motor), ("joint", joint))}
+    assert errors["motor"] <= 1.3 * floor, (errors, floor)
+    assert errors["joint"] >= 5 * errors["motor"], errors
+    assert np.degrees(motor.model.backlash.coefficients[3:]) == pytest.approx([-0.02, -0.025, -0.03], abs=2e-3)
