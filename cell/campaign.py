@@ -43,7 +43,7 @@ from cell.record.segments import DamagedRecord, list_segments, read_segment
 from cell.plan import Plan, load_plan
 from solver.errors import InputError
 from solver.fileio import write_text_atomic
-from solver.measurements import Measurements, measurements_csv
+from solver.measurements import Measurements, in_order_approach, measurements_csv
 
 log = logging.getLogger(__name__)
 
@@ -166,11 +166,21 @@ def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
 
 def measurements_of(readings: Sequence[msg.MeasurementMessage]) -> Measurements:
     """The solver's ``Measurements`` of ``readings``, in their order (SMRs 0-based, joints in
-    radians): what the sequencer refits on and what measurements.csv is exported from."""
-    return Measurements(pose=np.array([r.pose for r in readings], dtype=int),
-                        smr=np.array([r.smr - 1 for r in readings], dtype=int),
-                        q=np.radians(np.array([r.joints_deg for r in readings], dtype=float)),
-                        xyz=np.array([r.xyz_mm for r in readings], dtype=float))
+    radians): what the sequencer refits on and what measurements.csv is exported from.
+
+    The approach is the recorded one; a reading recorded without it (an older record) is taken
+    to be in measurement order (``in_order_approach``). A pose whose SMRs were read in two
+    sessions (a resumed campaign) keeps its first reading's approach, as it keeps its joints."""
+    pose = np.array([r.pose for r in readings], dtype=int)
+    q = np.radians(np.array([r.joints_deg for r in readings], dtype=float))
+    approach = in_order_approach(pose, q)
+    recorded = [i for i, r in enumerate(readings) if r.approach_deg is not None]
+    if recorded:
+        approach[recorded] = np.radians([readings[i].approach_deg for i in recorded])
+    _, first, row = np.unique(pose, return_index=True, return_inverse=True)
+    return Measurements(pose=pose, smr=np.array([r.smr - 1 for r in readings], dtype=int), q=q,
+                        xyz=np.array([r.xyz_mm for r in readings], dtype=float),
+                        approach=approach[first][row.ravel()] if len(pose) else approach)
 
 
 def measured_holdout(plan: Plan, data: Measurements) -> list[int]:

@@ -21,7 +21,7 @@ from rich.table import Table
 
 from cell.record.messages import COMMANDS as CTL_ACTIONS
 from solver.errors import InputError
-from solver.methods import LOSSES, METHODS, MODELS, QP_SOLVER_NAMES
+from solver.methods import LOSSES, METHODS, MODEL_PARTS, QP_SOLVER_NAMES, canonical_model
 
 if TYPE_CHECKING:
     from solver.calibrate import CalibrationResult
@@ -53,8 +53,7 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--method", choices=METHODS, default="minimax")
     s.add_argument("--qp", choices=sorted(QP_SOLVER_NAMES), default="osqp",
                    help="QP solver of the minimax SQP (default osqp)")
-    s.add_argument("--model", choices=MODELS, default="geometric",
-                   help="geometric (kinematic parameters) or compliance (plus gravity joint deflection)")
+    s.add_argument("--model", type=_model, default="geometric", help=MODEL_HELP + " (default geometric)")
     s.add_argument("--loss", choices=LOSSES, default="outlier",
                    help="outlier (default: least squares, far-off readings down-weighted and listed), linear (plain least squares: turns that off), huber, cauchy")
     s.add_argument("--out", type=Path, help="calibration.yaml to write (default: next to the data)")
@@ -165,11 +164,25 @@ def _run_options(p: argparse.ArgumentParser, with_config: bool = True) -> None:
     p.add_argument("--seed", type=int, help="simulated world and noise seed (default: the config's)")
 
 
+MODEL_HELP = (f"geometric (the kinematic parameters), or it plus parts joined by '+': "
+              f"{', '.join(MODEL_PARTS)} (gravity deflection, harmonic joint errors, backlash), "
+              "e.g. compliance+periodic")
+
+
+def _model(text: str) -> str:
+    """``--model``: a combination of model parts, checked and spelt canonically (argparse turns
+    the error into a usage message and exit code 2)."""
+    try:
+        return canonical_model(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from None
+
+
 def _solve_options(p: argparse.ArgumentParser) -> None:
     """The solver's choices a campaign stores (no default here: a new campaign takes the
     solver's, a resumed one its own)."""
     p.add_argument("--method", choices=METHODS, help="calibration method at the end (default minimax)")
-    p.add_argument("--model", choices=MODELS, help="geometric (default) or compliance")
+    p.add_argument("--model", type=_model, help=MODEL_HELP + " (default geometric)")
     p.add_argument("--loss", choices=LOSSES, help="linear (default), huber or cauchy")
 
 

@@ -25,10 +25,10 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 from annotated_types import Ge, Le
-from pydantic import ValidationError
+from pydantic import AfterValidator, ValidationError
 
 from solver.errors import InputError
-from solver.methods import LOSSES, METHODS, MODELS
+from solver.methods import LOSSES, METHODS, canonical_model
 from solver.schema import Flag, Int, NonNegative, StrictModel, Text
 
 if TYPE_CHECKING:
@@ -44,7 +44,8 @@ Dwell = Annotated[NonNegative, Le(MAX_DWELL_S)]
 TimeScale = Annotated[NonNegative, Le(MAX_TIME_SCALE)]
 Seed = Annotated[Int, Ge(0)]
 Method = Literal[METHODS]       # type: ignore[valid-type]
-Model = Literal[MODELS]         # type: ignore[valid-type]
+# a model combination (solver.methods.parse_model), stored spelt canonically
+Model = Annotated[Text, AfterValidator(canonical_model)]
 Loss = Literal[LOSSES]          # type: ignore[valid-type]
 
 # how each field is spelled on the command line, for messages a person can act on

@@ -137,6 +137,7 @@ class Sequencer:
         self._stop = threading.Event()
         self._device_s = 0.0
         self._last_radius = plan.spec.search.radius_mm   # of the attempt that found the SMR
+        self._here: np.ndarray | None = None   # the joints after the last move (None: read them)
         self.recorder = recorder
         self._acks = AckWaiter(bus) if recorder is None else None
         self._recorder_silent = False      # a separate recorder stopped acknowledging (see _publish_durable)
@@ -210,7 +211,7 @@ class Sequencer:
     def _configuration(self, pose: int, target: np.ndarray, record: CampaignRecord, may_defer: bool) -> bool:
         """Measure one configuration; False if it was deferred (nothing found on the layout
         guess alone: the SMRs are there, the guess is just too far off)."""
-        joints = self._move(pose, target)
+        joints, came_from = self._move(pose, target)
         with self._device_time():
             self.clock.wait(self.dwell_s, self._stop)
         self.bus.publish(msg.JOINTS, msg.to_dict(msg.JointsMessage(
@@ -252,7 +253,7 @@ class Sequencer:
                 sigma_mm=float(reading.sigma_mm), predicted_mm=[float(v) for v in predicted[smr - 1]],
                 prediction_error_mm=float(np.linalg.norm(np.subtract(reading.xyz_mm, predicted[smr - 1]))),
                 search_radius_mm=float(self._last_radius), duration_s=float(reading.duration_s),
-                timestamp_ns=time.time_ns())
+                timestamp_ns=time.time_ns(), approach_deg=[float(v) for v in came_from])
             self._publish_durable(msg.MEASUREMENT, msg.to_dict(message), message.key)
             record.readings[(pose, smr)] = message
             self.stats.measured += 1
@@ -270,12 +271,20 @@ class Sequencer:
         record.done_poses.add(pose)
         return True
 
-    def _move(self, pose: int, target: np.ndarray) -> np.ndarray:
-        """Move, resetting a fault once; a fault that does not clear pauses the campaign."""
+    def _move(self, pose: int, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Move, resetting a fault once; a fault that does not clear pauses the campaign. Returns
+        the joints reached and where the move that reached them started (the approach: the
+        previous configuration, or where the robot stood at start, resume or after a fault)."""
         for attempt in range(2):
             try:
                 with self._device_time():
-                    return self.robot.move_to(target, self.move_timeout_s)
+                    if self._here is None:
+                        self._here = np.asarray(self.robot.read_joints(), dtype=float)
+                    came_from = self._here
+                    self._here = None                 # unknown until this move has ended
+                    reached = self.robot.move_to(target, self.move_timeout_s)
+                self._here = np.asarray(reached, dtype=float)
+                return reached, came_from
             except LimitError as err:
                 raise CampaignPaused("limit", f"configuration {pose}: {err}") from err
             except RobotFault as fault:

@@ -37,6 +37,12 @@ def parse_model(text: str) -> tuple[str, ...]:
     return tuple(p for p in MODEL_PARTS if p in words)
 
 
+def canonical_model(text: str) -> str:
+    """``text`` checked (``parse_model``) and spelt canonically: ``periodic+compliance`` ->
+    ``compliance+periodic``, ``geometric+backlash`` -> ``backlash``."""
+    return model_name(parse_model(text))
+
+
 def model_name(parts: tuple[str, ...] | list[str]) -> str:
     """The canonical name of a combination: ``geometric`` or its parts in ``MODEL_PARTS`` order."""
     ordered = [p for p in MODEL_PARTS if p in parts]

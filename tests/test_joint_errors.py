@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import yaml
 
+from cell.campaign import CampaignStore
+from conftest import REPO, RUN_TIMEOUT_S, stderr_of
 from drivers.sim.world import JointFaults, make_world
 from solver.calibrate import calibrate, with_model
 from solver.compliance import compliance_for
@@ -209,3 +211,31 @@ def test_coupled_wrist_backlash_is_found_on_the_motors(nominal) -> None:
     assert errors["motor"] <= 1.3 * floor, (errors, floor)
     assert errors["joint"] >= 5 * errors["motor"], errors
     assert np.degrees(motor.model.backlash.coefficients[3:]) == pytest.approx([-0.02, -0.025, -0.03], abs=2e-3)
+
+
+def test_a_campaign_records_where_each_configuration_was_approached_from(procs, tmp_path: Path) -> None:
+    """The sequencer records each reading's approach: the first configuration from where the
+    robot stood at start (the simulated arm starts at zero), each later one from the one the arm
+    was at before (in the order it moved, which deferrals may change); measurements.csv carries
+    it in from_q* and reads back to it."""
+    campaign = tmp_path / "campaign"
+    proc = procs.start("run", "run", REPO / "plans" / "irb2600-quick.yaml", "--campaign", campaign,
+                       "--no-solve", "--time-scale", 0)
+    assert proc.wait(timeout=RUN_TIMEOUT_S) == 0, stderr_of(proc)
+    header = (campaign / "measurements.csv").read_text().splitlines()[0].split(",")
+    assert header[:14] == ["pose", "smr", *[f"q{i}" for i in range(1, 7)], "x", "y", "z",
+                           "from_q1", "from_q2", "from_q3"]
+    data = read_measurements(campaign / "measurements.csv")
+    record = CampaignStore(campaign).record()
+    by_time = sorted(record.readings.values(), key=lambda r: r.timestamp_ns)
+    visited = [by_time[0].approach_deg]
+    for r in by_time:
+        if r.joints_deg != visited[-1]:
+            visited.append(r.joints_deg)
+    assert visited[0] == [0.0] * 6
+    came = {r.pose: r.approach_deg for r in by_time}
+    for r in by_time:
+        assert came[r.pose] in visited and visited.index(came[r.pose]) == visited.index(r.joints_deg) - 1
+    for pose in data.pose_ids():
+        row = np.flatnonzero(data.pose == pose)[0]
+        assert np.degrees(data.approach[row]) == pytest.approx(came[int(pose)], abs=1e-9)

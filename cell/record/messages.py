@@ -54,6 +54,9 @@ class MeasurementMessage:
     search_radius_mm: float
     duration_s: float               # the tracker's time, search included (simulated time in a sim)
     timestamp_ns: int
+    # the joints the arm came from to this configuration (backlash depends on the approach);
+    # None in records written before it was recorded
+    approach_deg: list[float] | None = None
 
     @property
     def key(self) -> str:
@@ -193,6 +196,9 @@ class CampaignScope:
         for name in ("xyz_mm", "predicted_mm"):
             if len(getattr(message, name, (0, 0, 0))) != 3:
                 raise Refused("schema", f"{name} needs 3 coordinates")
+        approach = getattr(message, "approach_deg", None)
+        if approach is not None and len(approach) != len(message.joints_deg):
+            raise Refused("schema", f"approach_deg has {len(approach)} joints, joints_deg {len(message.joints_deg)}")
 
 
 class Refused(ValueError):
