@@ -108,6 +108,13 @@ class CampaignRecord:
     damaged: list[DamagedRecord] = field(default_factory=list)
     unverified_segments: list[str] = field(default_factory=list)
 
+    def last_joints_deg(self) -> list[float] | None:
+        """The joints of the latest reading: where the arm was left, as far as the record knows
+        (a simulated arm resumes there, as a real one stays where it stopped)."""
+        if not self.readings:
+            return None
+        return max(self.readings.values(), key=lambda r: r.timestamp_ns).joints_deg
+
 
 def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
     """The record of the segments in ``log_dir`` for a robot with ``n_smrs`` SMRs."""
