@@ -108,13 +108,6 @@ class CampaignRecord:
     damaged: list[DamagedRecord] = field(default_factory=list)
     unverified_segments: list[str] = field(default_factory=list)
 
-    def last_joints_deg(self) -> list[float] | None:
-        """The joints of the latest reading: where the arm was left, as far as the record knows
-        (a simulated arm resumes there, as a real one stays where it stopped)."""
-        if not self.readings:
-            return None
-        return max(self.readings.values(), key=lambda r: r.timestamp_ns).joints_deg
-
 
 def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
     """The record of the segments in ``log_dir`` for a robot with ``n_smrs`` SMRs."""
@@ -177,17 +170,21 @@ def measurements_of(readings: Sequence[msg.MeasurementMessage]) -> Measurements:
 
     The approach is the recorded one; a reading recorded without it (an older record) is taken
     to be in measurement order (``in_order_approach``). A pose whose SMRs were read in two
-    sessions (a resumed campaign) keeps its first reading's approach, as it keeps its joints."""
+    sessions (a resumed campaign, a reading measured again) keeps the approach of its earliest
+    reading; the sequencer approaches a configuration the same way each time (``Sequencer``)."""
     pose = np.array([r.pose for r in readings], dtype=int)
     q = np.radians(np.array([r.joints_deg for r in readings], dtype=float))
     approach = in_order_approach(pose, q)
     recorded = [i for i, r in enumerate(readings) if r.approach_deg is not None]
     if recorded:
         approach[recorded] = np.radians([readings[i].approach_deg for i in recorded])
-    _, first, row = np.unique(pose, return_index=True, return_inverse=True)
+    if len(pose):
+        by_time = np.lexsort((np.array([r.timestamp_ns for r in readings], dtype=np.int64), pose))
+        ids, first = np.unique(pose[by_time], return_index=True)
+        # each distinct pose's earliest reading, then every reading of it takes that approach
+        approach = approach[by_time[first]][np.searchsorted(ids, pose)]
     return Measurements(pose=pose, smr=np.array([r.smr - 1 for r in readings], dtype=int), q=q,
-                        xyz=np.array([r.xyz_mm for r in readings], dtype=float),
-                        approach=approach[first][row.ravel()] if len(pose) else approach)
+                        xyz=np.array([r.xyz_mm for r in readings], dtype=float), approach=approach)
 
 
 def measured_holdout(plan: Plan, data: Measurements) -> list[int]:

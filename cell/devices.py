@@ -4,9 +4,6 @@ from __future__ import annotations
 
 from contextlib import ExitStack
 from dataclasses import dataclass
-from typing import Sequence
-
-import numpy as np
 
 from cell.config import CellConfig
 from cell.plan import Plan
@@ -32,10 +29,9 @@ class CellDevices:
 
 
 def open_devices(config: CellConfig, plan: Plan, time_scale: float | None = None,
-                 seed: int | None = None, start_deg: Sequence[float] | None = None) -> CellDevices:
+                 seed: int | None = None) -> CellDevices:
     """Connect robot and tracker as ``config`` says. Simulated devices see one world built from
-    the plan's robot and layout guess, seeded by ``seed`` (default the config's); the simulated
-    arm stands at ``start_deg`` (a resumed campaign: where it was left), else at home."""
+    the plan's robot and layout guess, seeded by ``seed`` (default the config's)."""
     stack = ExitStack()
     scene = None
     clock = SimClock(1.0)
@@ -51,7 +47,7 @@ def open_devices(config: CellConfig, plan: Plan, time_scale: float | None = None
                     world = drifted(world, sim.drift)
                 except ValueError as err:
                     raise InputError(None, f"simulation.drift: {err}") from None
-            scene = SimScene(world, clock, None if start_deg is None else np.asarray(start_deg, dtype=float))
+            scene = SimScene(world, clock)              # the arm starts at home (all zeros)
             if sim.can_drives is not None:
                 from drivers.sim.can_drives import SimulatedDrives
                 drives = SimulatedDrives.matching(config.robot.model_extra or {}, scene,

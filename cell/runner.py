@@ -122,8 +122,7 @@ def _run(store: CampaignStore, plan: Plan, record: CampaignRecord, config: CellC
     started = time.monotonic()
     devices = None
     try:
-        devices = open_devices(config, plan, time_scale=options.time_scale, seed=options.seed,
-                               start_deg=record.last_joints_deg())
+        devices = open_devices(config, plan, time_scale=options.time_scale, seed=options.seed)
         sequencer = Sequencer(plan, store, devices.robot, devices.tracker, bus, devices.clock,
                               dwell_s=options.dwell_s, on_progress=hooks.on_progress, recorder=recorder)
         if hooks.on_sequencer:

@@ -47,6 +47,10 @@ REFIT_EVERY = 10          # poses between quick sum calibrations; before that, r
 REGISTER_READINGS = 3     # readings that fix the base frame (three points not on a line)
 ACK_TIMEOUT_S = 2.0       # then the sequencer repeats the announcement and the message
 CLOSING_ACK_TIMEOUT_S = 30.0   # a closing event (finished, stopped) is durable before the run ends
+# The arm is at a configuration when every joint is this close (deg): a move's end as encoders
+# read it, far below any distance between configurations, within the backlash ramp
+# (solver.joint_errors.BACKLASH_RAMP_RAD).
+APPROACH_TOLERANCE_DEG = 0.01
 
 
 class CampaignPaused(Exception):
@@ -138,6 +142,8 @@ class Sequencer:
         self._device_s = 0.0
         self._last_radius = plan.spec.search.radius_mm   # of the attempt that found the SMR
         self._here: np.ndarray | None = None   # the joints after the last move (None: read them)
+        self._targets = plan.joints_deg()
+        self._plan_index = {int(p): i for i, p in enumerate(plan.ids)}
         self.recorder = recorder
         self._acks = AckWaiter(bus) if recorder is None else None
         self._recorder_silent = False      # a separate recorder stopped acknowledging (see _publish_durable)
@@ -211,7 +217,8 @@ class Sequencer:
     def _configuration(self, pose: int, target: np.ndarray, record: CampaignRecord, may_defer: bool) -> bool:
         """Measure one configuration; False if it was deferred (nothing found on the layout
         guess alone: the SMRs are there, the guess is just too far off)."""
-        joints, came_from = self._move(pose, target)
+        came_from = self._approach(pose)
+        joints = self._move(pose, target)
         with self._device_time():
             self.clock.wait(self.dwell_s, self._stop)
         self.bus.publish(msg.JOINTS, msg.to_dict(msg.JointsMessage(
@@ -271,20 +278,33 @@ class Sequencer:
         record.done_poses.add(pose)
         return True
 
-    def _move(self, pose: int, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Move, resetting a fault once; a fault that does not clear pauses the campaign. Returns
-        the joints reached and where the move that reached them started (the approach: the
-        previous configuration, or where the robot stood at start, resume or after a fault)."""
+    def _approach(self, pose: int) -> np.ndarray:
+        """Bring the arm to where configuration ``pose`` is approached from and return those
+        joints (deg): the plan's configuration before it, so that backlash acts the same way
+        however the campaign ran (in order, resumed, deferred, measured again). The arm moves
+        there first unless it is already within APPROACH_TOLERANCE_DEG of it; the plan's first
+        configuration is approached from wherever the arm stands."""
+        index = self._plan_index[pose]
+        if self._here is None:
+            with self._device_time():
+                self._here = np.asarray(self.robot.read_joints(), dtype=float)
+        if index == 0:
+            return self._here
+        before = self._targets[index - 1]
+        if np.abs(self._here - before).max() > APPROACH_TOLERANCE_DEG:
+            self._move(int(self.plan.ids[index - 1]), before)
+        assert self._here is not None
+        return self._here
+
+    def _move(self, pose: int, target: np.ndarray) -> np.ndarray:
+        """Move, resetting a fault once; a fault that does not clear pauses the campaign."""
         for attempt in range(2):
             try:
                 with self._device_time():
-                    if self._here is None:
-                        self._here = np.asarray(self.robot.read_joints(), dtype=float)
-                    came_from = self._here
-                    self._here = None                 # unknown until this move has ended
+                    self._here = None                 # unknown until the move has ended
                     reached = self.robot.move_to(target, self.move_timeout_s)
                 self._here = np.asarray(reached, dtype=float)
-                return reached, came_from
+                return reached
             except LimitError as err:
                 raise CampaignPaused("limit", f"configuration {pose}: {err}") from err
             except RobotFault as fault:

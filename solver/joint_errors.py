@@ -13,9 +13,11 @@ in its coefficients c: the chain is walked at q + dq (``solver.kinematics``), an
 - ``Backlash``: play in gears and cables, dq_i = h_i * ramp(x_i - x_from_i), where x_from is where
   the joint came from (the approach). h_i is half the play, signed: a joint that lags behind its
   encoder (the usual case) has h_i < 0. ``ramp(d) = clip(d / BACKLASH_RAMP_RAD, -1, 1)``: a joint
-  that did not move gets no correction (its direction is unknown), and a move shorter than the
-  ramp counts in part, so that tiny moves (settling, re-visits) neither flip the sign nor make the
-  fit's Jacobian jump.
+  that did not move gets no correction (its direction is unknown), and a move within encoder
+  jitter (a re-visit of the same configuration, a retry) counts only in part instead of flipping
+  the sign on noise. Any real move takes up the play fully: a reversal shorter than the play
+  itself (which would leave the joint inside its dead band) is not modelled; calibration plans
+  move much farther, and a wider ramp costs accuracy on the rare short moves of random plans.
 
 Coupled drives: a robot file may declare ``transmission`` (motor angles m = T q, n x n,
 invertible). A term then acts on the motors when the robot file says ``joint_errors_on: motor``
@@ -42,16 +44,16 @@ Side = Literal["joint", "motor"]
 SIDES: tuple[str, ...] = ("joint", "motor")
 HARMONICS = ("s1", "c1", "s2", "c2")
 # A move this long or longer takes up the play fully; shorter moves count in proportion
-# (0.05 deg: well above encoder noise, well below any move a calibration plan makes).
-BACKLASH_RAMP_RAD = math.radians(0.05)
+# (0.01 deg: tens of encoder counts, far below the play of any gear and any move a plan makes).
+BACKLASH_RAMP_RAD = math.radians(0.01)
 ANGLE_UNIT = 1e-3            # rad: the scaling unit of an angular coefficient (as ANGLE_SCALE)
 
 
 class JointErrorTerm(Protocol):
     """What every joint-space error term is (``Compliance``, ``Periodic``, ``Backlash``)."""
 
-    coefficients: np.ndarray
-
+    @property
+    def coefficients(self) -> np.ndarray: ...         # in ``names`` order
     @property
     def prefix(self) -> str: ...                     # the name block: comp, per, bl
     @property

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import csv
 import io
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -51,7 +51,7 @@ class Measurements:
     smr: np.ndarray    # (N,) int, 0-based SMR index
     q: np.ndarray      # (N, n) rad, joint readings
     xyz: np.ndarray    # (N, 3) mm, tracker frame
-    approach: np.ndarray = field(default=None)   # type: ignore[assignment]  # (N, n) rad, came from
+    approach: np.ndarray = None   # type: ignore[assignment]  # (N, n) rad, came from; None: in order
 
     def __post_init__(self) -> None:
         if self.approach is None:
@@ -198,7 +198,8 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
     _check_geometry(path, np.asarray(poses), np.asarray(smrs), np.asarray(xyzs, dtype=float), np.asarray(lines))
     return Measurements(np.asarray(poses, dtype=np.int64), np.asarray(smrs, dtype=int),
                         np.radians(np.asarray(qs, dtype=float)), np.asarray(xyzs, dtype=float),
-                        np.radians(np.asarray(froms, dtype=float)) if given else None)
+                        np.radians(np.asarray(froms, dtype=float)) if given
+                        else in_order_approach(np.asarray(poses), np.radians(np.asarray(qs, dtype=float))))
 
 
 def _check_geometry(path: Path, pose: np.ndarray, smr: np.ndarray, xyz: np.ndarray, lines: np.ndarray) -> None:

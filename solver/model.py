@@ -239,7 +239,7 @@ class RobotModel:
             joints[key] = values
         base = self.base @ se3_exp(step[layout.base_rotation], step[layout.base_translation])
         smrs = self.smrs + step[layout.smrs].reshape(-1, 3)
-        terms = {field: term.with_coefficients(term.coefficients + step[block])
+        terms: dict[str, Any] = {field: term.with_coefficients(term.coefficients + step[block])
                  for field, term, block in self._error_blocks() if term is not None}
         return replace(self, **joints, base=base, smrs=smrs, **terms)
 

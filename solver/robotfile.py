@@ -220,9 +220,9 @@ def robot_from_yaml(doc: LocatedYaml) -> RobotModel:
     if spec.compliance is not None:
         model = replace(model, compliance=_compliance_from(doc, spec.compliance, model))
     if spec.periodic is not None:
-        model = replace(model, periodic=_term_from(doc, "periodic", spec.periodic, model))
+        model = replace(model, periodic=cast(Periodic, _term_from(doc, "periodic", spec.periodic, model)))
     if spec.backlash is not None:
-        model = replace(model, backlash=_term_from(doc, "backlash", spec.backlash, model))
+        model = replace(model, backlash=cast(Backlash, _term_from(doc, "backlash", spec.backlash, model)))
     return model
 
 

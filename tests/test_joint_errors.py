@@ -59,8 +59,8 @@ def test_joint_error_columns_of_the_jacobian_are_exact(nominal) -> None:
 
 
 def test_backlash_design_is_zero_without_a_move_and_ramps_tiny_ones() -> None:
-    moves = np.radians([0.0, 1e-4, 0.025, -0.025, 0.05, -3.0])
-    assert direction(moves).tolist() == pytest.approx([0.0, 1e-4 / 0.05, 0.5, -0.5, 1.0, -1.0])
+    moves = np.radians([0.0, 1e-4, 0.005, -0.005, 0.01, 0.02, -3.0])
+    assert direction(moves).tolist() == pytest.approx([0.0, 1e-4 / 0.01, 0.5, -0.5, 1.0, 1.0, -1.0])
 
 
 def test_layout_names_and_units_of_the_joint_error_blocks(nominal) -> None:
@@ -214,28 +214,27 @@ def test_coupled_wrist_backlash_is_found_on_the_motors(nominal) -> None:
 
 
 def test_a_campaign_records_where_each_configuration_was_approached_from(procs, tmp_path: Path) -> None:
-    """The sequencer records each reading's approach: the first configuration from where the
-    robot stood at start (the simulated arm starts at zero), each later one from the one the arm
-    was at before (in the order it moved, which deferrals may change); measurements.csv carries
-    it in from_q* and reads back to it."""
+    """The sequencer approaches each configuration from the plan's configuration before it (the
+    first from where the robot stood: the simulated arm starts at zero) and records it;
+    measurements.csv carries it in from_q* and reads back to it. A stopped and resumed campaign
+    (the arm back at zero) approaches the same way, so its file is the uninterrupted run's."""
     campaign = tmp_path / "campaign"
-    proc = procs.start("run", "run", REPO / "plans" / "irb2600-quick.yaml", "--campaign", campaign,
-                       "--no-solve", "--time-scale", 0)
+    plan_path = REPO / "plans" / "irb2600-quick.yaml"
+    proc = procs.start("run", "run", plan_path, "--campaign", campaign, "--no-solve", "--time-scale", 0)
     assert proc.wait(timeout=RUN_TIMEOUT_S) == 0, stderr_of(proc)
     header = (campaign / "measurements.csv").read_text().splitlines()[0].split(",")
     assert header[:14] == ["pose", "smr", *[f"q{i}" for i in range(1, 7)], "x", "y", "z",
                            "from_q1", "from_q2", "from_q3"]
     data = read_measurements(campaign / "measurements.csv")
-    record = CampaignStore(campaign).record()
-    by_time = sorted(record.readings.values(), key=lambda r: r.timestamp_ns)
-    visited = [by_time[0].approach_deg]
-    for r in by_time:
-        if r.joints_deg != visited[-1]:
-            visited.append(r.joints_deg)
-    assert visited[0] == [0.0] * 6
-    came = {r.pose: r.approach_deg for r in by_time}
-    for r in by_time:
-        assert came[r.pose] in visited and visited.index(came[r.pose]) == visited.index(r.joints_deg) - 1
+    store = CampaignStore(campaign)
+    plan = store.plan()
+    readings = store.record(plan).readings
+    joints = {pose: r.joints_deg for (pose, _), r in readings.items()}
+    came = {pose: r.approach_deg for (pose, _), r in readings.items()}
+    ids = [int(p) for p in plan.ids]
+    assert came[ids[0]] == [0.0] * 6
+    for before, pose in zip(ids, ids[1:]):
+        assert came[pose] == joints[before], pose
     for pose in data.pose_ids():
         row = np.flatnonzero(data.pose == pose)[0]
         assert np.degrees(data.approach[row]) == pytest.approx(came[int(pose)], abs=1e-9)

@@ -14,9 +14,16 @@ noise only unless --compliance):
   * the compliance case: an arm whose joints 2-6 bend (``OFF_AXIS_TOOL_MASSES``), fitted with
     ``--model compliance`` and the default compliant joints (chosen from the readings): RMS error
     against truth on the held-out poses against its Cramér–Rao floor (target within 1.2x), and
-    the old default (joints 2 and 3 only) beside it.
+    the old default (joints 2 and 3 only) beside it;
+  * the joint-fault case: gear eccentricity (1st and 2nd harmonics) on joints 1-3 and backlash
+    on joints 2-3 (``JOINT_FAULTS``), fitted with ``geometric``, ``periodic``, ``backlash`` and
+    ``periodic+backlash``: held-out error against truth / Cramér–Rao floor (target within 1.2x
+    for periodic+backlash), and the backlash found against the truth's;
+  * the coupled case: a differential wrist (``WRIST``) with play on its motors, ``--model
+    backlash`` on the motors (the robot file's transmission) against on the joints.
 
     python tools/accuracy_solver.py [--seeds 10] [--poses 100] [--compliance] [--mislock-rate 0.02]
+                                    [--cases geometric mislock compliance joint-faults coupled]
 """
 from __future__ import annotations
 
@@ -29,7 +36,7 @@ from rich.console import Console
 from rich.progress import track
 from rich.table import Table
 
-from drivers.sim.world import OFF_AXIS_TOOL_MASSES, JointCompliance, TrackerNoise, make_world
+from drivers.sim.world import OFF_AXIS_TOOL_MASSES, JointCompliance, JointFaults, TrackerNoise, make_world
 from solver.calibrate import calibrate
 from solver.kinematics import identification_jacobian, point_positions
 from solver.robotfile import load_robot
@@ -45,8 +52,16 @@ def main() -> None:
     ap.add_argument("--held-out", type=int, default=300)
     ap.add_argument("--compliance", action="store_true", help="add unmodelled gravity compliance")
     ap.add_argument("--mislock-rate", type=float, default=0.02, help="mis-locked share of the readings")
+    ap.add_argument("--cases", nargs="+", choices=tuple(CASES), default=list(CASES), help="which cases (default all)")
     args = ap.parse_args()
     nominal = load_robot(ROBOT)
+    console = Console(width=150)
+    for case in args.cases:
+        CASES[case](nominal, args, console)
+
+
+def geometric_case(nominal, args: argparse.Namespace, console: Console) -> None:
+    """Geometric errors and tracker noise only: fit against the noise floor, truth against Cramér–Rao."""
     table = Table(title=f"IRB 2600, {args.poses} poses x 3 SMRs, {args.held_out} held-out poses"
                         + (", with compliance" if args.compliance else ""))
     for col in ("seed", "fit RMSE µm", "floor µm", "ratio", "truth err µm", "CR µm", "ratio",
@@ -69,7 +84,7 @@ def main() -> None:
         _, J = identification_jacobian(model, q_pose, fit.smr, rows)
         crb = covariance(J[:, :, free].reshape(-1, p), sigma=np.repeat(sigma, 3))
         cr = predicted_rms_mm(model, free, crb, held)
-        err = float(np.sqrt(np.mean(np.sum((point_positions(model, held.q, held.smr) - true_held) ** 2, axis=1))))
+        err = truth_error_mm(model, held, true_held)
         F_sum, F_mm = max(total.metrics["calibrated"].F_mm2), max(robust.metrics["calibrated"].F_mm2)
         active = robust.solver.minimax.active_set
         floor_ratios.append(rmse / floor)
@@ -79,18 +94,91 @@ def main() -> None:
         table.add_row(str(seed), f"{rmse * 1e3:.2f}", f"{floor * 1e3:.2f}", f"{rmse / floor:.3f}",
                       f"{err * 1e3:.2f}", f"{cr * 1e3:.2f}", f"{err / cr:.3f}", f"{F_sum:.5f}",
                       f"{F_mm:.5f}", f"{(F_mm / F_sum - 1) * 100:+.2f} %", str(active))
-    console = Console(width=150)
     console.print(table)
     console.print(f"fit RMSE / floor: mean {np.mean(floor_ratios):.4f}, worst {max(floor_ratios, key=lambda r: abs(r - 1)):.4f}")
     console.print(f"held-out error vs truth / Cramér–Rao (RMS over seeds): {np.sqrt(np.sum(err2) / np.sum(cr2)):.4f}")
     console.print("minimax active-set sizes: " + ", ".join(
         f"{k}: {active_sizes.count(k)}" for k in (1, 2, 3)) + f" of {len(active_sizes)}")
-    mislock(nominal, args, console)
-    compliance_case(nominal, args, console)
 
 
 def truth_error_mm(model, held, true_held) -> float:
-    return float(np.sqrt(np.mean(np.sum((point_positions(model, held.q, held.smr) - true_held) ** 2, axis=1))))
+    predicted = point_positions(model, held.q, held.smr, held.approach)
+    return float(np.sqrt(np.mean(np.sum((predicted - true_held) ** 2, axis=1))))
+
+
+def cramer_rao(world, result, fit, true_fit, held) -> float:
+    """The Cramér–Rao floor of ``result`` on ``held`` under ``world``'s tracker noise."""
+    return cramer_rao_rms_mm(result.model, result.identified, fit, world.noise.sigma_mm(true_fit), held)
+
+
+# Gear eccentricity on joints 1-3 (deg: A1, phase 1, A2, phase 2) and play in shoulder and elbow
+JOINT_FAULTS = JointFaults(periodic_deg=((0.01, 30, 0.005, -40), (0.015, 80, 0, 0), (0.01, -60, 0.004, 10),
+                                         (0, 0, 0, 0), (0, 0, 0, 0), (0, 0, 0, 0)),
+                           play_deg=(0, 0.03, 0.04, 0, 0, 0))
+JOINT_FAULT_MODELS = ("geometric", "periodic", "backlash", "periodic+backlash")
+# A differential wrist: motor 5 turns joints 4 and 5, motor 6 all three; play on motors 4-6
+WRIST = ((1, 0, 0, 0, 0, 0), (0, 1, 0, 0, 0, 0), (0, 0, 1, 0, 0, 0), (0, 0, 0, 1, 0, 0), (0, 0, 0, 1, 1, 0),
+         (0, 0, 0, 1, 1, 1))
+WRIST_PLAY_DEG = (0, 0, 0, 0.04, 0.05, 0.06)
+
+
+def joint_faults_case(nominal, args: argparse.Namespace, console: Console) -> None:
+    """Periodic errors and backlash: each model's held-out error against truth / its Cramér–Rao
+    floor, and the backlash it finds against the truth's (h = -play / 2)."""
+    table = Table(title="joint faults: eccentricity on joints 1-3, play 0.03 / 0.04 deg on joints 2 / 3; "
+                        "held-out error against truth / Cramér–Rao floor")
+    table.add_column("seed", justify="right")
+    for model in JOINT_FAULT_MODELS:
+        table.add_column(model, justify="right")
+    table.add_column("bl.j2, bl.j3 deg (truth -0.015, -0.020)", justify="right")
+    err2 = {m: [] for m in JOINT_FAULT_MODELS}
+    cr2 = {m: [] for m in JOINT_FAULT_MODELS}
+    for seed in track(range(args.seeds), description="joint faults", console=Console(stderr=True)):
+        world = make_world(nominal, seed=seed, faults=JOINT_FAULTS)
+        fit, true_fit = world.dataset(args.poses, seed)
+        held, true_held = world.dataset(args.held_out, seed + 10_000, first_pose=100_001)
+        cells = []
+        for model in JOINT_FAULT_MODELS:
+            result = calibrate(nominal, fit, "sum", model=model)
+            err, cr = truth_error_mm(result.model, held, true_held), cramer_rao(world, result, fit, true_fit, held)
+            err2[model].append(err ** 2)
+            cr2[model].append(cr ** 2)
+            cells.append(f"{err * 1e3:.1f} µm / {err / cr:.2f}")
+        h = np.degrees(result.model.backlash.coefficients[1:3])
+        table.add_row(str(seed), *cells, f"{h[0]:.4f}, {h[1]:.4f}")
+    console.print(table)
+    console.print("joint faults: held-out error / Cramér–Rao (RMS over seeds): " + ", ".join(
+        f"{m} {np.sqrt(np.sum(err2[m]) / np.sum(cr2[m])):.2f}" for m in JOINT_FAULT_MODELS)
+        + " (target: periodic+backlash <= 1.2)")
+
+
+def coupled_case(nominal, args: argparse.Namespace, console: Console) -> None:
+    """A coupled wrist with play on its motors: backlash modelled on the motors against on the joints."""
+    coupled = replace(nominal, extra={**nominal.extra, "transmission": [list(map(float, r)) for r in WRIST]})
+    on_joints = replace(coupled, extra={**coupled.extra, "joint_errors_on": "joint"})
+    table = Table(title="coupled wrist, play 0.04 / 0.05 / 0.06 deg on motors 4-6, --model backlash; "
+                        "held-out error against truth")
+    for col in ("seed", "motor side µm", "CR µm", "ratio", "joint side µm", "ratio", "geometric µm"):
+        table.add_column(col, justify="right")
+    err2, joint2, cr2 = [], [], []
+    for seed in track(range(args.seeds), description="coupled wrist", console=Console(stderr=True)):
+        world = make_world(coupled, seed=seed, faults=JointFaults(play_deg=WRIST_PLAY_DEG, transmission=WRIST))
+        fit, true_fit = world.dataset(args.poses, seed)
+        held, true_held = world.dataset(args.held_out, seed + 10_000, first_pose=100_001)
+        motor = calibrate(coupled, fit, "sum", model="backlash")
+        joint = calibrate(on_joints, fit, "sum", model="backlash")
+        geometric = calibrate(coupled, fit, "sum")
+        err, cr = truth_error_mm(motor.model, held, true_held), cramer_rao(world, motor, fit, true_fit, held)
+        joint_err = truth_error_mm(joint.model, held, true_held)
+        err2.append(err ** 2)
+        joint2.append(joint_err ** 2)
+        cr2.append(cr ** 2)
+        table.add_row(str(seed), f"{err * 1e3:.2f}", f"{cr * 1e3:.2f}", f"{err / cr:.2f}", f"{joint_err * 1e3:.2f}",
+                      f"{joint_err / cr:.2f}", f"{truth_error_mm(geometric.model, held, true_held) * 1e3:.2f}")
+    console.print(table)
+    console.print(f"coupled wrist: held-out error / Cramér–Rao (RMS over seeds): motor side "
+                  f"{np.sqrt(np.sum(err2) / np.sum(cr2)):.2f} (target <= 1.2), joint side "
+                  f"{np.sqrt(np.sum(joint2) / np.sum(cr2)):.2f}")
 
 
 
@@ -158,10 +246,9 @@ def mislock(nominal, args: argparse.Namespace, console: Console) -> None:
                   f"minimax {worst['minimax']:.3f} (target <= 1.1)")
 
 
+CASES = {"geometric": geometric_case, "mislock": mislock, "compliance": compliance_case,
+         "joint-faults": joint_faults_case, "coupled": coupled_case}
+
+
 if __name__ == "__main__":
     main()
-
-
-def cramer_rao(world, result, fit, true_fit, held) -> float:
-    """The Cramér–Rao floor of ``result`` on ``held`` under ``world``'s tracker noise."""
-    return cramer_rao_rms_mm(result.model, result.identified, fit, world.noise.sigma_mm(true_fit), held)
