@@ -238,3 +238,28 @@ def test_a_campaign_records_where_each_configuration_was_approached_from(procs, 
     for pose in data.pose_ids():
         row = np.flatnonzero(data.pose == pose)[0]
         assert np.degrees(data.approach[row]) == pytest.approx(came[int(pose)], abs=1e-9)
+
+
+def test_the_command_line_takes_model_combinations_and_refuses_bad_ones(nominal, tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    from cell.cli import main
+    world = make_world(nominal, seed=5, faults=FAULTS)
+    data, _ = world.dataset(40, 5)
+    (tmp_path / "measurements.csv").write_text(measurements_csv(data))
+    (tmp_path / "robot.yaml").write_text(ROBOT.read_text())
+    with pytest.raises(SystemExit) as exit_:
+        main(["solve", str(tmp_path), "--model", "periodic+gears"])
+    assert exit_.value.code == 2 and "'gears'" in capsys.readouterr().err
+    assert not (tmp_path / "calibration.yaml").exists()
+    assert main(["solve", str(tmp_path), "--method", "sum", "--model", "backlash+periodic"]) == 0
+    doc = yaml.safe_load((tmp_path / "calibration.yaml").read_text())
+    assert {"per.j2.s1", "bl.j3"} <= set(doc["identified"]) and doc["robot"]["backlash"]["side"] == "joint"
+
+
+def test_run_options_store_the_canonical_model_and_refuse_a_bad_one() -> None:
+    from cell.intent import RunOptions, RunRequest
+    assert RunRequest.of({"model": "periodic+compliance"}).model == "compliance+periodic"
+    assert RunOptions(model="geometric+backlash").model == "backlash"
+    with pytest.raises(InputError) as err:
+        RunRequest.of({"model": "compliance+compliance"}, source="daemon")
+    assert err.value.field == "--model" and "twice" in str(err.value) and "daemon" in str(err.value)
