@@ -22,7 +22,7 @@ from solver.joint_errors import backlash_for, periodic_for
 from solver.identifiability import FixedParameter, Identifiability, analyse
 from solver.robust import RobustFit, robust_fit
 from solver.measurements import Measurements
-from solver.methods import DEFAULT_LOSS, METHODS, MODELS, parse_model
+from solver.methods import DEFAULT_LOSS, METHODS, MODEL_PARTS, MODELS, model_name, parse_model
 from solver.metrics import Metrics, evaluate
 from solver.minimax import DistanceConstraints, minimax_sqp
 from solver.model import MAX_SMRS, RobotModel
@@ -206,6 +206,13 @@ def calibrate(nominal: RobotModel, data: Measurements, method: str = "minimax",
     with threadpool_limits(limits=1, user_api="blas"):
         nominal = with_model(nominal, data, parse_model(model), holdout)
         return _calibrate(nominal, data, method, holdout, qp, distance_tol_mm, loss)
+
+
+def model_of(model: RobotModel) -> str:
+    """The model combination (``solver.methods.model_name``) of the joint-error terms ``model``
+    has: what re-identifying a calibrated model's structure needs."""
+    return model_name([part for part, term in zip(MODEL_PARTS, (model.compliance, model.periodic, model.backlash))
+                       if term is not None])
 
 
 def with_model(nominal: RobotModel, data: Measurements, parts: tuple[str, ...],

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from solver.calibfile import load_calibration
-from solver.calibrate import CalibrationResult, calibrate
+from solver.calibrate import CalibrationResult, calibrate, model_of
 from solver.kinematics import identification_jacobian, point_positions
 from solver.measurements import Measurements
 from solver.metrics import Metrics, evaluate
@@ -112,7 +112,7 @@ def load_baseline(path: str | Path) -> Baseline:
 def register_base(model: RobotModel, data: Measurements) -> RobotModel:
     """``model`` with only its tracker<-base frame refitted to ``data`` (rigid, Kabsch): the
     tracker is set up anew for each campaign; the robot's kinematics and SMRs are what is judged."""
-    in_base = point_positions(model.with_base(np.eye(4)), data.q, data.smr)
+    in_base = point_positions(model.with_base(np.eye(4)), data.q, data.smr, data.approach)
     return model.with_base(kabsch(in_base, data.xyz))
 
 
@@ -120,7 +120,7 @@ def gauge_coupling(model: RobotModel, data: Measurements) -> np.ndarray:
     """(P, P) bool: parameters i, j share an exact dependence of the identification Jacobian
     (null-space correlation above COUPLED), so only a combination of them is identified."""
     q_pose, rows = data.joints_by_pose()
-    _, J = identification_jacobian(model, q_pose, data.smr, rows)
+    _, J = identification_jacobian(model, q_pose, data.smr, rows, data.approach_by_pose())
     Js = J.reshape(-1, J.shape[-1]) * model.parameter_scale()
     _, s, vt = np.linalg.svd(Js, full_matrices=True)
     s = np.concatenate([s, np.zeros(vt.shape[0] - s.size)])
@@ -138,8 +138,8 @@ def compare_with_baseline(baseline: Baseline, nominal: RobotModel, data: Measure
     compare parameter by parameter (see the module docstring for what is compared)."""
     old = register_base(baseline.model, data)
     kwargs: dict[str, Any] = {"loss": baseline.loss} if baseline.loss != "linear" else {}
-    if baseline.compliance:
-        kwargs["model"] = "compliance"
+    if baseline.compliance or baseline.model.periodic is not None or baseline.model.backlash is not None:
+        kwargs["model"] = model_of(baseline.model)
     result = calibrate(nominal, data, baseline.method, holdout=holdout, **kwargs)
     held = data.of_poses(np.asarray(holdout, dtype=int)) if holdout else None
     accuracy = {"baseline_as_found": Accuracy.of(evaluate(baseline.model, data)),

@@ -12,7 +12,7 @@ import yaml
 from cell.campaign import CampaignStore
 from conftest import REPO, RUN_TIMEOUT_S, stderr_of
 from drivers.sim.world import JointFaults, make_world
-from solver.calibrate import calibrate, with_model
+from solver.calibrate import calibrate, model_of, with_model
 from solver.compliance import compliance_for
 from solver.errors import InputError
 from solver.joint_errors import BACKLASH_RAMP_RAD, backlash_for, direction, periodic_for
@@ -159,6 +159,7 @@ def test_calibrated_periodic_and_backlash_round_trip_through_calibration_yaml(no
     result = calibrate(nominal, fit, "sum", model="compliance+periodic+backlash")
     write_result(result, tmp_path / "calibration.yaml")
     loaded = load_calibrated_model(tmp_path / "calibration.yaml")
+    assert model_of(loaded) == "compliance+periodic+backlash"          # what recalibration re-fits
     assert loaded.parameter_names() == result.model.parameter_names()
     assert np.allclose(loaded.parameter_vector()[loaded.layout.joint_errors],
                        result.model.parameter_vector()[result.model.layout.joint_errors], rtol=0, atol=1e-15)
