@@ -215,6 +215,15 @@ def model_of(model: RobotModel) -> str:
                        if term is not None])
 
 
+def nominal_like(nominal: RobotModel, calibrated: RobotModel) -> RobotModel:
+    """``nominal`` with ``calibrated``'s joint-error terms at zero: the nominal of the same
+    parameter layout, which tables and reports set a calibration against."""
+    def zero(term: Any) -> Any:
+        return None if term is None else term.with_coefficients(np.zeros_like(term.coefficients))
+    return replace(nominal, compliance=zero(calibrated.compliance), periodic=zero(calibrated.periodic),
+                   backlash=zero(calibrated.backlash))
+
+
 def with_model(nominal: RobotModel, data: Measurements, parts: tuple[str, ...],
                holdout: int | Sequence[int] = 0) -> RobotModel:
     """``nominal`` with a zero term for each of the model ``parts`` it does not have yet (a

@@ -29,6 +29,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from solver.calibrate import nominal_like
 from solver.compare import ComparisonTable, compare, plot_comparison
 from solver.exports import CalibrationFile, Exports, ParameterRow, write_exports
 from solver.measurements import Measurements
@@ -121,6 +122,7 @@ def write_outputs(directory: Path, nominal: RobotModel, data: Measurements, cali
     """The exports next to calibration.yaml and ``directory/report/`` (replaced whole, so no
     figure of an earlier report survives a regeneration)."""
     directory = Path(directory)
+    nominal = nominal_like(nominal, calibration.model)      # the same joint-error terms, at zero
     held = np.intersect1d(np.asarray(calibration.holdout_poses, dtype=int), data.pose)
     fit = data.select(~np.isin(data.pose, held))
     start = register(nominal, fit)          # the solver's own start: the "before" of every figure

@@ -264,3 +264,19 @@ def test_run_options_store_the_canonical_model_and_refuse_a_bad_one() -> None:
     with pytest.raises(InputError) as err:
         RunRequest.of({"model": "compliance+compliance"}, source="daemon")
     assert err.value.field == "--model" and "twice" in str(err.value) and "daemon" in str(err.value)
+
+
+@pytest.mark.parametrize("model", ["periodic+backlash", "compliance"])
+def test_a_campaign_with_joint_errors_is_solved_reported_and_exported(procs, tmp_path: Path, model: str) -> None:
+    """The report and parameter table set the calibration against a nominal of the same layout
+    (the terms at zero); they refused any joint-error model before."""
+    campaign = tmp_path / "campaign"
+    proc = procs.start("run", "run", REPO / "plans" / "irb2600-quick.yaml", "--campaign", campaign,
+                       "--time-scale", 0, "--method", "sum", "--model", model)
+    assert proc.wait(timeout=RUN_TIMEOUT_S) == 0, stderr_of(proc)
+    assert (campaign / "report" / "index.html").exists()
+    rows = {line.split(",")[0]: line.split(",") for line in (campaign / "parameters.csv").read_text().splitlines()}
+    first = "per.j1.s1" if model != "compliance" else next(n for n in rows if n.startswith("comp."))
+    assert first in rows and float(rows[first][1]) == 0.0           # nominal: the term at zero
+    if model != "compliance":
+        assert rows["bl.j2"][5] == "deg"
