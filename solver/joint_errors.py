@@ -22,8 +22,8 @@ in its coefficients c: the chain is walked at q + dq (``solver.kinematics``), an
 Coupled drives: a robot file may declare ``transmission`` (motor angles m = T q, n x n,
 invertible). A term then acts on the motors when the robot file says ``joint_errors_on: motor``
 (the default with a transmission): its design is built from the motor angles m = T q (and the
-motor approach T q_from) and maps back to the joints, dq = T^-1 dm. Periodic and backlash terms
-support both sides; compliance stays on the joints (its torques are joint torques).
+motor approach T q_from) and maps back to the joints, dq = T^-1 dm. A motor-side compliance
+bends each motor's gear under the torque the motor carries, tau_m = T^-T tau (``solver.compliance``).
 
 Coefficients of periodic and backlash terms are angles (radians inside, degrees in files, one
 milliradian as the scaling unit), like every other angle of the layout.

@@ -80,7 +80,8 @@ class CalibratedCompliance(StrictModel):
     """The identified gravity compliance of a calibrated model (``solver.compliance``)."""
 
     model: Literal["lumped", "masses"]
-    joints: tuple[JointNumber, ...]
+    joints: tuple[JointNumber, ...]                  # motors, on the motor side
+    side: Literal["joint", "motor"] = "joint"
     coefficients: dict[str, Finite] | None = None    # by name (comp.j2, comp.j2.l3.wx, ...); missing: 0
 
 
@@ -159,6 +160,8 @@ class RobotFile(StrictModel):
             (("compliant_joints", i), j) for i, j in enumerate(self.compliant_joints or ())]
         if self.compliance is not None:
             numbered += [(("compliance", "joints", i), j) for i, j in enumerate(self.compliance.joints)]
+        if self.compliance is not None and self.compliance.side == "motor" and self.transmission is None:
+            raise located("motor-side terms need a transmission", "compliance", "side")
         for key in ("periodic", "backlash"):
             term = getattr(self, key)
             if term is not None:
@@ -249,6 +252,9 @@ def _compliance_from(doc: LocatedYaml, block: CalibratedCompliance, model: Robot
     if template.kind != block.model:
         raise doc.error(f"model {block.model} needs {'a links mass model' if block.model == 'masses' else 'no links'}",
                         "compliance", "model")
+    if template.side != block.side:
+        raise doc.error(f"side {block.side} does not match the robot file's joint_errors_on "
+                        f"({template.side})", "compliance", "side")
     coefficients = block.coefficients or {}
     names = template.names(model.n_joints)
     unknown = sorted(set(coefficients) - set(names))
@@ -277,6 +283,7 @@ def robot_to_dict(model: RobotModel, include_base: bool | None = None) -> dict[s
     if model.compliance is not None:
         c = model.compliance
         out["compliance"] = {"model": c.kind, "joints": [i + 1 for i in c.joints],
+                             **({"side": c.side} if c.side == "motor" else {}),
                              "coefficients": {n: float(v) for n, v in zip(c.names(model.n_joints), c.coefficients)}}
     layout = model.layout
     for key, term in (("periodic", model.periodic), ("backlash", model.backlash)):

@@ -280,3 +280,59 @@ def test_a_campaign_with_joint_errors_is_solved_reported_and_exported(procs, tmp
     assert first in rows and float(rows[first][1]) == 0.0           # nominal: the term at zero
     if model != "compliance":
         assert rows["bl.j2"][5] == "deg"
+
+
+WRIST = ((1, 0, 0, 0, 0, 0), (0, 1, 0, 0, 0, 0), (0, 0, 1, 0, 0, 0), (0, 0, 0, 1, 0, 0), (0, 0, 0, 1, 1, 0),
+         (0, 0, 0, 1, 1, 1))
+
+
+def coupled_robot(nominal, side: str | None = None):
+    extra = {**nominal.extra, "transmission": [list(map(float, r)) for r in WRIST]}
+    return replace(nominal, extra=extra if side is None else {**extra, "joint_errors_on": side})
+
+
+def test_motor_side_columns_of_the_jacobian_are_exact(nominal) -> None:
+    rng = np.random.default_rng(8)
+    robot = coupled_robot(nominal)
+    robot = replace(robot, extra={**robot.extra, "compliant_joints": [2, 4, 5]})
+    model = replace(robot, compliance=compliance_for(robot), periodic=periodic_for(robot), backlash=backlash_for(robot))
+    names = model.parameter_names()
+    # motor 4 turns joints 4-6 (T^-1: q5 = m5 - m4), motor 5 joints 5-6: their bodies from there on
+    assert {"comp.m4.l4.wx", "comp.m5.l5.m", "per.m6.s1", "bl.m5"} <= set(names)
+    assert "comp.m5.l4.wx" not in names
+    model = model.retract(rng.normal(0, 1e-2, len(names)) * model.parameter_scale() * 1e3)
+    model = model.with_base(se3_exp(np.array([0.1, 0.2, 1.0]), np.array([3000.0, 200.0, -500.0])))
+    q = rng.uniform(-2, 2, (20, 6))
+    approach = q + rng.uniform(-0.5, 0.5, q.shape)
+    smr = rng.integers(0, 3, 20)
+    _, J = identification_jacobian(model, q, smr, approach=approach)
+    for c in (i for i, n in enumerate(names) if n.split(".")[0] in ("comp", "per", "bl")):
+        step = np.zeros(len(names))
+        step[c] = 0.1 * model.parameter_scale()[c]      # central differences: exact but for rounding
+        fd = (point_positions(model.retract(step), q, smr, approach)
+              - point_positions(model.retract(-step), q, smr, approach)) / (2 * step[c])
+        assert np.abs(fd - J[:, :, c]).max() <= 1e-6 * max(np.abs(J[:, :, c]).max(), 1e-12), names[c]
+
+
+def test_coupled_wrist_compliance_is_found_on_the_motors(nominal, tmp_path: Path) -> None:
+    """A differential wrist whose motors' gears bend under an off-axis tool: compliance on the
+    motors reaches the Cramér–Rao floor, on the joints it stays >= 10x above; the motor-side
+    result round-trips through calibration.yaml."""
+    from drivers.sim.world import OFF_AXIS_TOOL_MASSES, JointCompliance
+    coupled = coupled_robot(nominal)
+    bends = JointCompliance(masses=OFF_AXIS_TOOL_MASSES, stiffness_nm_per_rad=(5e5, 4e5, 3e5, 2e4, 2e4, 1e4),
+                            transmission=WRIST)
+    world = make_world(coupled, seed=0, compliance=bends)
+    fit, true_fit = world.dataset(100, 0)
+    held, true_held = world.dataset(300, 50, first_pose=10_001)
+    motor = calibrate(coupled, fit, "sum", model="compliance")
+    joint = calibrate(coupled_robot(nominal, "joint"), fit, "sum", model="compliance")
+    assert motor.model.compliance.side == "motor" and joint.model.compliance.side == "joint"
+    floor = cramer_rao_rms_mm(motor.model, motor.identified, fit, world.noise.sigma_mm(true_fit), held)
+    errors = {label: held_out_error_mm(r.model, held, true_held) for label, r in (("motor", motor), ("joint", joint))}
+    assert errors["motor"] <= 1.3 * floor, (errors, floor)
+    assert errors["joint"] >= 10 * errors["motor"], errors
+    write_result(motor, tmp_path / "calibration.yaml")
+    loaded = load_calibrated_model(tmp_path / "calibration.yaml")
+    assert loaded.compliance.side == "motor" and loaded.parameter_names() == motor.model.parameter_names()
+    assert np.abs(point_positions(loaded, held.q, held.smr) - point_positions(motor.model, held.q, held.smr)).max() < 1e-9

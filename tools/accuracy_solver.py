@@ -20,7 +20,8 @@ noise only unless --compliance):
     ``periodic+backlash``: held-out error against truth / Cramér–Rao floor (target within 1.2x
     for periodic+backlash), and the backlash found against the truth's;
   * the coupled case: a differential wrist (``WRIST``) with play on its motors, ``--model
-    backlash`` on the motors (the robot file's transmission) against on the joints.
+    backlash`` on the motors (the robot file's transmission) against on the joints; then the
+    same wrist with soft motor gears (``WRIST_COMPLIANCE``), ``--model compliance`` both ways.
 
     python tools/accuracy_solver.py [--seeds 10] [--poses 100] [--compliance] [--mislock-rate 0.02]
                                     [--cases geometric mislock compliance joint-faults coupled]
@@ -177,6 +178,38 @@ def coupled_case(nominal, args: argparse.Namespace, console: Console) -> None:
                       f"{joint_err / cr:.2f}", f"{truth_error_mm(geometric.model, held, true_held) * 1e3:.2f}")
     console.print(table)
     console.print(f"coupled wrist: held-out error / Cramér–Rao (RMS over seeds): motor side "
+                  f"{np.sqrt(np.sum(err2) / np.sum(cr2)):.2f} (target <= 1.2), joint side "
+                  f"{np.sqrt(np.sum(joint2) / np.sum(cr2)):.2f}")
+    coupled_compliance(coupled, on_joints, args, console)
+
+
+# the wrist motors' gears are the soft ones, under a tool 100 mm off the flange axis
+WRIST_COMPLIANCE = JointCompliance(masses=OFF_AXIS_TOOL_MASSES, stiffness_nm_per_rad=(5e5, 4e5, 3e5, 2e4, 2e4, 1e4),
+                                   transmission=WRIST)
+
+
+def coupled_compliance(coupled, on_joints, args: argparse.Namespace, console: Console) -> None:
+    """The coupled wrist's motors bend (``WRIST_COMPLIANCE``): compliance on the motors against on the joints."""
+    table = Table(title="coupled wrist, motor gears bend (WRIST_COMPLIANCE), --model compliance; "
+                        "held-out error against truth")
+    for col in ("seed", "motor side µm", "CR µm", "ratio", "joint side µm", "ratio"):
+        table.add_column(col, justify="right")
+    err2, joint2, cr2 = [], [], []
+    for seed in track(range(args.seeds), description="coupled compliance", console=Console(stderr=True)):
+        world = make_world(coupled, seed=seed, compliance=WRIST_COMPLIANCE)
+        fit, true_fit = world.dataset(args.poses, seed)
+        held, true_held = world.dataset(args.held_out, seed + 10_000, first_pose=100_001)
+        motor = calibrate(coupled, fit, "sum", model="compliance")
+        joint = calibrate(on_joints, fit, "sum", model="compliance")
+        err, cr = truth_error_mm(motor.model, held, true_held), cramer_rao(world, motor, fit, true_fit, held)
+        joint_err = truth_error_mm(joint.model, held, true_held)
+        err2.append(err ** 2)
+        joint2.append(joint_err ** 2)
+        cr2.append(cr ** 2)
+        table.add_row(str(seed), f"{err * 1e3:.2f}", f"{cr * 1e3:.2f}", f"{err / cr:.2f}", f"{joint_err * 1e3:.2f}",
+                      f"{joint_err / cr:.2f}")
+    console.print(table)
+    console.print(f"coupled wrist compliance: held-out error / Cramér–Rao (RMS over seeds): motor side "
                   f"{np.sqrt(np.sum(err2) / np.sum(cr2)):.2f} (target <= 1.2), joint side "
                   f"{np.sqrt(np.sum(joint2) / np.sum(cr2)):.2f}")
 

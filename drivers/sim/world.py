@@ -120,6 +120,9 @@ class JointCompliance:
     masses: tuple[PointMass, ...] = DEFAULT_MASSES
     stiffness_nm_per_rad: tuple[float, ...] = (5e5, 4e5, 3e5, 1e5, 1e5, 5e4)
     balance: tuple[float, ...] = (0.0, 0.7, 0.0, 0.0, 0.0, 0.0)
+    # a coupled drive (motor = T @ joint): stiffness and balance are the motors', which carry
+    # tau_m = T^-T tau and bend by dm = tau_m / k, the joints by T^-1 dm
+    transmission: tuple[tuple[float, ...], ...] | None = None
 
     def _check(self, model: RobotModel) -> None:
         n = model.n_joints
@@ -162,14 +165,20 @@ class JointCompliance:
         """Joint deflection (N, n) rad to add to the readings ``q_rad`` (N, n)."""
         tau = self.gravity_torque(model, q_rad)
         keep = 1.0 - np.asarray(self.balance, dtype=float)
-        return tau * keep / np.asarray(self.stiffness_nm_per_rad, dtype=float)
+        if self.transmission is None:
+            return tau * keep / np.asarray(self.stiffness_nm_per_rad, dtype=float)
+        inverse = np.linalg.inv(np.asarray(self.transmission, dtype=float))
+        bend = (tau @ inverse) * keep / np.asarray(self.stiffness_nm_per_rad, dtype=float)   # motors
+        return bend @ inverse.T
 
     def to_dict(self) -> dict[str, Any]:
         return {"stiffness_nm_per_rad": [float(k) for k in self.stiffness_nm_per_rad],
                 "balance": [float(b) for b in self.balance],
                 "masses": [{"body": int(m.body), "kg": float(m.kg), "along": float(m.along),
                             **({"offset_mm": [float(v) for v in m.offset_mm]} if any(m.offset_mm) else {})}
-                           for m in self.masses]}
+                           for m in self.masses],
+                **({} if self.transmission is None else
+                   {"transmission": [[float(v) for v in row] for row in self.transmission]})}
 
 
 # ----------------------------------------------------------------------------- configurations
