@@ -43,7 +43,7 @@ from cell.record.segments import DamagedRecord, list_segments, read_segment
 from cell.plan import Plan, load_plan
 from solver.errors import InputError
 from solver.fileio import write_text_atomic
-from solver.measurements import Measurements, measurements_csv
+from solver.measurements import Measurements, in_order_approach, measurements_csv
 
 log = logging.getLogger(__name__)
 
@@ -166,11 +166,25 @@ def read_record(log_dir: Path, n_smrs: int) -> CampaignRecord:
 
 def measurements_of(readings: Sequence[msg.MeasurementMessage]) -> Measurements:
     """The solver's ``Measurements`` of ``readings``, in their order (SMRs 0-based, joints in
-    radians): what the sequencer refits on and what measurements.csv is exported from."""
-    return Measurements(pose=np.array([r.pose for r in readings], dtype=int),
-                        smr=np.array([r.smr - 1 for r in readings], dtype=int),
-                        q=np.radians(np.array([r.joints_deg for r in readings], dtype=float)),
-                        xyz=np.array([r.xyz_mm for r in readings], dtype=float))
+    radians): what the sequencer refits on and what measurements.csv is exported from.
+
+    The approach is the recorded one; a reading recorded without it (an older record) is taken
+    to be in measurement order (``in_order_approach``). A pose whose SMRs were read in two
+    sessions (a resumed campaign, a reading measured again) keeps the approach of its earliest
+    reading; the sequencer approaches a configuration the same way each time (``Sequencer``)."""
+    pose = np.array([r.pose for r in readings], dtype=int)
+    q = np.radians(np.array([r.joints_deg for r in readings], dtype=float))
+    approach = in_order_approach(pose, q)
+    recorded = [i for i, r in enumerate(readings) if r.approach_deg is not None]
+    if recorded:
+        approach[recorded] = np.radians([readings[i].approach_deg for i in recorded])
+    if len(pose):
+        by_time = np.lexsort((np.array([r.timestamp_ns for r in readings], dtype=np.int64), pose))
+        ids, first = np.unique(pose[by_time], return_index=True)
+        # each distinct pose's earliest reading, then every reading of it takes that approach
+        approach = approach[by_time[first]][np.searchsorted(ids, pose)]
+    return Measurements(pose=pose, smr=np.array([r.smr - 1 for r in readings], dtype=int), q=q,
+                        xyz=np.array([r.xyz_mm for r in readings], dtype=float), approach=approach)
 
 
 def measured_holdout(plan: Plan, data: Measurements) -> list[int]:

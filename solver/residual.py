@@ -32,7 +32,7 @@ data set a residual was trained on saw it.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
@@ -144,7 +144,7 @@ def pose_residuals(model: RobotModel, data: Measurements) -> tuple[np.ndarray, n
     """Per pose: joints (P, n) rad and the mean over its SMRs of measured - ``model`` (P, 3) mm,
     rotated into the robot base frame (the residual's training data)."""
     q, rows = data.joints_by_pose()
-    err = (data.xyz - point_positions(model, data.q, data.smr)) @ model.base[:3, :3]
+    err = (data.xyz - point_positions(model, data.q, data.smr, data.approach)) @ model.base[:3, :3]
     total = np.zeros((q.shape[0], 3))
     np.add.at(total, rows, err)
     return q, total / np.bincount(rows, minlength=q.shape[0])[:, None]
@@ -198,9 +198,10 @@ def fit_residual(model: RobotModel, data: Measurements,
 
 
 def corrected_positions(model: RobotModel, residual: ResidualModel | None, q: np.ndarray,
-                        smr: np.ndarray) -> np.ndarray:
-    """Point positions (N, 3) mm, tracker frame: the physical model plus the residual's mean."""
-    out = point_positions(model, q, smr)
+                        smr: np.ndarray, approach: np.ndarray | None = None) -> np.ndarray:
+    """Point positions (N, 3) mm, tracker frame: the physical model (approached from
+    ``approach``, for a backlash term) plus the residual's mean."""
+    out = point_positions(model, q, smr, approach)
     if residual is None:
         return out
     return out + residual.mean(q) @ model.base[:3, :3].T
@@ -212,4 +213,4 @@ def corrected_readings(model: RobotModel, residual: ResidualModel, data: Measure
     one translation per pose, so the SMR triangle and orientation errors are unchanged), which
     lets ``solver.metrics.evaluate`` score the whole model."""
     shift = residual.mean(data.q) @ model.base[:3, :3].T
-    return Measurements(data.pose, data.smr, data.q, data.xyz - shift)
+    return replace(data, xyz=data.xyz - shift)

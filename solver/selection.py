@@ -30,7 +30,7 @@ from threadpoolctl import threadpool_limits
 
 from solver.calibrate import CalibrationResult, calibrate
 from solver.measurements import Measurements
-from solver.methods import AUTO, AUTO_CANDIDATES, DEFAULT_LOSS, RESIDUAL, split_model
+from solver.methods import AUTO, AUTO_CANDIDATES, DEFAULT_LOSS, RESIDUAL, model_name, parse_model, split_model
 from solver.metrics import evaluate
 from solver.model import RobotModel
 from solver.residual import Hyperparameters, ResidualModel, corrected_positions, corrected_readings, fit_residual, find_hyperparameters, pose_residuals
@@ -138,11 +138,11 @@ def with_residual(physical: CalibrationResult, data: Measurements, held: np.ndar
         metrics["validation"] = evaluate(model, corrected_readings(model, residual, data.of_poses(held)))
     solver = physical.solver.model_copy(update={"time_s": physical.solver.time_s + time.perf_counter() - start})
     return replace(physical, residual=residual, metrics=metrics, solver=solver,
-                   model_name=f"{physical.model_name}+{RESIDUAL}")
+                   model_name=model_name((*parse_model(physical.model_name), RESIDUAL)))
 
 
 def _rmse(model: CalibrationResult, residual: ResidualModel | None, data: Measurements) -> float:
-    err = corrected_positions(model.model, residual, data.q, data.smr) - data.xyz
+    err = corrected_positions(model.model, residual, data.q, data.smr, data.approach) - data.xyz
     return float(np.sqrt(np.mean((err ** 2).sum(axis=1))))
 
 

@@ -19,6 +19,7 @@ from solver.compensation import base_frame, compensate_joints, flange_frames
 from solver.errors import InputError
 from solver.measurements import Measurements, measurements_csv
 from solver.model import RobotModel
+from solver.methods import AUTO_CANDIDATES
 from solver.residual import corrected_positions
 from solver.result import write_result
 from solver.robotfile import load_robot
@@ -221,8 +222,7 @@ def test_auto_keeps_geometric_when_geometry_is_the_truth(ur5: RobotModel, world:
     data, _ = readings(world, 200, 5, 1, smooth=False)
     result = calibrate(ur5, data, "sum", model="auto")
     sel = result.selection
-    assert sel is not None and [c.model for c in sel.candidates] == ["geometric", "compliance",
-                                                                     "geometric+residual", "compliance+residual"]
+    assert sel is not None and [c.model for c in sel.candidates] == list(AUTO_CANDIDATES)
     assert sel.chosen == "geometric" == result.model_name and result.residual is None
     assert "within one standard error" in sel.reason or "simplest" in sel.reason
     # with nothing smooth to find, the residual is noise: it does not interpolate the readings
@@ -254,7 +254,7 @@ def test_cell_solve_model_auto_writes_the_choice(ur5: RobotModel, smooth_case, t
     cal = load_calibration(tmp_path / "calibration.yaml")
     assert cal.selection is not None and cal.combination == cal.selection.chosen
     assert cal.combination.endswith("+residual") and cal.residual is not None
-    assert len(cal.selection.candidates) == 4 and all(len(c.fold_rmse_mm) == 5 for c in cal.selection.candidates)
+    assert len(cal.selection.candidates) == len(AUTO_CANDIDATES) and all(len(c.fold_rmse_mm) == 5 for c in cal.selection.candidates)
     assert len(cal.residual.inputs_deg) == len(fit.pose_ids()) - 20 == len(cal.holdout_poses) + len(fit.pose_ids()) - 40
     assert cal.selection.poses == len(fit.pose_ids()) - 20
 

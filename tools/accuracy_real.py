@@ -4,7 +4,7 @@
 DATA_DIR holds the data set's two CSV files (its README gives the layout, read by
 ``solver.measurements.read_deviation_csv``: measured = target + deviation, robot base frame, one
 SMR): the 1,000-pose grid is fitted, the 20 random poses are held out. For each model
-(``solver.methods.MODEL_CHOICES``: geometric, compliance, either +residual, and auto) the tool
+(``solver.methods.MODEL_CHOICES``: every candidate of ``--model auto``, then auto) the tool
 prints the 5-fold cross-validation RMSE on the grid set (``solver.selection``; folds by pose, the
 random poses never in one), the held-out RMSE, mean absolute error and max (Euclidean, mm), the
 parameter count (identified + residual hyperparameters; "effective" adds the residual's degrees
@@ -48,7 +48,7 @@ def errors_mm(result: CalibrationResult, data: Measurements, nominal: bool = Fal
     parts and residual), or with ``nominal`` of the registered nominal model."""
     if nominal:
         return errors_mm(replace(result, model=result.nominal, residual=None), data)
-    pred = corrected_positions(result.model, result.residual, data.q, data.smr)
+    pred = corrected_positions(result.model, result.residual, data.q, data.smr, data.approach)
     return np.linalg.norm(pred - data.xyz, axis=1)
 
 
