@@ -23,26 +23,31 @@ CHAINS: dict[str, tuple[tuple[str, str, int], ...]] = {
 }
 
 
-def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """u x v over the last axis, broadcasting (np.cross is several times slower on these)."""
-    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
-    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
-    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
-    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+def _cross(u: np.ndarray, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """u x v over the last axis, broadcasting, into ``out`` if given (np.cross is several times
+    slower on these)."""
+    if out is None:
+        out = np.empty(np.broadcast_shapes(u.shape, v.shape))
+    np.multiply(u[..., 1], v[..., 2], out=out[..., 0])
+    out[..., 0] -= u[..., 2] * v[..., 1]
+    np.multiply(u[..., 2], v[..., 0], out=out[..., 1])
+    out[..., 1] -= u[..., 0] * v[..., 2]
+    np.multiply(u[..., 0], v[..., 1], out=out[..., 2])
+    out[..., 2] -= u[..., 1] * v[..., 0]
     return out
 
 
-def _rotate_columns(cols: tuple[np.ndarray, np.ndarray, np.ndarray], axis: int,
-                    angle: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Columns of R @ Rot(axis, angle) from the columns (each (N, 3)) of R: only two mix."""
+def _rotate_columns(cols: np.ndarray, axis: int, c: np.ndarray | float, s: np.ndarray | float,
+                    work: np.ndarray) -> None:
+    """cols (3, N, 3), the columns of R, become those of R @ Rot(axis, angle), in place: only two
+    mix. ``c``, ``s``: cos and sin of the angle, scalars or (N, 1); ``work`` (2, N, 3) scratch."""
     i, j = ((1, 2), (2, 0), (0, 1))[axis]
-    c, s = np.cos(angle), np.sin(angle)
-    if np.ndim(angle):
-        c, s = c[:, None], s[:, None]
-    out = list(cols)
-    out[i] = c * cols[i] + s * cols[j]
-    out[j] = c * cols[j] - s * cols[i]
-    return out[0], out[1], out[2]
+    np.multiply(cols[i], s, out=work[0])
+    np.multiply(cols[j], s, out=work[1])
+    cols[i] *= c
+    cols[i] += work[1]          # c R_i + s R_j
+    cols[j] *= c
+    cols[j] -= work[0]          # c R_j - s R_i
 
 
 @dataclass(frozen=True)
@@ -85,57 +90,83 @@ def chain_frames(model: RobotModel, q: np.ndarray) -> ChainFrames:
     return replace(_walk(model, q + dq), deflection=dq)
 
 
-def _walk(model: RobotModel, q: np.ndarray) -> ChainFrames:
+def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
+    """One walk down the chain, every output preallocated in its final layout and every step in
+    place (the walk runs once per LM evaluation on up to 10^5 poses: copies and stacks were most
+    of its time). ``full=False`` yields only the flange frame (the other fields are empty)."""
     n_pose, n = q.shape
-    # columns of the running rotation, each (N, 3); arrays are never modified in place, so the
-    # lists below can hold references instead of copies
-    cols = (np.broadcast_to(model.base[:3, 0], (n_pose, 3)), np.broadcast_to(model.base[:3, 1], (n_pose, 3)),
-            np.broadcast_to(model.base[:3, 2], (n_pose, 3)))
-    t = np.broadcast_to(model.base[:3, 3], (n_pose, 3))
-    axes, origins, joint_origins, joint_axes, pivots, rotations = [], [], [t], [], [], []
     chain = CHAINS[model.convention]
+    cols = np.empty((3, n_pose, 3))            # cols[c]: column c of the running rotation, (N, 3)
+    cols[...] = model.base[:3, :3].T[:, None, :]
+    t = np.empty((n_pose, 3))
+    t[...] = model.base[:3, 3]
+    work = np.empty((2, n_pose, 3))
+    shape = (n, len(chain), n_pose, 3) if full else (0, len(chain), n_pose, 3)
+    axes, origins = np.empty(shape), np.empty(shape)
+    k = n if full else 0
+    joint_origins, joint_axes, pivots = np.empty((n_pose, k + 1, 3)), np.empty((n_pose, k, 3)), np.empty((n_pose, k, 3))
+    rotations = np.empty((n_pose, k, 3, 3))
+    if full:
+        joint_origins[:, 0] = t
+    theta = model.theta[None, :] + q
+    cos_q, sin_q = np.cos(theta), np.sin(theta)
     for i in range(n):
-        for key, kind, ax in chain:
-            axes.append(cols[ax])
-            origins.append(t)
-            value = getattr(model, key)[i]
+        for m, (key, kind, ax) in enumerate(chain):
+            if full:
+                axes[i, m] = cols[ax]
+                origins[i, m] = t
+            if key == "theta":
+                if full:
+                    joint_axes[:, i] = cols[ax]
+                    pivots[:, i] = t
+                _rotate_columns(cols, ax, cos_q[:, i, None], sin_q[:, i, None], work)
+                continue
+            value = float(getattr(model, key)[i])
+            if value == 0.0:
+                continue            # exactly the identity: skipping it changes no bit
             if kind == "T":
-                t = t + cols[ax] * value
-            elif key == "theta":
-                joint_axes.append(cols[ax])
-                pivots.append(t)
-                cols = _rotate_columns(cols, ax, value + q[:, i])
+                np.multiply(cols[ax], value, out=work[0])
+                t += work[0]
             else:
-                cols = _rotate_columns(cols, ax, value)
-        joint_origins.append(t)
-        rotations.append(np.stack(cols, axis=2))
-    shape = (n, len(chain), n_pose, 3)
-    return ChainFrames(rotations[-1], np.ascontiguousarray(t),
-                       np.stack(axes).reshape(shape), np.stack(origins).reshape(shape),
-                       np.stack(joint_origins, axis=1), np.stack(joint_axes, axis=1),
-                       np.stack(pivots, axis=1), np.stack(rotations, axis=1))
+                _rotate_columns(cols, ax, np.cos(value), np.sin(value), work)
+        if full:
+            joint_origins[:, i + 1] = t
+            rotations[:, i] = cols.transpose(1, 2, 0)
+    return ChainFrames(np.ascontiguousarray(cols.transpose(1, 2, 0)), t, axes, origins,
+                       joint_origins, joint_axes, pivots, rotations)
+
+
+def _flange(model: RobotModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Tracker<-flange rotation (N, 3, 3) and translation (N, 3) for readings ``q`` (N, n) rad:
+    the rigid chain needs no frame but the last; a compliance needs the full walk."""
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    if model.compliance is not None or q.shape[1] != model.n_joints:
+        f = chain_frames(model, q)
+    else:
+        f = _walk(model, q, full=False)
+    return f.flange_R, f.flange_t
 
 
 def flange_poses(model: RobotModel, q: np.ndarray) -> np.ndarray:
     """Tracker<-flange transforms (N, 4, 4) for joint readings ``q`` (N, n) in radians."""
-    f = chain_frames(model, q)
-    out = np.zeros((f.flange_t.shape[0], 4, 4))
-    out[:, :3, :3] = f.flange_R
-    out[:, :3, 3] = f.flange_t
+    R, t = _flange(model, q)
+    out = np.zeros((t.shape[0], 4, 4))
+    out[:, :3, :3] = R
+    out[:, :3, 3] = t
     out[:, 3, 3] = 1.0
     return out
 
 
 def smr_positions(model: RobotModel, q: np.ndarray) -> np.ndarray:
     """Tracker-frame position of every SMR at every pose, (N, k, 3) mm."""
-    f = chain_frames(model, q)
-    return f.flange_t[:, None, :] + np.einsum("nij,kj->nki", f.flange_R, model.smrs)
+    R, t = _flange(model, q)
+    return t[:, None, :] + np.einsum("nij,kj->nki", R, model.smrs)
 
 
 def point_positions(model: RobotModel, q: np.ndarray, smr: np.ndarray) -> np.ndarray:
     """Position (M, 3) of SMR ``smr[m]`` (0-based) at joint readings ``q[m]``."""
-    f = chain_frames(model, q)
-    return f.flange_t + np.einsum("mij,mj->mi", f.flange_R, model.smrs[np.asarray(smr)])
+    R, t = _flange(model, q)
+    return t + np.einsum("mij,mj->mi", R, model.smrs[np.asarray(smr)])
 
 
 def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
@@ -145,35 +176,46 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     Row m is SMR ``smr[m]`` (0-based) at joint readings ``q[m]`` (radians), or at
     ``q[pose_of_row[m]]`` when given (the chain is then walked once per pose, not per reading).
     Base columns are for the right perturbation B · [Exp(r) | t] that ``RobotModel.retract`` applies.
+
+    The Jacobian is built column by column in a (P, M, 3) buffer and returned as its (M, 3, P)
+    view, so ``J.reshape(3M, P)`` is a column-major view, not a copy: each column is written once,
+    straight where it stays, and the temporaries are one column's size (10^5 poses x 3 SMRs make
+    a 300 MB Jacobian; a (P, N, K, 3) grid moved and gathered afterwards took three times that).
     """
     smr = np.asarray(smr)
     if pose_of_row is None:
         pose_of_row = np.arange(smr.shape[0])
+    pose_of_row = np.asarray(pose_of_row)
     f = chain_frames(model, q)
-    n_pose, n_smr = f.flange_t.shape[0], model.n_smrs
-    # everything on the (pose, SMR) grid, parameter-major; the readings are picked at the end
-    p = f.flange_t[:, None, :] + np.einsum("pij,kj->pki", f.flange_R, model.smrs)     # (P, K, 3)
+    n_pose, n_smr, n_row = f.flange_t.shape[0], model.n_smrs, smr.shape[0]
+    p_grid = f.flange_t[:, None, :] + np.einsum("pij,kj->pki", f.flange_R, model.smrs)  # (N, K, 3)
+    cell = pose_of_row * n_smr + smr                   # each reading's place on the (pose, SMR) grid
+    on_grid = n_row == n_pose * n_smr and bool((cell == np.arange(n_row)).all())
+    p = p_grid.reshape(n_row, 3) if on_grid else p_grid.reshape(-1, 3)[cell]
     layout = model.layout
-    Jt = np.zeros((layout.size, n_pose, n_smr, 3))
+    Jt = np.zeros((layout.size, n_row, 3))
     chain = CHAINS[model.convention]
-    rot_cols, rot_motions, trans_cols, trans_motions = [], [], [], []
-    for m, (key, kind, _) in enumerate(chain):
-        cols, motions = layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m
-        if kind == "T":
-            trans_cols.append(cols); trans_motions.append(motions)
-        else:
-            rot_cols.append(cols); rot_motions.append(motions)
-    trans_c, trans_m = np.concatenate(trans_cols), np.concatenate(trans_motions)
-    rot_c, rot_m = np.concatenate(rot_cols), np.concatenate(rot_motions)
     axes = f.motion_axes.reshape(-1, n_pose, 3)
     origins = f.motion_origins.reshape(-1, n_pose, 3)
-    Jt[trans_c] = axes[trans_m][:, :, None, :]
-    Jt[rot_c] = _cross(axes[rot_m][:, :, None, :], p[None] - origins[rot_m][:, :, None, :])
+    grid = np.empty((2, n_pose, n_smr, 3))             # one rotation column on the grid, and scratch
+    for m, (key, kind, _) in enumerate(chain):
+        for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m):
+            if kind == "T":                                                          # d p / d length
+                np.take(axes[motion], pose_of_row, axis=0, out=Jt[c])
+                continue
+            np.subtract(p_grid, origins[motion][:, None, :], out=grid[1])           # d p / d angle
+            _cross(axes[motion][:, None, :], grid[1], out=grid[0])
+            if on_grid:
+                Jt[c] = grid[0].reshape(n_row, 3)
+            else:
+                np.take(grid[0].reshape(-1, 3), cell, axis=0, out=Jt[c])
     base_R, base_t = model.base[:3, :3], model.base[:3, 3]
-    Jt[layout.base_translation] = base_R.T[:, None, None, :]                           # d p / d t
-    Jt[layout.base_rotation] = _cross(base_R.T[:, None, None, :], (p - base_t)[None])   # d p / d r
+    Jt[layout.base_translation] = base_R.T[:, None, :]                                # d p / d t
+    _cross(base_R.T[:, None, :], (p - base_t)[None], out=Jt[layout.base_rotation])    # d p / d r
+    R_of_row = f.flange_R[pose_of_row]
     for k, block in enumerate(layout.smr_blocks):
-        Jt[block, :, k, :] = f.flange_R.transpose(2, 0, 1)                             # d p / d s_k
+        rows = smr == k
+        Jt[block, rows, :] = R_of_row[rows].transpose(2, 0, 1)                        # d p / d s_k
     if model.compliance is not None:
         # dq_i = Phi_i(q) c: d p / d c = (d p / d q_i) Phi_i, and d p / d q_i is joint i's theta column
         phi = model.compliance.design(model, _walk(model, np.atleast_2d(np.asarray(q, dtype=float))))
@@ -181,9 +223,8 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
         first = layout.compliance.start
         for c in range(phi.shape[2]):
             for i in np.nonzero(np.abs(phi[:, :, c]).max(axis=0) > 0)[0]:
-                Jt[first + c] += Jt[theta_cols[i]] * phi[:, i, c][:, None, None]
-    rows = (pose_of_row, smr)
-    return p[rows], np.moveaxis(Jt, 0, -1)[rows]
+                Jt[first + c] += Jt[theta_cols[i]] * phi[pose_of_row, i, c][:, None]
+    return p, Jt.transpose(1, 2, 0)
 
 
 def smr_view_angles(model: RobotModel, q: np.ndarray, normals: np.ndarray) -> np.ndarray:
