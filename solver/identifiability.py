@@ -46,23 +46,28 @@ def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
             tol: float = RESOLVABLE_PIVOT) -> Identifiability:
     """Identifiable parameter set of ``jacobian`` (rows, P) whose columns are in ``names`` order."""
     Js = jacobian * scale
-    _, R, perm = scipy.linalg.qr(Js, mode="economic", pivoting=True)
+    # Only R is needed: Q's columns are orthonormal, so what the identified columns leave of a
+    # held one, its least-squares combination of them and the condition number all follow from
+    # R (forming Q, then lstsq and an SVD on the tall matrix, was most of the time at 10^4 poses).
+    _, R, perm = scipy.linalg.qr(Js, mode="raw", pivoting=True, overwrite_a=True)
     pivots = np.abs(np.diag(R))
     rank = int((pivots > tol * pivots[0]).sum()) if pivots.size and pivots[0] > 0 else 0
-    keep = np.sort(perm[:rank])
-    basis = Js[:, keep]
-    dependent = np.sort(perm[rank:])
-    coefs = np.linalg.lstsq(basis, Js[:, dependent], rcond=None)[0] if dependent.size else None
+    order = np.argsort(perm[:rank])                    # pivot order -> vector order
+    keep = perm[:rank][order]
+    held = np.argsort(perm[rank:])
+    dependent = perm[rank:][held]
+    R11, R12 = R[:rank, :rank], R[:, rank:][:, held]    # R12: held columns in Q's basis
+    coefs = (scipy.linalg.solve_triangular(R11, R12[:rank])[order] if dependent.size and rank
+             else np.zeros((rank, dependent.size)))
     fixed = []
     for c, j in enumerate(dependent):
-        if np.linalg.norm(Js[:, j]) <= tol * pivots[0]:
+        if np.linalg.norm(R12[:, c]) <= tol * pivots[0]:
             fixed.append(FixedParameter(names[j], "does not move the readings used"))
             continue
-        assert coefs is not None
         coef = coefs[:, c]
         top = np.argsort(-np.abs(coef))[:3]
         terms = " ".join(f"{coef[t]:+.3g}·{names[keep[t]]}" for t in top if abs(coef[t]) > 1e-3)
-        left = float(np.linalg.norm(Js[:, j] - basis @ coef)) / pivots[0]
+        left = float(np.linalg.norm(R12[rank:, c])) / pivots[0]
         if not terms:
             fixed.append(FixedParameter(names[j], "does not move the readings used"))
         elif left <= EXACT_DEPENDENCE:
@@ -71,6 +76,6 @@ def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
             fixed.append(FixedParameter(names[j], f"not resolved by these readings (what the others leave "
                                                   f"of it is {left:.2g} of the best-resolved direction, "
                                                   f"cut-off {tol:g}): ≈ {terms} (scaled units)"))
-    sv = np.linalg.svd(basis, compute_uv=False)
+    sv = np.linalg.svd(R11, compute_uv=False)
     cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
     return Identifiability(keep, tuple(fixed), cond)
