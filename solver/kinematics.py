@@ -16,6 +16,9 @@ import numpy as np
 
 from solver.model import RobotModel
 
+# poses per block of the walk and the Jacobian: the block's working set stays in the L2 cache
+BLOCK = 2048
+
 # (parameter, kind, local axis) in chain order; kind "R" rotation, "T" translation
 CHAINS: dict[str, tuple[tuple[str, str, int], ...]] = {
     "dh": (("theta", "R", 2), ("d", "T", 2), ("a", "T", 0), ("alpha", "R", 0), ("beta", "R", 1)),
@@ -91,49 +94,52 @@ def chain_frames(model: RobotModel, q: np.ndarray) -> ChainFrames:
 
 
 def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
-    """One walk down the chain, every output preallocated in its final layout and every step in
-    place (the walk runs once per LM evaluation on up to 10^5 poses: copies and stacks were most
-    of its time). ``full=False`` yields only the flange frame (the other fields are empty)."""
+    """One walk down the chain, every output preallocated in its final layout, every step in
+    place, BLOCK poses at a time so the running frame stays in cache (on 10^5 poses, whole-array
+    steps and their temporaries ran from memory, 40x slower per pose than on 10^4).
+    ``full=False`` yields only the flange frame (the other fields are empty)."""
     n_pose, n = q.shape
     chain = CHAINS[model.convention]
-    cols = np.empty((3, n_pose, 3))            # cols[c]: column c of the running rotation, (N, 3)
-    cols[...] = model.base[:3, :3].T[:, None, :]
-    t = np.empty((n_pose, 3))
-    t[...] = model.base[:3, 3]
-    work = np.empty((2, n_pose, 3))
-    shape = (n, len(chain), n_pose, 3) if full else (0, len(chain), n_pose, 3)
-    axes, origins = np.empty(shape), np.empty(shape)
     k = n if full else 0
+    axes, origins = np.empty((k, len(chain), n_pose, 3)), np.empty((k, len(chain), n_pose, 3))
     joint_origins, joint_axes, pivots = np.empty((n_pose, k + 1, 3)), np.empty((n_pose, k, 3)), np.empty((n_pose, k, 3))
-    rotations = np.empty((n_pose, k, 3, 3))
-    if full:
-        joint_origins[:, 0] = t
+    rotations, flange_R, flange_t = np.empty((n_pose, k, 3, 3)), np.empty((n_pose, 3, 3)), np.empty((n_pose, 3))
     theta = model.theta[None, :] + q
     cos_q, sin_q = np.cos(theta), np.sin(theta)
-    for i in range(n):
-        for m, (key, kind, ax) in enumerate(chain):
+    steps = [(m, key, kind, ax, float(getattr(model, key)[i])) for i in range(n) for m, (key, kind, ax) in enumerate(chain)]
+    block = min(BLOCK, max(n_pose, 1))
+    cols_buf, t_buf, work_buf = np.empty((3, block, 3)), np.empty((block, 3)), np.empty((2, block, 3))
+    for b0 in range(0, n_pose, block):
+        b = slice(b0, min(b0 + block, n_pose))
+        size = b.stop - b0
+        cols, t, work = cols_buf[:, :size], t_buf[:size], work_buf[:, :size]
+        cols[...] = model.base[:3, :3].T[:, None, :]    # cols[c]: column c of the running rotation
+        t[...] = model.base[:3, 3]
+        if full:
+            joint_origins[b, 0] = t
+        for s, (m, key, kind, ax, value) in enumerate(steps):
+            i = s // len(chain)
             if full:
-                axes[i, m] = cols[ax]
-                origins[i, m] = t
+                axes[i, m, b] = cols[ax]
+                origins[i, m, b] = t
             if key == "theta":
                 if full:
-                    joint_axes[:, i] = cols[ax]
-                    pivots[:, i] = t
-                _rotate_columns(cols, ax, cos_q[:, i, None], sin_q[:, i, None], work)
-                continue
-            value = float(getattr(model, key)[i])
-            if value == 0.0:
-                continue            # exactly the identity: skipping it changes no bit
-            if kind == "T":
+                    joint_axes[b, i] = cols[ax]
+                    pivots[b, i] = t
+                _rotate_columns(cols, ax, cos_q[b, i, None], sin_q[b, i, None], work)
+            elif value == 0.0:
+                pass                # exactly the identity: skipping it changes no bit
+            elif kind == "T":
                 np.multiply(cols[ax], value, out=work[0])
                 t += work[0]
             else:
                 _rotate_columns(cols, ax, np.cos(value), np.sin(value), work)
-        if full:
-            joint_origins[:, i + 1] = t
-            rotations[:, i] = cols.transpose(1, 2, 0)
-    return ChainFrames(np.ascontiguousarray(cols.transpose(1, 2, 0)), t, axes, origins,
-                       joint_origins, joint_axes, pivots, rotations)
+            if full and m == len(chain) - 1:
+                joint_origins[b, i + 1] = t
+                rotations[b, i] = cols.transpose(1, 2, 0)
+        flange_R[b] = cols.transpose(1, 2, 0)
+        flange_t[b] = t
+    return ChainFrames(flange_R, flange_t, axes, origins, joint_origins, joint_axes, pivots, rotations)
 
 
 def _flange(model: RobotModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -63,9 +63,11 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
     mu, nu = None, 2.0
     it = 0
     for it in range(1, max_iterations + 1):
-        Js = J[:, free] * scale
-        A = Js.T @ Js
-        g = Js.T @ r
+        # the scaled normal equations, formed on the whole Jacobian and then restricted: at 10^5
+        # readings gathering the free columns cost more than the products (the scaled system's
+        # condition is the identified set's, ~10^2-10^4, so squaring it loses nothing that counts)
+        A = (J.T @ J)[np.ix_(free, free)] * np.outer(scale, scale)
+        g = (J.T @ r)[free] * scale
         norms = np.sqrt(np.diag(A)) * np.sqrt(cost)
         if cost == 0.0 or (np.abs(g) <= gtol * np.maximum(norms, 1e-300)).all():
             return LMResult(model, r, J, cost, it - 1, True, BY_GRADIENT)
