@@ -22,10 +22,17 @@ def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     return T
 
 
+def _flange_per_reading(model: RobotModel, data: Measurements) -> np.ndarray:
+    """Flange frames (N, 4, 4) of the readings, the chain walked once per pose (a pose's SMRs
+    share it; the values are those of a walk per reading, bit for bit)."""
+    q_pose, pose_of_row = data.joints_by_pose()
+    return flange_poses(model, q_pose)[pose_of_row]
+
+
 def locate_smrs(model: RobotModel, data: Measurements, smrs: list[int] | None = None) -> RobotModel:
     """``model`` with the flange positions of ``smrs`` (default all) fitted to ``data`` with the
     kinematics and base held: y = B (R s + t) is linear in s, so s is a mean in the flange frame."""
-    flange = flange_poses(model, data.q)               # tracker <- flange, per reading
+    flange = _flange_per_reading(model, data)          # tracker <- flange, per reading
     R, t = flange[:, :3, :3], flange[:, :3, 3]
     s_each = np.einsum("mji,mj->mi", R, data.xyz - t)
     located = model.smrs.copy()
@@ -43,7 +50,7 @@ def register(model: RobotModel, data: Measurements, rounds: int = 8) -> RobotMod
     (``locate_smrs``) and base (Kabsch) are refined in turn; a few rounds bring both to the best
     the nominal kinematics allow, a start LM then finishes from.
     """
-    flange = flange_poses(model.with_base(np.eye(4)), data.q)      # base <- flange, per reading
+    flange = _flange_per_reading(model.with_base(np.eye(4)), data)  # base <- flange, per reading
     R, t = flange[:, :3, :3], flange[:, :3, 3]
     for _ in range(rounds):
         in_base = t + np.einsum("mij,mj->mi", R, model.smrs[data.smr])
