@@ -183,48 +183,66 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     ``q[pose_of_row[m]]`` when given (the chain is then walked once per pose, not per reading).
     Base columns are for the right perturbation B · [Exp(r) | t] that ``RobotModel.retract`` applies.
 
-    The Jacobian is built column by column in a (P, M, 3) buffer and returned as its (M, 3, P)
-    view, so ``J.reshape(3M, P)`` is a column-major view, not a copy: each column is written once,
-    straight where it stays, and the temporaries are one column's size (10^5 poses x 3 SMRs make
-    a 300 MB Jacobian; a (P, N, K, 3) grid moved and gathered afterwards took three times that).
+    The Jacobian is built in a (P, M, 3) buffer and returned as its (M, 3, P) view, so
+    ``J.reshape(3M, P)`` is a column-major view, not a copy. The chain's columns are computed on
+    the (pose, SMR) grid BLOCK poses at a time and written once, straight where they stay; when
+    the readings are that grid in order (the usual campaign) they are computed in place.
     """
     smr = np.asarray(smr)
+    q = np.atleast_2d(np.asarray(q, dtype=float))
     if pose_of_row is None:
         pose_of_row = np.arange(smr.shape[0])
     pose_of_row = np.asarray(pose_of_row)
-    f = chain_frames(model, q)
-    n_pose, n_smr, n_row = f.flange_t.shape[0], model.n_smrs, smr.shape[0]
-    p_grid = f.flange_t[:, None, :] + np.einsum("pij,kj->pki", f.flange_R, model.smrs)  # (N, K, 3)
+    n_pose, n_smr, n_row = q.shape[0], model.n_smrs, smr.shape[0]
     cell = pose_of_row * n_smr + smr                   # each reading's place on the (pose, SMR) grid
     on_grid = n_row == n_pose * n_smr and bool((cell == np.arange(n_row)).all())
-    p = p_grid.reshape(n_row, 3) if on_grid else p_grid.reshape(-1, 3)[cell]
     layout = model.layout
     Jt = np.zeros((layout.size, n_row, 3))
+    p, flange_R = np.empty((n_row, 3)), np.empty((n_pose, 3, 3))
     chain = CHAINS[model.convention]
-    axes = f.motion_axes.reshape(-1, n_pose, 3)
-    origins = f.motion_origins.reshape(-1, n_pose, 3)
-    grid = np.empty((2, n_pose, n_smr, 3))             # one rotation column on the grid, and scratch
-    for m, (key, kind, _) in enumerate(chain):
-        for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m):
+    columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
+               for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
+    block = min(BLOCK, max(n_pose, 1))
+    grid = np.empty((2, block, n_smr, 3))              # a column on the block's grid, and scratch
+    if not on_grid:
+        order = np.argsort(pose_of_row, kind="stable")     # the readings, block by block
+        bounds = np.searchsorted(pose_of_row[order], np.arange(0, n_pose + block, block))
+    for b0 in range(0, n_pose, block):
+        # the chain is walked a block at a time too: its frames are used here and dropped, so
+        # they never leave the cache (whole-batch frames are ~1 kB per pose)
+        b = slice(b0, min(b0 + block, n_pose))
+        size = b.stop - b0
+        f = chain_frames(model, q[b])
+        flange_R[b] = f.flange_R
+        p_grid = f.flange_t[:, None, :] + np.einsum("pij,kj->pki", f.flange_R, model.smrs)  # (B, K, 3)
+        axes = f.motion_axes.reshape(-1, size, 3)
+        origins = f.motion_origins.reshape(-1, size, 3)
+        if on_grid:
+            rows: slice | np.ndarray = slice(b0 * n_smr, b.stop * n_smr)
+            p[rows] = p_grid.reshape(-1, 3)
+        else:
+            rows = order[bounds[b0 // block]:bounds[b0 // block + 1]]
+            local = cell[rows] - b0 * n_smr
+            p[rows] = p_grid.reshape(-1, 3)[local]
+        for c, motion, kind in columns:
+            out = Jt[c, rows].reshape(size, n_smr, 3) if on_grid else grid[0, :size]
             if kind == "T":                                                          # d p / d length
-                np.take(axes[motion], pose_of_row, axis=0, out=Jt[c])
-                continue
-            np.subtract(p_grid, origins[motion][:, None, :], out=grid[1])           # d p / d angle
-            _cross(axes[motion][:, None, :], grid[1], out=grid[0])
-            if on_grid:
-                Jt[c] = grid[0].reshape(n_row, 3)
-            else:
-                np.take(grid[0].reshape(-1, 3), cell, axis=0, out=Jt[c])
+                out[...] = axes[motion, :, None, :]
+            else:                                                                    # d p / d angle
+                np.subtract(p_grid, origins[motion, :, None, :], out=grid[1, :size])
+                _cross(axes[motion, :, None, :], grid[1, :size], out=out)
+            if not on_grid:
+                Jt[c, rows] = out.reshape(-1, 3)[local]
     base_R, base_t = model.base[:3, :3], model.base[:3, 3]
     Jt[layout.base_translation] = base_R.T[:, None, :]                                # d p / d t
     _cross(base_R.T[:, None, :], (p - base_t)[None], out=Jt[layout.base_rotation])    # d p / d r
-    R_of_row = f.flange_R[pose_of_row]
+    R_of_row = flange_R[pose_of_row]
     for k, block in enumerate(layout.smr_blocks):
         rows = smr == k
         Jt[block, rows, :] = R_of_row[rows].transpose(2, 0, 1)                        # d p / d s_k
     if model.compliance is not None:
         # dq_i = Phi_i(q) c: d p / d c = (d p / d q_i) Phi_i, and d p / d q_i is joint i's theta column
-        phi = model.compliance.design(model, _walk(model, np.atleast_2d(np.asarray(q, dtype=float))))
+        phi = model.compliance.design(model, _walk(model, q))
         theta_cols = layout.joint_columns["theta"]
         first = layout.compliance.start
         for c in range(phi.shape[2]):
