@@ -203,7 +203,9 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
                for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
     block = min(BLOCK, max(n_pose, 1))
-    grid = np.empty((2, block, n_smr, 3))              # a column on the block's grid, and scratch
+    grid = np.empty((block, n_smr, 3))                 # a column on the block's grid (off-grid readings)
+    # component-major scratch, (3, B, K): the cross products run on contiguous arrays
+    p_c, d_c, w_c = np.empty((3, block, n_smr)), np.empty((3, block, n_smr)), np.empty((2, block, n_smr))
     if not on_grid:
         order = np.argsort(pose_of_row, kind="stable")     # the readings, block by block
         bounds = np.searchsorted(pose_of_row[order], np.arange(0, n_pose + block, block))
@@ -224,13 +226,19 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
             rows = order[bounds[b0 // block]:bounds[b0 // block + 1]]
             local = cell[rows] - b0 * n_smr
             p[rows] = p_grid.reshape(-1, 3)[local]
+        pc, d, w = p_c[:, :size], d_c[:, :size], w_c[:, :size]
+        pc[...] = p_grid.transpose(2, 0, 1)
         for c, motion, kind in columns:
-            out = Jt[c, rows].reshape(size, n_smr, 3) if on_grid else grid[0, :size]
+            out = Jt[c, rows].reshape(size, n_smr, 3) if on_grid else grid[:size]
             if kind == "T":                                                          # d p / d length
                 out[...] = axes[motion, :, None, :]
-            else:                                                                    # d p / d angle
-                np.subtract(p_grid, origins[motion, :, None, :], out=grid[1, :size])
-                _cross(axes[motion, :, None, :], grid[1, :size], out=out)
+            else:                                  # d p / d angle = axis x (p - origin), per component
+                np.subtract(pc, origins[motion].T[:, :, None], out=d)
+                a = axes[motion].T[:, :, None]
+                for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):
+                    np.multiply(a[y], d[z], out=w[0])
+                    np.multiply(a[z], d[y], out=w[1])
+                    np.subtract(w[0], w[1], out=out[..., x])
             if not on_grid:
                 Jt[c, rows] = out.reshape(-1, 3)[local]
     base_R, base_t = model.base[:3, :3], model.base[:3, 3]
