@@ -35,7 +35,9 @@ BY_COST, BY_STEP, BY_GRADIENT = "relative cost change below ftol", "step below x
 BY_DAMPING = "no step lowers the cost any further"
 BY_CAP, BY_REJECTIONS = "iteration cap reached", "no step accepted within the damping bound"
 
-# residuals (m,) and their Jacobian (m, P) over the model's full parameter vector
+# residuals (m,) and their Jacobian (m, P) over the model's full parameter vector, both fresh
+# arrays the caller may overwrite (the robust fit weights the Jacobian in place: at 10^5 poses a
+# copy per evaluation is 300 MB)
 ResidualFn = Callable[[RobotModel], tuple[np.ndarray, np.ndarray]]
 
 

@@ -77,7 +77,8 @@ def robust_fit(model: RobotModel, residuals: ResidualFn, free: np.ndarray, group
 
         def weighted(m: RobotModel, root: np.ndarray = root) -> tuple[np.ndarray, np.ndarray]:
             r_, J_ = residuals(m)
-            return r_ * root, J_ * root[:, None]
+            J_ *= root[:, None]         # in place: a ResidualFn returns fresh arrays (solver.lm)
+            return r_ * root, J_
         lm = levenberg_marquardt(lm.model, weighted, free)
         lm_iterations += lm.iterations
     assert weights is not None
