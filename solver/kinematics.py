@@ -26,20 +26,6 @@ CHAINS: dict[str, tuple[tuple[str, str, int], ...]] = {
 }
 
 
-def _cross(u: np.ndarray, v: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """u x v over the last axis, broadcasting, into ``out`` if given (np.cross is several times
-    slower on these)."""
-    if out is None:
-        out = np.empty(np.broadcast_shapes(u.shape, v.shape))
-    np.multiply(u[..., 1], v[..., 2], out=out[..., 0])
-    out[..., 0] -= u[..., 2] * v[..., 1]
-    np.multiply(u[..., 2], v[..., 0], out=out[..., 1])
-    out[..., 1] -= u[..., 0] * v[..., 2]
-    np.multiply(u[..., 0], v[..., 1], out=out[..., 2])
-    out[..., 2] -= u[..., 1] * v[..., 0]
-    return out
-
-
 def _rotate_columns(cols: np.ndarray, axis: int, c: np.ndarray | float, s: np.ndarray | float,
                     work: np.ndarray) -> None:
     """cols (3, N, 3), the columns of R, become those of R @ Rot(axis, angle), in place: only two
@@ -202,6 +188,9 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     chain = CHAINS[model.convention]
     columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
                for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
+    # base columns (motion -1): B · [Exp(r) | t] moves p by base_R t and (base_R r) x (p - base_t)
+    base_R, base_t, base_cols = model.base[:3, :3], model.base[:3, 3], layout.base
+    columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
     block = min(BLOCK, max(n_pose, 1))
     grid = np.empty((block, n_smr, 3))                 # a column on the block's grid (off-grid readings)
     # component-major scratch, (3, B, K): the cross products run on contiguous arrays
@@ -231,19 +220,19 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
         for c, motion, kind in columns:
             out = Jt[c, rows].reshape(size, n_smr, 3) if on_grid else grid[:size]
             if kind == "T":                                                          # d p / d length
-                out[...] = axes[motion, :, None, :]
+                out[...] = axes[motion, :, None, :] if motion >= 0 else base_R[:, c - base_cols.start]
             else:                                  # d p / d angle = axis x (p - origin), per component
-                np.subtract(pc, origins[motion].T[:, :, None], out=d)
-                a = axes[motion].T[:, :, None]
+                if motion >= 0:
+                    a, o = axes[motion].T[:, :, None], origins[motion].T[:, :, None]
+                else:                              # d p / d base rotation r: axis base_R e_r, at base_t
+                    a, o = base_R[:, c - base_cols.start - 3, None, None], base_t[:, None, None]
+                np.subtract(pc, o, out=d)
                 for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):
                     np.multiply(a[y], d[z], out=w[0])
                     np.multiply(a[z], d[y], out=w[1])
                     np.subtract(w[0], w[1], out=out[..., x])
             if not on_grid:
                 Jt[c, rows] = out.reshape(-1, 3)[local]
-    base_R, base_t = model.base[:3, :3], model.base[:3, 3]
-    Jt[layout.base_translation] = base_R.T[:, None, :]                                # d p / d t
-    _cross(base_R.T[:, None, :], (p - base_t)[None], out=Jt[layout.base_rotation])    # d p / d r
     R_of_row = flange_R[pose_of_row]
     for k, block in enumerate(layout.smr_blocks):
         rows = smr == k
