@@ -109,8 +109,16 @@ def solve_ik(model: RobotModel, target: np.ndarray, q0: np.ndarray,
     Levenberg-Marquardt per row: the step solves (J^T W J + mu D) dq = -J^T W e with D the diagonal
     of J^T W J, mu shrinking on success and growing on failure; near a singularity the damping
     keeps the steps small instead of throwing a wrist through half a turn.
+
+    A redundant arm (n > 6) reaches the target along a whole self-motion manifold (on a 7-axis
+    arm, the elbow's swivel). The damped step has no component in the null space of J, and each
+    trial also adds the null-space projection of (q0 - q): the solution is the one nearest the
+    seed along the self-motion (the controller's own posture, or the nominal joints when
+    compensating), never a posture the damping happened to drift to. That trial is taken where
+    it lowers the error, else the plain step, so the pull can never stall convergence.
     """
     q = np.array(np.atleast_2d(q0), dtype=float)
+    seed = q.copy()
     target = np.asarray(target, dtype=float).reshape(-1, 4, 4)
     R_goal, t_goal = target[:, :3, :3], target[:, :3, 3]
     w = np.array([1.0, 1.0, 1.0, ROTATION_WEIGHT_MM, ROTATION_WEIGHT_MM, ROTATION_WEIGHT_MM])
@@ -132,13 +140,21 @@ def solve_ik(model: RobotModel, target: np.ndarray, q0: np.ndarray,
         A = A + (mu[:, None] * np.maximum(diag, 1e-12))[:, :, None] * np.eye(n)
         step = -np.linalg.solve(A, g[..., None])[..., 0]
         step[done] = 0.0
-        q_try = q + step
-        R_try, t_try, J_try = flange_frames(model, q_try)
-        e_try = _pose_error(R_try, t_try, R_goal, t_goal)
-        cost_try = ((w * e_try) ** 2).sum(axis=1)
-        better = (cost_try < cost) & ~done
-        q[better], R[better], t[better], J[better] = q_try[better], R_try[better], t_try[better], J_try[better]
-        e[better], cost[better] = e_try[better], cost_try[better]
+        trials = [q + step]
+        if n > 6:                                # redundant: pull the self-motion toward the seed
+            null = np.linalg.svd(Jw)[2][:, 6:, :]                       # (N, n - 6, n) basis
+            pull = np.einsum("nki,nkj,nj->ni", null, null, seed - trials[0])
+            pull[done] = 0.0
+            trials.insert(0, trials[0] + pull)
+        better = np.zeros(n_rows, dtype=bool)
+        for q_try in trials:
+            R_try, t_try, J_try = flange_frames(model, q_try)
+            e_try = _pose_error(R_try, t_try, R_goal, t_goal)
+            cost_try = ((w * e_try) ** 2).sum(axis=1)
+            take = (cost_try < cost) & ~done & ~better
+            q[take], R[take], t[take], J[take] = q_try[take], R_try[take], t_try[take], J_try[take]
+            e[take], cost[take] = e_try[take], cost_try[take]
+            better |= take
         mu = np.where(better, np.maximum(mu / 10.0, 1e-12), np.where(done, mu, np.minimum(mu * 10.0, MU_MAX)))
         if (mu[~done] >= MU_MAX).all():          # every open row is stuck: no descent left
             break
