@@ -63,7 +63,8 @@ def robust_fit(model: RobotModel, residuals: ResidualFn, free: np.ndarray, group
     lm_iterations = lm.iterations
     outer = 1
     for outer in range(1, max_outer + 1):
-        r = residuals(lm.model)[0].reshape(-1, group)
+        # the first fit's own residuals are these (unweighted); a reweighted fit's are weighted
+        r = (lm.residuals if weights is None else residuals(lm.model)[0]).reshape(-1, group)
         norms = np.linalg.norm(r, axis=1)
         # a per-axis sigma from the median residual norm (chi distribution with `group` dof)
         scale = float(np.median(norms)) / (CHI3_MEDIAN if group == 3 else np.sqrt(group - 0.5))

@@ -1,20 +1,35 @@
 #!/usr/bin/env python3
 """Solver benchmark: ratios measured in one run, on one machine, against baselines run alongside.
 
-1. The minimax pipeline (registration, identifiability, LM ``sum``, SQP) on 100 poses x 3 SMRs:
-   wall time (target < 0.2 s).
-2. The same constrained epigraph problem (min t s.t. F_i <= t, |rt_l| <= tau_l) from the same
-   ``sum`` warm start, solved by our SQP and by scipy's SLSQP with the same analytic gradients:
-   time ratio (target >= 10x) and objective agreement (target within 0.1 %).
-3. Scaling: the pipeline on 100, 1,000 and 10,000 poses; time per pose relative to 100 poses
-   (linear growth keeps the ratio near 1 or below).
+Scale (the issue's figures), each against "today's code": the solver as it was at BASELINE, the
+commit before the scale work, extracted with ``git archive`` into a temporary directory and run
+on the very same readings in a subprocess of its own (so its memory is its own and nothing is
+shared but the data file). Both sides run the same harness (CHILD) with one BLAS thread:
 
-    python tools/bench_solver.py [--repeat 5] [--seed 1]
+1. ``sum`` on 10,000 poses x 3 SMRs: solver time (target < 1 s);
+2. ``sum`` on 100,000 poses x 3 SMRs: solver time (target < 10 s) and the process's peak
+   resident memory (target < 2 GB; everything the process holds, data and imports included);
+3. the minimax pipeline on 100 poses x 3 SMRs (target < 30 ms).
+
+Times are the result's ``solver.time_s`` (registration to fit; the pipeline's own clock) as the
+median of repeats, and the process CPU time of the same calls: on a machine shared with other
+work the wall time includes waiting for a core, the CPU time does not.
+
+Then the SQP itself: the constrained epigraph problem (min t s.t. F_i <= t, |rt_l| <= tau_l)
+from the same ``sum`` warm start, solved by our SQP and by scipy's SLSQP with the same analytic
+gradients: time ratio (target >= 10x) and objective agreement (target within 0.1 %).
+
+    python tools/bench_solver.py [--repeat 5] [--seed 1] [--baseline COMMIT] [--no-baseline]
 """
 from __future__ import annotations
 
 import argparse
+import json
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -25,7 +40,6 @@ from scipy.optimize import minimize
 from threadpoolctl import threadpool_limits
 
 from drivers.sim.world import make_world
-from solver.calibrate import calibrate
 from solver.identifiability import analyse
 from solver.lm import levenberg_marquardt
 from solver.minimax import DistanceConstraints, MinimaxProblem, minimax_sqp
@@ -33,7 +47,53 @@ from solver.robotfile import load_robot
 from solver.objectives import point_residuals
 from solver.registration import register
 
-ROBOT = Path(__file__).resolve().parent.parent / "plans" / "robots" / "irb2600.yaml"
+REPO = Path(__file__).resolve().parent.parent
+ROBOT = REPO / "plans" / "robots" / "irb2600.yaml"
+BASELINE = "1355ea1"          # the solver before the scale work ("today's code" of the issue)
+
+# Runs one case in a fresh process, on the code PYTHONPATH points at: readings from an .npz,
+# ``calibrate`` repeated, a JSON line out (median solver time, median CPU time, peak RSS).
+CHILD = r"""
+import json, resource, statistics, sys, time
+from pathlib import Path
+import numpy as np
+from solver.calibrate import calibrate
+from solver.measurements import Measurements
+from solver.robotfile import load_robot
+data_file, robot, method, repeat = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+d = np.load(data_file)
+data = Measurements(d["pose"], d["smr"], d["q"], d["xyz"])
+nominal = load_robot(Path(robot))
+calibrate(nominal, data.of_poses(data.pose_ids()[:100]), method)      # imports and caches
+times, cpu = [], []
+for _ in range(repeat):
+    start = time.process_time()
+    result = calibrate(nominal, data, method)
+    cpu.append(time.process_time() - start)
+    times.append(result.solver.time_s)
+print(json.dumps({"time_s": statistics.median(times), "cpu_s": statistics.median(cpu),
+                  "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+                  "rmse_mm": result.metrics["calibrated"].rmse_mm,
+                  "iterations": result.solver.iterations}))
+"""
+
+
+def run_case(code_dir: Path, data_file: Path, method: str, repeat: int) -> dict:
+    """CHILD on the solver in ``code_dir`` (one BLAS thread, as ``calibrate`` itself uses)."""
+    env = dict(os.environ, PYTHONPATH=str(code_dir), OMP_NUM_THREADS="1", OPENBLAS_NUM_THREADS="1")
+    out = subprocess.run([sys.executable, "-c", CHILD, str(data_file), str(ROBOT), method, str(repeat)],
+                         env=env, cwd=tempfile.gettempdir(), capture_output=True, text=True, check=False)
+    if out.returncode != 0:
+        raise RuntimeError(f"benchmark case failed on {code_dir}:\n{out.stderr}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def baseline_tree(commit: str, into: Path) -> Path:
+    """The solver (and the simulator it imports) as of ``commit``, extracted into ``into``."""
+    archive = subprocess.run(["git", "-C", str(REPO), "archive", commit, "solver", "drivers"],
+                             capture_output=True, check=True).stdout
+    subprocess.run(["tar", "-x", "-C", str(into)], input=archive, check=True)
+    return into
 
 
 def timed(fn, repeat: int) -> tuple[float, object]:
@@ -90,19 +150,48 @@ def slsqp_epigraph(model, data, free, cons):
     return float(F.max()), int(res.nit), bool(res.success)
 
 
+def scale_rows(table: Table, world, args: argparse.Namespace, console: Console) -> None:
+    """The three scale figures, ours and the baseline's on the same readings."""
+    cases = (("sum, 10,000 poses x 3 SMRs", 10_000, "sum", max(1, args.repeat // 2), 1.0),
+             ("sum, 100,000 poses x 3 SMRs", 100_000, "sum", 1, 10.0),
+             ("minimax pipeline, 100 poses x 3 SMRs", 100, "minimax", 4 * args.repeat, 0.030))
+    with tempfile.TemporaryDirectory() as tmp:
+        base = None if args.no_baseline else baseline_tree(args.baseline, Path(tmp))
+        for label, n, method, repeat, target in cases:
+            data, _ = world.dataset(n, args.seed + n)
+            data_file = Path(tmp) / f"readings-{n}.npz"
+            np.savez(data_file, pose=data.pose, smr=data.smr, q=data.q, xyz=data.xyz)
+            console.log(f"{label}: ours")
+            ours = run_case(REPO, data_file, method, repeat)
+            theirs = None
+            if base is not None:
+                console.log(f"{label}: baseline {args.baseline}")
+                theirs = run_case(base, data_file, method, repeat)
+            ratio = (f"{theirs['time_s'] / ours['time_s']:.1f}x faster (CPU {theirs['cpu_s'] / ours['cpu_s']:.1f}x)"
+                     if theirs else "baseline not run")
+            before = (f"; baseline {theirs['time_s'] * 1e3:.0f} ms, CPU {theirs['cpu_s'] * 1e3:.0f} ms, "
+                      f"peak {theirs['peak_mb']:.0f} MB" if theirs else "")
+            table.add_row(label, f"{ours['time_s'] * 1e3:.1f} ms (CPU {ours['cpu_s'] * 1e3:.1f} ms)", ratio,
+                          f"target < {target * 1e3:.0f} ms: {'met' if ours['time_s'] < target else 'MISSED'}; "
+                          f"peak {ours['peak_mb']:.0f} MB" + (" (target < 2048 MB)" if n == 100_000 else "") + before)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--baseline", default=BASELINE, help="commit whose solver is the baseline")
+    ap.add_argument("--no-baseline", action="store_true", help="only our figures (no ratios)")
     args = ap.parse_args()
     console = Console()
     nominal = load_robot(ROBOT)
     world = make_world(nominal, seed=args.seed)
+    table = Table(title="kincell solver benchmark (IRB 2600, simulated, 3 SMRs)")
+    for col in ("case", "time", "ratio", "note"):
+        table.add_column(col)
+    scale_rows(table, world, args, console)
+
     data, _ = world.dataset(100, args.seed)
-    calibrate(nominal, data, "minimax")                      # warm up imports and caches
-
-    pipeline_s, result = timed(lambda: calibrate(nominal, data, "minimax"), args.repeat)
-
     with threadpool_limits(limits=1, user_api="blas"):
         initial = register(nominal, data)
         objective = point_residuals(data)
@@ -113,25 +202,11 @@ def main() -> None:
         slsqp_s, (slsqp_phi, slsqp_iter, slsqp_ok) = timed(lambda: slsqp_epigraph(warm, data, free, cons),
                                                            max(1, args.repeat // 2))
     ours_phi = float(sqp.F.max())
-
-    table = Table(title="kincell solver benchmark (IRB 2600, simulated, 3 SMRs)")
-    for col in ("case", "time", "ratio", "note"):
-        table.add_column(col)
-    table.add_row("minimax pipeline, 100 poses", f"{pipeline_s * 1e3:.1f} ms",
-                  f"{pipeline_s / 0.2:.2f} of the 0.2 s budget",
-                  f"active {result.solver.minimax.active_set}, KKT {result.solver.minimax.kkt_residual:.1e}")
     table.add_row("SQP alone (our OSQP SQP)", f"{sqp_s * 1e3:.1f} ms", "1.00 (baseline)",
                   f"max F = {ours_phi:.6f} mm², {sqp.iterations} iterations")
     table.add_row("scipy SLSQP, same problem", f"{slsqp_s * 1e3:.1f} ms", f"{slsqp_s / sqp_s:.1f}x slower",
                   f"max F = {slsqp_phi:.6f} mm² ({(slsqp_phi / ours_phi - 1) * 100:+.4f} %), "
                   f"{slsqp_iter} iterations, success={slsqp_ok}")
-    base_per_pose = pipeline_s / 100
-    for n in (1000, 10000):
-        big, _ = world.dataset(n, args.seed + n)
-        t, r = timed(lambda: calibrate(nominal, big, "minimax"), 1 if n > 1000 else max(1, args.repeat // 2))
-        table.add_row(f"minimax pipeline, {n} poses", f"{t * 1e3:.0f} ms",
-                      f"{t / n / base_per_pose:.2f} x time/pose of 100 poses",
-                      f"converged={r.solver.converged}")
     console.print(table)
 
 
