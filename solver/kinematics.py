@@ -233,6 +233,7 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
                     np.subtract(w[0], w[1], out=out[..., x])
             if not on_grid:
                 Jt[c, rows] = out.reshape(-1, 3)[local]
+        del f, axes, origins                # before the next block's walk: one block's frames at a time
     R_of_row = flange_R[pose_of_row]
     for k, block in enumerate(layout.smr_blocks):
         rows = smr == k

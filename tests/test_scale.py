@@ -1,0 +1,110 @@
+"""The solver's large-campaign paths: the blocked chain walk and Jacobian assembly give the same
+bits whatever the block, in any reading order; the Jacobian is built in place (its memory is its
+own size); the identifiability analysis from R alone says what the tall matrix says."""
+from __future__ import annotations
+
+import tracemalloc
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from solver import kinematics
+from solver.compliance import compliance_for
+from solver.identifiability import RESOLVABLE_PIVOT, analyse
+from solver.kinematics import chain_frames, flange_poses, identification_jacobian
+from solver.model import RobotModel, se3_exp
+
+
+def perturbed(model: RobotModel, seed: int) -> RobotModel:
+    rng = np.random.default_rng(seed)
+    return model.retract(rng.normal(0, 1e-2, model.layout.size)) \
+        .with_base(se3_exp(np.array([0.1, -0.2, 2.0]), np.array([2500.0, 1200.0, -400.0])))
+
+
+@pytest.fixture(params=["rigid", "compliance"])
+def model(request: pytest.FixtureRequest, nominal: RobotModel) -> RobotModel:
+    m = perturbed(nominal, 5)
+    if request.param == "compliance":
+        q = np.random.default_rng(1).uniform(-2, 2, (50, m.n_joints))
+        m = replace(m, compliance=compliance_for(m, q))
+        m = m.retract(np.r_[np.zeros(m.layout.size - m.layout.compliance.stop + m.layout.compliance.start),
+                            np.full(m.layout.compliance.stop - m.layout.compliance.start, 0.5)])
+    return m
+
+
+def test_blocks_change_no_bit(model: RobotModel, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Walk and Jacobian in blocks of 7 poses (a ragged last block) equal one block, bit for bit,
+    with readings on the (pose, SMR) grid and off it (shuffled, some SMRs missing)."""
+    rng = np.random.default_rng(2)
+    q = rng.uniform(-2.5, 2.5, (45, model.n_joints))
+    grid = (np.repeat(np.arange(45), 3), np.tile(np.arange(3), 45))
+    keep = rng.permutation(135)[:100]
+    off = (grid[0][keep], grid[1][keep])
+    whole = chain_frames(model, q), [identification_jacobian(model, q, s, p) for p, s in (grid, off)]
+    monkeypatch.setattr(kinematics, "BLOCK", 7)
+    blocked = chain_frames(model, q), [identification_jacobian(model, q, s, p) for p, s in (grid, off)]
+    for field in ("flange_R", "flange_t", "motion_axes", "motion_origins", "joint_origins", "joint_axes",
+                  "joint_pivots", "joint_R"):
+        assert np.array_equal(getattr(whole[0], field), getattr(blocked[0], field)), field
+    for (p1, J1), (p2, J2) in zip(whole[1], blocked[1]):
+        assert np.array_equal(p1, p2) and np.array_equal(J1, J2)
+    # off the grid, each reading's row is the grid's row of its (pose, SMR)
+    (p_grid, J_grid), (p_off, J_off) = whole[1]
+    assert np.array_equal(p_off, p_grid[keep]) and np.array_equal(J_off, J_grid[keep])
+    assert np.array_equal(flange_poses(model, q)[:, :3, 3], whole[0].flange_t)
+
+
+def test_jacobian_is_built_in_place(nominal: RobotModel) -> None:
+    """Its (3M, P) form is a view, and building it takes its own size and one block's frames
+    (a grid moved and gathered afterwards, from the whole batch's frames, took three times)."""
+    model = perturbed(nominal, 3)
+    q = np.random.default_rng(4).uniform(-2.5, 2.5, (8000, model.n_joints))
+    rows, smr = np.repeat(np.arange(8000), 3), np.tile(np.arange(3), 8000)
+    identification_jacobian(model, q[:10], smr[:30], rows[:30])             # imports, caches
+    frames = chain_frames(model, q[:kinematics.BLOCK])
+    block = sum(getattr(frames, f).nbytes for f in ("flange_R", "flange_t", "motion_axes", "motion_origins",
+                                                    "joint_origins", "joint_axes", "joint_pivots", "joint_R"))
+    del frames
+    tracemalloc.start()
+    try:
+        p, J = identification_jacobian(model, q, smr, rows)
+        _, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    flat = J.reshape(-1, J.shape[2])
+    assert np.shares_memory(flat, J) and flat.flags.f_contiguous
+    assert peak < J.nbytes + p.nbytes + 2 * block, (peak, J.nbytes, block)
+
+
+def test_identifiability_from_r_says_what_the_tall_matrix_says(nominal: RobotModel) -> None:
+    """The held columns' residuals after projection on the identified ones, and the condition
+    number, computed on the tall scaled Jacobian itself, agree with what ``analyse`` derives
+    from R."""
+    model = perturbed(nominal, 6)
+    q = np.random.default_rng(8).uniform(-2.5, 2.5, (30, model.n_joints))
+    _, J = identification_jacobian(model, q, np.tile(np.arange(3), 30), np.repeat(np.arange(30), 3))
+    J = J.reshape(-1, J.shape[2])
+    scale, names = model.parameter_scale(), model.parameter_names()
+    ident = analyse(J, scale, names)
+    Js = J * scale
+    _, R, perm = scipy.linalg.qr(Js, mode="economic", pivoting=True)
+    pivots = np.abs(np.diag(R))
+    rank = int((pivots > RESOLVABLE_PIVOT * pivots[0]).sum())
+    assert np.array_equal(ident.identified, np.sort(perm[:rank]))
+    basis = Js[:, ident.identified]
+    sv = np.linalg.svd(basis, compute_uv=False)
+    assert ident.condition_number == pytest.approx(sv[0] / sv[-1], rel=1e-9)
+    reasons = {f.name: f.reason for f in ident.fixed}
+    assert len(reasons) == J.shape[1] - rank
+    for j in np.sort(perm[rank:]):
+        coef = np.linalg.lstsq(basis, Js[:, j], rcond=None)[0]
+        left = np.linalg.norm(Js[:, j] - basis @ coef) / pivots[0]
+        reason = reasons[names[j]]
+        if np.linalg.norm(Js[:, j]) <= RESOLVABLE_PIVOT * pivots[0]:
+            assert reason == "does not move the readings used"
+        elif left <= 1e-9:
+            assert reason.startswith("linearly dependent"), (names[j], reason)
+        else:
+            assert reason.startswith("not resolved") and f"{left:.2g}" in reason, (names[j], reason)
