@@ -10,6 +10,10 @@ no finite differences.
 """
 from __future__ import annotations
 
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -18,6 +22,41 @@ from solver.model import RobotModel
 
 # poses per block of the walk and the Jacobian: the block's working set stays in the L2 cache
 BLOCK = 2048
+
+# Jacobian buffers an iteration may reuse (``reusing_jacobians``); None outside one
+_POOL: ContextVar[list[np.ndarray] | None] = ContextVar("kincell_jacobian_pool", default=None)
+POOL_SIZE = 3
+
+
+@contextmanager
+def reusing_jacobians() -> Iterator[None]:
+    """Within: ``identification_jacobian`` writes into the buffer of an earlier Jacobian that
+    nothing references any more (a rejected trial's, the iterate's before the step) instead of
+    fresh memory. At 10^5 readings a Jacobian is 300 MB, and the kernel's zeroing of fresh pages
+    for each one cost a third of the fit. The buffers are released on exit."""
+    token = _POOL.set([])
+    try:
+        yield
+    finally:
+        _POOL.reset(token)
+
+
+def _jacobian_buffer(shape: tuple[int, int, int], written: set[int]) -> np.ndarray:
+    """A (P, M, 3) buffer, zero in every column not in ``written`` (those the caller fills)."""
+    pool = _POOL.get()
+    if pool is None:
+        return np.zeros(shape)
+    for buf in pool:
+        # referenced only by the pool, this loop and getrefcount's argument: no view is alive
+        if buf.shape == shape and sys.getrefcount(buf) <= 3:
+            for c in range(shape[0]):
+                if c not in written:
+                    buf[c] = 0.0
+            return buf
+    buf = np.zeros(shape)
+    pool.append(buf)
+    del pool[:-POOL_SIZE]
+    return buf
 
 # (parameter, kind, local axis) in chain order; kind "R" rotation, "T" translation
 CHAINS: dict[str, tuple[tuple[str, str, int], ...]] = {
@@ -183,7 +222,6 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     cell = pose_of_row * n_smr + smr                   # each reading's place on the (pose, SMR) grid
     on_grid = n_row == n_pose * n_smr and bool((cell == np.arange(n_row)).all())
     layout = model.layout
-    Jt = np.zeros((layout.size, n_row, 3))
     p, flange_R = np.empty((n_row, 3)), np.empty((n_pose, 3, 3))
     chain = CHAINS[model.convention]
     columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
@@ -191,6 +229,7 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     # base columns (motion -1): B · [Exp(r) | t] moves p by base_R t and (base_R r) x (p - base_t)
     base_R, base_t, base_cols = model.base[:3, :3], model.base[:3, 3], layout.base
     columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
+    Jt = _jacobian_buffer((layout.size, n_row, 3), {c for c, _, _ in columns})    # the rest start at zero
     block = min(BLOCK, max(n_pose, 1))
     grid = np.empty((block, n_smr, 3))                 # a column on the block's grid (off-grid readings)
     # component-major scratch, (3, B, K): the cross products run on contiguous arrays

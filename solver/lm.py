@@ -24,6 +24,7 @@ from typing import Callable
 
 import numpy as np
 
+from solver.kinematics import reusing_jacobians
 from solver.model import RobotModel
 
 MAX_REJECTIONS = 64
@@ -56,6 +57,12 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
                         max_iterations: int = 100, ftol: float = FTOL, xtol: float = XTOL,
                         gtol: float = GTOL) -> LMResult:
     """Minimise |r(model)|^2 over the parameters at indices ``free``."""
+    with reusing_jacobians():        # a dropped trial's or iterate's Jacobian memory serves the next
+        return _levenberg_marquardt(model, residuals, free, max_iterations, ftol, xtol, gtol)
+
+
+def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarray,
+                         max_iterations: int, ftol: float, xtol: float, gtol: float) -> LMResult:
     scale = model.parameter_scale()[free]
     n_params = model.layout.size
     r, J = residuals(model)

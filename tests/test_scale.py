@@ -108,3 +108,23 @@ def test_identifiability_from_r_says_what_the_tall_matrix_says(nominal: RobotMod
             assert reason.startswith("linearly dependent"), (names[j], reason)
         else:
             assert reason.startswith("not resolved") and f"{left:.2g}" in reason, (names[j], reason)
+
+
+def test_reused_jacobian_memory_never_touches_a_held_jacobian(nominal: RobotModel) -> None:
+    """Within ``reusing_jacobians`` a dropped Jacobian's buffer is written again, zeroed where
+    the walk does not write (SMR columns of other SMRs); one still held is never touched."""
+    model, other = perturbed(nominal, 1), perturbed(nominal, 2)
+    q = np.random.default_rng(3).uniform(-2.5, 2.5, (20, model.n_joints))
+    rows, smr = np.repeat(np.arange(20), 3), np.tile(np.arange(3), 20)
+    _, expected_other = identification_jacobian(other, q, smr, rows)
+    with kinematics.reusing_jacobians():
+        _, held = identification_jacobian(model, q, smr, rows)
+        kept = held.copy()
+        _, dropped = identification_jacobian(other, q, smr, rows)
+        assert not np.shares_memory(held, dropped)
+        address = dropped.__array_interface__["data"][0]
+        del dropped
+        _, again = identification_jacobian(other, q, smr, rows)
+        assert again.__array_interface__["data"][0] == address           # the dropped one's memory
+        assert np.array_equal(again, expected_other)
+        assert np.array_equal(held, kept)
