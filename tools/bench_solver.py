@@ -53,8 +53,9 @@ BASELINE = "1355ea1"          # the solver before the scale work ("today's code"
 
 # Runs one case in a fresh process, on the code PYTHONPATH points at: readings from an .npz,
 # ``calibrate`` repeated, a JSON line out (median solver time, median CPU time, peak RSS).
+# The CPU time is the whole ``calibrate`` call (metrics included); ``time_s`` is the solver's own.
 CHILD = r"""
-import json, resource, statistics, sys, time
+import json, statistics, sys, time
 from pathlib import Path
 import numpy as np
 from solver.calibrate import calibrate
@@ -71,8 +72,10 @@ for _ in range(repeat):
     result = calibrate(nominal, data, method)
     cpu.append(time.process_time() - start)
     times.append(result.solver.time_s)
+# VmHWM: this process image's peak resident set (ru_maxrss would carry the forking parent's over)
+hwm = next(int(line.split()[1]) for line in open("/proc/self/status") if line.startswith("VmHWM:"))
 print(json.dumps({"time_s": statistics.median(times), "cpu_s": statistics.median(cpu),
-                  "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+                  "peak_mb": hwm / 1024.0,
                   "rmse_mm": result.metrics["calibrated"].rmse_mm,
                   "iterations": result.solver.iterations}))
 """
@@ -161,6 +164,7 @@ def scale_rows(table: Table, world, args: argparse.Namespace, console: Console) 
             data, _ = world.dataset(n, args.seed + n)
             data_file = Path(tmp) / f"readings-{n}.npz"
             np.savez(data_file, pose=data.pose, smr=data.smr, q=data.q, xyz=data.xyz)
+            del data
             console.log(f"{label}: ours")
             ours = run_case(REPO, data_file, method, repeat)
             theirs = None
