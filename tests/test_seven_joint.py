@@ -18,6 +18,7 @@ from solver.kinematics import identification_jacobian, smr_positions
 from solver.model import RobotModel
 from solver.robotfile import load_robot
 from solver.uncertainty import covariance, cramer_rao_rms_mm
+from solver.urdf import robot_to_urdf
 
 from conftest import REPO
 
@@ -79,6 +80,25 @@ def test_parameters_match_the_truth_within_their_cramer_rao_sigma(iiwa: RobotMod
     assert np.all(np.abs(z) < 4.0), z
     assert 0.5 < np.sqrt(np.mean(z ** 2)) < 1.6, z
     assert all(0.6 < r < 1.6 for r in ratios), ratios
+
+
+def test_urdf_of_a_calibrated_seven_joint_arm_reproduces_it(iiwa: RobotModel) -> None:
+    """The exported URDF, read by Pinocchio's own parser, puts the SMRs where the calibrated
+    model does, at configurations all over the joint ranges."""
+    pin = pytest.importorskip("pinocchio")
+    world = make_world(iiwa, seed=4)
+    data, _ = world.dataset(60, 4)
+    cal = calibrate(iiwa, data, "sum").model
+    model = pin.buildModelFromXML(robot_to_urdf(cal))
+    assert model.nq == 7
+    frames = [model.getFrameId(f"smr{k + 1}", pin.FrameType.BODY) for k in range(3)]
+    q = np.random.default_rng(5).uniform(iiwa.limits[:, 0], iiwa.limits[:, 1], (20, 7))
+    state = model.createData()
+    got = np.empty((20, 3, 3))
+    for m, qm in enumerate(q):
+        pin.framesForwardKinematics(model, state, qm)
+        got[m] = [state.oMf[i].translation * 1000.0 for i in frames]
+    np.testing.assert_allclose(got, smr_positions(cal, q), rtol=0, atol=1e-6)
 
 
 def test_compensation_round_trip(iiwa: RobotModel) -> None:
