@@ -105,17 +105,18 @@ class ChainFrames:
         return np.moveaxis(self.motion_origins, 2, 0)
 
 
-def chain_frames(model: RobotModel, q: np.ndarray) -> ChainFrames:
+def chain_frames(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
     """Walk the kinematic chain for joint readings ``q`` (N, n) in radians. A model with a
     compliance walks it twice: at the readings, to get the gravity deflection, then at the
-    deflected joints (``deflection`` records what was added)."""
+    deflected joints (``deflection`` records what was added). ``full=False``: only the flange
+    frame of the (last) walk is filled in, what flange poses and points need."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if q.shape[1] != model.n_joints:
         raise ValueError(f"q has {q.shape[1]} joints, model has {model.n_joints}")
     if model.compliance is None:
-        return _walk(model, q)
+        return _walk(model, q, full)
     dq = model.compliance.deflection(model, _walk(model, q))
-    return replace(_walk(model, q + dq), deflection=dq)
+    return replace(_walk(model, q + dq, full), deflection=dq)
 
 
 def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
@@ -168,13 +169,8 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
 
 
 def _flange(model: RobotModel, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Tracker<-flange rotation (N, 3, 3) and translation (N, 3) for readings ``q`` (N, n) rad:
-    the rigid chain needs no frame but the last; a compliance needs the full walk."""
-    q = np.atleast_2d(np.asarray(q, dtype=float))
-    if model.compliance is not None or q.shape[1] != model.n_joints:
-        f = chain_frames(model, q)
-    else:
-        f = _walk(model, q, full=False)
+    """Tracker<-flange rotation (N, 3, 3) and translation (N, 3) for readings ``q`` (N, n) rad."""
+    f = chain_frames(model, q, full=False)
     return f.flange_R, f.flange_t
 
 
