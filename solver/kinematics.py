@@ -10,12 +10,54 @@ no finite differences.
 """
 from __future__ import annotations
 
+import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from solver import joint_errors
 from solver.model import RobotModel
+
+# poses per block of the walk and the Jacobian: the block's working set stays in the L2 cache
+BLOCK = 2048
+
+# Jacobian buffers an iteration may reuse (``reusing_jacobians``); None outside one
+_POOL: ContextVar[list[np.ndarray] | None] = ContextVar("kincell_jacobian_pool", default=None)
+POOL_SIZE = 3
+
+
+@contextmanager
+def reusing_jacobians() -> Iterator[None]:
+    """Within: ``identification_jacobian`` writes into the buffer of an earlier Jacobian that
+    nothing references any more (a rejected trial's, the iterate's before the step) instead of
+    fresh memory. At 10^5 readings a Jacobian is 300 MB, and the kernel's zeroing of fresh pages
+    for each one cost a third of the fit. The buffers are released on exit."""
+    token = _POOL.set([])
+    try:
+        yield
+    finally:
+        _POOL.reset(token)
+
+
+def _jacobian_buffer(shape: tuple[int, int, int], written: set[int]) -> np.ndarray:
+    """A (P, M, 3) buffer, zero in every column not in ``written`` (those the caller fills)."""
+    pool = _POOL.get()
+    if pool is None:
+        return np.zeros(shape)
+    for buf in pool:
+        # referenced only by the pool, this loop and getrefcount's argument: no view is alive
+        if buf.shape == shape and sys.getrefcount(buf) <= 3:
+            for c in range(shape[0]):
+                if c not in written:
+                    buf[c] = 0.0
+            return buf
+    buf = np.zeros(shape)
+    pool.append(buf)
+    del pool[:-POOL_SIZE]
+    return buf
 
 # (parameter, kind, local axis) in chain order; kind "R" rotation, "T" translation
 CHAINS: dict[str, tuple[tuple[str, str, int], ...]] = {
@@ -24,26 +66,17 @@ CHAINS: dict[str, tuple[tuple[str, str, int], ...]] = {
 }
 
 
-def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """u x v over the last axis, broadcasting (np.cross is several times slower on these)."""
-    out = np.empty(np.broadcast_shapes(u.shape, v.shape))
-    out[..., 0] = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
-    out[..., 1] = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
-    out[..., 2] = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-    return out
-
-
-def _rotate_columns(cols: tuple[np.ndarray, np.ndarray, np.ndarray], axis: int,
-                    angle: np.ndarray | float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Columns of R @ Rot(axis, angle) from the columns (each (N, 3)) of R: only two mix."""
+def _rotate_columns(cols: np.ndarray, axis: int, c: np.ndarray | float, s: np.ndarray | float,
+                    work: np.ndarray) -> None:
+    """cols (3, N, 3), the columns of R, become those of R @ Rot(axis, angle), in place: only two
+    mix. ``c``, ``s``: cos and sin of the angle, scalars or (N, 1); ``work`` (2, N, 3) scratch."""
     i, j = ((1, 2), (2, 0), (0, 1))[axis]
-    c, s = np.cos(angle), np.sin(angle)
-    if np.ndim(angle):
-        c, s = c[:, None], s[:, None]
-    out = list(cols)
-    out[i] = c * cols[i] + s * cols[j]
-    out[j] = c * cols[j] - s * cols[i]
-    return out[0], out[1], out[2]
+    np.multiply(cols[i], s, out=work[0])
+    np.multiply(cols[j], s, out=work[1])
+    cols[i] *= c
+    cols[i] += work[1]          # c R_i + s R_j
+    cols[j] *= c
+    cols[j] -= work[0]          # c R_j - s R_i
 
 
 @dataclass(frozen=True)
@@ -74,78 +107,105 @@ class ChainFrames:
         return np.moveaxis(self.motion_origins, 2, 0)
 
 
-def chain_frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None = None) -> ChainFrames:
+def chain_frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None = None,
+                 full: bool = True) -> ChainFrames:
     """Walk the kinematic chain for joint readings ``q`` (N, n) in radians, each approached from
     ``approach`` (N, n) (None: from itself; only backlash reads it). A model with joint errors
     (``solver.joint_errors``) walks it at the readings plus their deflection dq = Phi c, and
     first at the readings alone when a term (compliance) needs those frames; ``deflection`` and
-    ``error_design`` record dq and Phi."""
+    ``error_design`` record dq and Phi. ``full=False``: only the flange frame of the (last) walk
+    is filled in, what flange poses and points need."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if q.shape[1] != model.n_joints:
         raise ValueError(f"q has {q.shape[1]} joints, model has {model.n_joints}")
     terms = model.joint_errors
     if not terms:
-        return _walk(model, q)
+        return _walk(model, q, full)
     if approach is not None:
         approach = np.atleast_2d(np.asarray(approach, dtype=float))
     phi = joint_errors.design(model, q, approach, _walk(model, q) if any(t.needs_frames for t in terms) else None)
     dq = phi @ np.concatenate([t.coefficients for t in terms])
-    return replace(_walk(model, q + dq), deflection=dq, error_design=phi)
+    return replace(_walk(model, q + dq, full), deflection=dq, error_design=phi)
 
 
-def _walk(model: RobotModel, q: np.ndarray) -> ChainFrames:
+def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
+    """One walk down the chain, every output preallocated in its final layout, every step in
+    place, BLOCK poses at a time so the running frame stays in cache (on 10^5 poses, whole-array
+    steps and their temporaries ran from memory, 40x slower per pose than on 10^4).
+    ``full=False`` yields only the flange frame (the other fields are empty)."""
     n_pose, n = q.shape
-    # columns of the running rotation, each (N, 3); arrays are never modified in place, so the
-    # lists below can hold references instead of copies
-    cols = (np.broadcast_to(model.base[:3, 0], (n_pose, 3)), np.broadcast_to(model.base[:3, 1], (n_pose, 3)),
-            np.broadcast_to(model.base[:3, 2], (n_pose, 3)))
-    t = np.broadcast_to(model.base[:3, 3], (n_pose, 3))
-    axes, origins, joint_origins, joint_axes, pivots, rotations = [], [], [t], [], [], []
     chain = CHAINS[model.convention]
-    for i in range(n):
-        for key, kind, ax in chain:
-            axes.append(cols[ax])
-            origins.append(t)
-            value = getattr(model, key)[i]
-            if kind == "T":
-                t = t + cols[ax] * value
-            elif key == "theta":
-                joint_axes.append(cols[ax])
-                pivots.append(t)
-                cols = _rotate_columns(cols, ax, value + q[:, i])
+    k = n if full else 0
+    axes, origins = np.empty((k, len(chain), n_pose, 3)), np.empty((k, len(chain), n_pose, 3))
+    joint_origins, joint_axes, pivots = np.empty((n_pose, k + 1, 3)), np.empty((n_pose, k, 3)), np.empty((n_pose, k, 3))
+    rotations, flange_R, flange_t = np.empty((n_pose, k, 3, 3)), np.empty((n_pose, 3, 3)), np.empty((n_pose, 3))
+    theta = model.theta[None, :] + q
+    cos_q, sin_q = np.cos(theta), np.sin(theta)
+    steps = [(m, key, kind, ax, float(getattr(model, key)[i])) for i in range(n) for m, (key, kind, ax) in enumerate(chain)]
+    block = min(BLOCK, max(n_pose, 1))
+    cols_buf, t_buf, work_buf = np.empty((3, block, 3)), np.empty((block, 3)), np.empty((2, block, 3))
+    for b0 in range(0, n_pose, block):
+        b = slice(b0, min(b0 + block, n_pose))
+        size = b.stop - b0
+        cols, t, work = cols_buf[:, :size], t_buf[:size], work_buf[:, :size]
+        cols[...] = model.base[:3, :3].T[:, None, :]    # cols[c]: column c of the running rotation
+        t[...] = model.base[:3, 3]
+        if full:
+            joint_origins[b, 0] = t
+        for s, (m, key, kind, ax, value) in enumerate(steps):
+            i = s // len(chain)
+            if full:
+                axes[i, m, b] = cols[ax]
+                origins[i, m, b] = t
+            if key == "theta":
+                if full:
+                    joint_axes[b, i] = cols[ax]
+                    pivots[b, i] = t
+                _rotate_columns(cols, ax, cos_q[b, i, None], sin_q[b, i, None], work)
+            elif value == 0.0:
+                pass                # exactly the identity: skipping it changes no bit
+            elif kind == "T":
+                np.multiply(cols[ax], value, out=work[0])
+                t += work[0]
             else:
-                cols = _rotate_columns(cols, ax, value)
-        joint_origins.append(t)
-        rotations.append(np.stack(cols, axis=2))
-    shape = (n, len(chain), n_pose, 3)
-    return ChainFrames(rotations[-1], np.ascontiguousarray(t),
-                       np.stack(axes).reshape(shape), np.stack(origins).reshape(shape),
-                       np.stack(joint_origins, axis=1), np.stack(joint_axes, axis=1),
-                       np.stack(pivots, axis=1), np.stack(rotations, axis=1))
+                _rotate_columns(cols, ax, np.cos(value), np.sin(value), work)
+            if full and m == len(chain) - 1:
+                joint_origins[b, i + 1] = t
+                rotations[b, i] = cols.transpose(1, 2, 0)
+        flange_R[b] = cols.transpose(1, 2, 0)
+        flange_t[b] = t
+    return ChainFrames(flange_R, flange_t, axes, origins, joint_origins, joint_axes, pivots, rotations)
+
+
+def _flange(model: RobotModel, q: np.ndarray, approach: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Tracker<-flange rotation (N, 3, 3) and translation (N, 3) for readings ``q`` (N, n) rad
+    approached from ``approach`` (``chain_frames``)."""
+    f = chain_frames(model, q, approach, full=False)
+    return f.flange_R, f.flange_t
 
 
 def flange_poses(model: RobotModel, q: np.ndarray, approach: np.ndarray | None = None) -> np.ndarray:
     """Tracker<-flange transforms (N, 4, 4) for joint readings ``q`` (N, n) in radians."""
-    f = chain_frames(model, q, approach)
-    out = np.zeros((f.flange_t.shape[0], 4, 4))
-    out[:, :3, :3] = f.flange_R
-    out[:, :3, 3] = f.flange_t
+    R, t = _flange(model, q, approach)
+    out = np.zeros((t.shape[0], 4, 4))
+    out[:, :3, :3] = R
+    out[:, :3, 3] = t
     out[:, 3, 3] = 1.0
     return out
 
 
 def smr_positions(model: RobotModel, q: np.ndarray, approach: np.ndarray | None = None) -> np.ndarray:
     """Tracker-frame position of every SMR at every pose, (N, k, 3) mm."""
-    f = chain_frames(model, q, approach)
-    return f.flange_t[:, None, :] + np.einsum("nij,kj->nki", f.flange_R, model.smrs)
+    R, t = _flange(model, q, approach)
+    return t[:, None, :] + np.einsum("nij,kj->nki", R, model.smrs)
 
 
 def point_positions(model: RobotModel, q: np.ndarray, smr: np.ndarray,
                     approach: np.ndarray | None = None) -> np.ndarray:
     """Position (M, 3) of SMR ``smr[m]`` (0-based) at joint readings ``q[m]`` (approached from
     ``approach[m]``, see ``chain_frames``)."""
-    f = chain_frames(model, q, approach)
-    return f.flange_t + np.einsum("mij,mj->mi", f.flange_R, model.smrs[np.asarray(smr)])
+    R, t = _flange(model, q, approach)
+    return t + np.einsum("mij,mj->mi", R, model.smrs[np.asarray(smr)])
 
 
 def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
@@ -157,40 +217,86 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     ``q[pose_of_row[m]]`` when given (the chain is then walked once per pose, not per reading);
     ``approach`` (like ``q``): where each configuration was approached from (backlash).
     Base columns are for the right perturbation B · [Exp(r) | t] that ``RobotModel.retract`` applies.
+
+    The Jacobian is built in a (P, M, 3) buffer and returned as its (M, 3, P) view, so
+    ``J.reshape(3M, P)`` is a column-major view, not a copy. The chain's columns are computed on
+    the (pose, SMR) grid BLOCK poses at a time and written once, straight where they stay; when
+    the readings are that grid in order (the usual campaign) they are computed in place.
     """
     smr = np.asarray(smr)
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    if approach is not None:
+        approach = np.atleast_2d(np.asarray(approach, dtype=float))
     if pose_of_row is None:
         pose_of_row = np.arange(smr.shape[0])
-    f = chain_frames(model, q, approach)
-    n_pose, n_smr = f.flange_t.shape[0], model.n_smrs
-    # everything on the (pose, SMR) grid, parameter-major; the readings are picked at the end
-    p = f.flange_t[:, None, :] + np.einsum("pij,kj->pki", f.flange_R, model.smrs)     # (P, K, 3)
+    pose_of_row = np.asarray(pose_of_row)
+    n_pose, n_smr, n_row = q.shape[0], model.n_smrs, smr.shape[0]
+    cell = pose_of_row * n_smr + smr                   # each reading's place on the (pose, SMR) grid
+    on_grid = n_row == n_pose * n_smr and bool((cell == np.arange(n_row)).all())
     layout = model.layout
-    Jt = np.zeros((layout.size, n_pose, n_smr, 3))
+    p, flange_R = np.empty((n_row, 3)), np.empty((n_pose, 3, 3))
+    errors = layout.joint_errors
+    phi = np.empty((n_pose, model.n_joints, errors.stop - errors.start)) if model.joint_errors else None
     chain = CHAINS[model.convention]
-    rot_cols, rot_motions, trans_cols, trans_motions = [], [], [], []
-    for m, (key, kind, _) in enumerate(chain):
-        cols, motions = layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m
-        if kind == "T":
-            trans_cols.append(cols); trans_motions.append(motions)
+    columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
+               for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
+    # base columns (motion -1): B · [Exp(r) | t] moves p by base_R t and (base_R r) x (p - base_t)
+    base_R, base_t, base_cols = model.base[:3, :3], model.base[:3, 3], layout.base
+    columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
+    Jt = _jacobian_buffer((layout.size, n_row, 3), {c for c, _, _ in columns})    # the rest start at zero
+    block = min(BLOCK, max(n_pose, 1))
+    grid = np.empty((block, n_smr, 3))                 # a column on the block's grid (off-grid readings)
+    # component-major scratch, (3, B, K): the cross products run on contiguous arrays
+    p_c, d_c, w_c = np.empty((3, block, n_smr)), np.empty((3, block, n_smr)), np.empty((2, block, n_smr))
+    if not on_grid:
+        order = np.argsort(pose_of_row, kind="stable")     # the readings, block by block
+        bounds = np.searchsorted(pose_of_row[order], np.arange(0, n_pose + block, block))
+    for b0 in range(0, n_pose, block):
+        # the chain is walked a block at a time too: its frames are used here and dropped, so
+        # they never leave the cache (whole-batch frames are ~1 kB per pose)
+        b = slice(b0, min(b0 + block, n_pose))
+        size = b.stop - b0
+        f = chain_frames(model, q[b], None if approach is None else approach[b])
+        flange_R[b] = f.flange_R
+        if phi is not None:
+            phi[b] = f.error_design
+        p_grid = f.flange_t[:, None, :] + np.einsum("pij,kj->pki", f.flange_R, model.smrs)  # (B, K, 3)
+        axes = f.motion_axes.reshape(-1, size, 3)
+        origins = f.motion_origins.reshape(-1, size, 3)
+        if on_grid:
+            rows: slice | np.ndarray = slice(b0 * n_smr, b.stop * n_smr)
+            p[rows] = p_grid.reshape(-1, 3)
         else:
-            rot_cols.append(cols); rot_motions.append(motions)
-    trans_c, trans_m = np.concatenate(trans_cols), np.concatenate(trans_motions)
-    rot_c, rot_m = np.concatenate(rot_cols), np.concatenate(rot_motions)
-    axes = f.motion_axes.reshape(-1, n_pose, 3)
-    origins = f.motion_origins.reshape(-1, n_pose, 3)
-    Jt[trans_c] = axes[trans_m][:, :, None, :]
-    Jt[rot_c] = _cross(axes[rot_m][:, :, None, :], p[None] - origins[rot_m][:, :, None, :])
-    base_R, base_t = model.base[:3, :3], model.base[:3, 3]
-    Jt[layout.base_translation] = base_R.T[:, None, None, :]                           # d p / d t
-    Jt[layout.base_rotation] = _cross(base_R.T[:, None, None, :], (p - base_t)[None])   # d p / d r
+            rows = order[bounds[b0 // block]:bounds[b0 // block + 1]]
+            local = cell[rows] - b0 * n_smr
+            p[rows] = p_grid.reshape(-1, 3)[local]
+        pc, d, w = p_c[:, :size], d_c[:, :size], w_c[:, :size]
+        pc[...] = p_grid.transpose(2, 0, 1)
+        for c, motion, kind in columns:
+            out = Jt[c, rows].reshape(size, n_smr, 3) if on_grid else grid[:size]
+            if kind == "T":                                                          # d p / d length
+                out[...] = axes[motion, :, None, :] if motion >= 0 else base_R[:, c - base_cols.start]
+            else:                                  # d p / d angle = axis x (p - origin), per component
+                if motion >= 0:
+                    a, o = axes[motion].T[:, :, None], origins[motion].T[:, :, None]
+                else:                              # d p / d base rotation r: axis base_R e_r, at base_t
+                    a, o = base_R[:, c - base_cols.start - 3, None, None], base_t[:, None, None]
+                np.subtract(pc, o, out=d)
+                for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):
+                    np.multiply(a[y], d[z], out=w[0])
+                    np.multiply(a[z], d[y], out=w[1])
+                    np.subtract(w[0], w[1], out=out[..., x])
+            if not on_grid:
+                Jt[c, rows] = out.reshape(-1, 3)[local]
+        del f, axes, origins                # before the next block's walk: one block's frames at a time
+    R_of_row = flange_R[pose_of_row]
     for k, block in enumerate(layout.smr_blocks):
-        Jt[block, :, k, :] = f.flange_R.transpose(2, 0, 1)                             # d p / d s_k
-    if f.error_design is not None:
+        rows = smr == k
+        Jt[block, rows, :] = R_of_row[rows].transpose(2, 0, 1)                        # d p / d s_k
+    if phi is not None:
         # dq_i = Phi_i(q) c: d p / d c = (d p / d q_i) Phi_i, and d p / d q_i is joint i's theta column
-        Jt[layout.joint_errors] = np.einsum("ipkx,pic->cpkx", Jt[layout.joint_columns["theta"]], f.error_design)
-    rows = (pose_of_row, smr)
-    return p[rows], np.moveaxis(Jt, 0, -1)[rows]
+        Jt[errors] = np.einsum("imx,mic->cmx", Jt[layout.joint_columns["theta"]], phi[pose_of_row])
+    return p, Jt.transpose(1, 2, 0)
 
 
 def smr_view_angles(model: RobotModel, q: np.ndarray, normals: np.ndarray) -> np.ndarray:

@@ -24,6 +24,7 @@ from typing import Callable
 
 import numpy as np
 
+from solver.kinematics import reusing_jacobians
 from solver.model import RobotModel
 
 MAX_REJECTIONS = 64
@@ -35,7 +36,9 @@ BY_COST, BY_STEP, BY_GRADIENT = "relative cost change below ftol", "step below x
 BY_DAMPING = "no step lowers the cost any further"
 BY_CAP, BY_REJECTIONS = "iteration cap reached", "no step accepted within the damping bound"
 
-# residuals (m,) and their Jacobian (m, P) over the model's full parameter vector
+# residuals (m,) and their Jacobian (m, P) over the model's full parameter vector, both fresh
+# arrays the caller may overwrite (the robust fit weights the Jacobian in place: at 10^5 poses a
+# copy per evaluation is 300 MB)
 ResidualFn = Callable[[RobotModel], tuple[np.ndarray, np.ndarray]]
 
 
@@ -54,6 +57,12 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
                         max_iterations: int = 100, ftol: float = FTOL, xtol: float = XTOL,
                         gtol: float = GTOL) -> LMResult:
     """Minimise |r(model)|^2 over the parameters at indices ``free``."""
+    with reusing_jacobians():        # a dropped trial's or iterate's Jacobian memory serves the next
+        return _levenberg_marquardt(model, residuals, free, max_iterations, ftol, xtol, gtol)
+
+
+def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarray,
+                         max_iterations: int, ftol: float, xtol: float, gtol: float) -> LMResult:
     scale = model.parameter_scale()[free]
     n_params = model.layout.size
     r, J = residuals(model)
@@ -63,9 +72,11 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
     mu, nu = None, 2.0
     it = 0
     for it in range(1, max_iterations + 1):
-        Js = J[:, free] * scale
-        A = Js.T @ Js
-        g = Js.T @ r
+        # the scaled normal equations, formed on the whole Jacobian and then restricted: at 10^5
+        # readings gathering the free columns cost more than the products (the scaled system's
+        # condition is the identified set's, ~10^2-10^4, so squaring it loses nothing that counts)
+        A = (J.T @ J)[np.ix_(free, free)] * np.outer(scale, scale)
+        g = (J.T @ r)[free] * scale
         norms = np.sqrt(np.diag(A)) * np.sqrt(cost)
         if cost == 0.0 or (np.abs(g) <= gtol * np.maximum(norms, 1e-300)).all():
             return LMResult(model, r, J, cost, it - 1, True, BY_GRADIENT)
