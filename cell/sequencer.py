@@ -2,7 +2,13 @@
 
 Per configuration of the plan (in plan order, skipping what the record says is done):
   move -> settle (dwell) -> read joints -> for each SMR: predict where it is, ask the tracker
-  (retrying and widening the search), publish the reading, wait for the recorder's durable ack.
+  (retrying and widening the search), hand the reading to the recorder -> wait for every
+  reading's durable ack -> next configuration.
+
+Acks are pipelined (``pipelined_acks``, the default): the tracker measures the next SMR while
+the previous reading is being fsynced, and the robot moves on only once every reading of the
+configuration is acknowledged. A reading is counted (progress, stats) only once acknowledged,
+so what resume guarantees is unchanged; ``pipelined_acks=False`` waits for each ack in turn.
 
 The durable record is the readings and the SMRs given up on (``smr_skipped``): a configuration
 is done when each of its SMRs is one or the other, so resume needs nothing else. Other events
@@ -22,7 +28,7 @@ import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Callable, Iterator
+from typing import Callable, Iterator, NoReturn
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -30,7 +36,7 @@ from scipy.spatial.transform import Rotation
 from cell.record import messages as msg
 from cell.campaign import CampaignRecord, CampaignStore, measurements_of
 from cell.record.foxglove import frame_transform, frame_transforms, scene_update, smr_sphere
-from cell.record.recorder import Recorder
+from cell.record.recorder import PendingAck, Recorder
 from cell.record.segments import LogWriteError
 from cell.plan import Plan
 from drivers.base import (LimitError, RobotDriver, RobotFault, TrackerDriver, TrackerFailure,
@@ -45,6 +51,9 @@ log = logging.getLogger(__name__)
 
 REFIT_EVERY = 10          # poses between quick sum calibrations; before that, rigid registrations
 REGISTER_READINGS = 3     # readings that fix the base frame (three points not on a line)
+# the progress state a closing event leaves behind
+CLOSING_STATES = {msg.EventKind.FINISHED: "finished", msg.EventKind.STOPPED: "stopped",
+                  msg.EventKind.ABORTED: "aborted", msg.EventKind.PAUSED: "paused"}
 ACK_TIMEOUT_S = 2.0       # then the sequencer repeats the announcement and the message
 CLOSING_ACK_TIMEOUT_S = 30.0   # a closing event (finished, stopped) is durable before the run ends
 
@@ -121,13 +130,26 @@ class AckWaiter:
             return True
 
 
+@dataclass
+class _Unacked:
+    """A durable message handed over inside a configuration, its ack still to come."""
+
+    topic: str
+    message: dict
+    key: str
+    pending: PendingAck | None          # the in-process recorder's; None: a separate recorder's
+
+
 class Sequencer:
     def __init__(self, plan: Plan, store: CampaignStore, robot: RobotDriver, tracker: TrackerDriver,
                  bus, clock: Clock, dwell_s: float | None = None,
                  on_progress: Callable[[msg.ProgressMessage], None] | None = None,
-                 move_timeout_s: float = 120.0, recorder: Recorder | None = None) -> None:
+                 move_timeout_s: float = 120.0, recorder: Recorder | None = None,
+                 pipelined_acks: bool = True) -> None:
         """``recorder``: the in-process recorder, handed every measurement and event directly
-        (its return is the durable ack); without it a separate recorder acks over the bus."""
+        (its return is the durable ack); without it a separate recorder acks over the bus.
+        ``pipelined_acks``: collect a configuration's acks before the next move (False: wait
+        for each before the next measurement; the benchmark compares the two)."""
         self.plan, self.store, self.robot, self.tracker, self.bus = plan, store, robot, tracker, bus
         self.clock = clock
         self.dwell_s = plan.spec.dwell_s if dwell_s is None else dwell_s
@@ -140,6 +162,9 @@ class Sequencer:
         self.recorder = recorder
         self._acks = AckWaiter(bus) if recorder is None else None
         self._recorder_silent = False      # a separate recorder stopped acknowledging (see _publish_durable)
+        self.pipelined_acks = pipelined_acks
+        self.on_event: Callable[[msg.EventMessage], None] | None = None   # a front end's view (daemon status)
+        self._unacked: list[_Unacked] | None = None   # inside a configuration, pipelined: acks to collect
         self._model_key: tuple | None = None
         self._model: RobotModel = plan.robot.with_base(plan.base_guess)
         self._fingerprint = plan.fingerprint()
@@ -209,7 +234,16 @@ class Sequencer:
 
     def _configuration(self, pose: int, target: np.ndarray, record: CampaignRecord, may_defer: bool) -> bool:
         """Measure one configuration; False if it was deferred (nothing found on the layout
-        guess alone: the SMRs are there, the guess is just too far off)."""
+        guess alone: the SMRs are there, the guess is just too far off). Returns only once
+        every durable message of it is acknowledged: the next move waits for them."""
+        self._unacked = [] if self.pipelined_acks else None
+        try:
+            return self._measure_configuration(pose, target, record, may_defer)
+        finally:
+            self._unacked = None       # acks not collected (a pause, a stop): not counted
+
+    def _measure_configuration(self, pose: int, target: np.ndarray, record: CampaignRecord,
+                               may_defer: bool) -> bool:
         joints = self._move(pose, target)
         with self._device_time():
             self.clock.wait(self.dwell_s, self._stop)
@@ -221,6 +255,7 @@ class Sequencer:
         predicted = aimed.copy()
         self._publish_scene_frames(model, flange)
         measured = 0
+        new_readings = 0                             # counted once acknowledged
         # Until a registration exists the layout guess can be tens of mm off: search wide.
         on_guess = self._model_key[0] == "guess"
         first_radius = self.plan.spec.search.max_radius_mm if on_guess else None
@@ -238,6 +273,7 @@ class Sequencer:
                 predicted[smr - 1] = aimed[smr - 1] + shift
             reading, reason = self._measure(pose, smr, predicted[smr - 1], first_radius)
             if reading is None and may_defer and on_guess and measured == 0 and reason == "not_found":
+                self._collect_acks()
                 self.event(msg.EventKind.POSE_DEFERRED, f"configuration {pose}: not found on the layout guess; "
                            "back once a registration exists", pose=pose, reason=reason)
                 return False
@@ -254,12 +290,14 @@ class Sequencer:
                 search_radius_mm=float(self._last_radius), duration_s=float(reading.duration_s),
                 timestamp_ns=time.time_ns())
             self._publish_durable(msg.MEASUREMENT, msg.to_dict(message), message.key)
-            record.readings[(pose, smr)] = message
-            self.stats.measured += 1
+            record.readings[(pose, smr)] = message     # aims the next SMR, acknowledged or not yet
+            new_readings += 1
             measured += 1
             spheres.append((smr, reading.xyz_mm, predicted[smr - 1]))
-        if spheres:
+        if spheres:                                  # while the last reading is fsynced
             self._publish_smr_scene(pose, spheres)
+        self._collect_acks()                         # before the robot moves on, and before counting
+        self.stats.measured += new_readings
         if measured == 0:
             self.event(msg.EventKind.POSE_SKIPPED, f"configuration {pose}: no SMR could be measured",
                        pose=pose, reason="no_smr")
@@ -359,7 +397,17 @@ class Sequencer:
         before it returns, and it is published for viewers after. Separate recorder: publish and
         wait for its ack; while it is missing (recorder away, sample dropped) repeat the
         announcement and the message. Never gives up on its own; a stop request (SIGTERM) ends
-        the wait within ``ACK_TIMEOUT_S``, the message left out of the record."""
+        the wait within ``ACK_TIMEOUT_S``, the message left out of the record.
+
+        Pipelined, inside a configuration: hand it over and go on; ``_collect_acks`` waits."""
+        if self._unacked is not None:
+            pending = None
+            if self.recorder is not None:
+                pending = self._hand_over_pending(topic, message)
+            else:
+                self.bus.publish(topic, message)
+            self._unacked.append(_Unacked(topic, message, key, pending))
+            return
         if self.recorder is not None:
             self._hand_over(topic, message, durable=True)
             self.bus.publish(topic, message, lossy=True)     # durable already: viewers' copy
@@ -376,6 +424,29 @@ class Sequencer:
                 self._recorder_silent = True          # so the closing event does not wait long either
                 raise CampaignStopped()
 
+    def _collect_acks(self) -> None:
+        """Wait for the ack of every durable message handed over in this configuration (as
+        ``_publish_durable`` waits for one: repeating to a silent separate recorder, pausing on
+        a write failure, giving up only on a stop request)."""
+        unacked, self._unacked = self._unacked, ([] if self._unacked is not None else None)
+        for item in unacked or ():
+            if item.pending is not None:
+                try:
+                    item.pending.wait()
+                except LogWriteError as err:
+                    self._write_failed(err)
+                self.bus.publish(item.topic, item.message, lossy=True)   # durable now: viewers' copy
+                continue
+            assert self._acks is not None
+            while not self._acks.wait(item.key, ACK_TIMEOUT_S):
+                log.warning("no durable ack for %s yet; repeating", item.key)
+                self.event(msg.EventKind.ANNOUNCE, "waiting for the recorder",
+                           directory=str(self.store.directory.resolve()), plan_fingerprint=self._fingerprint)
+                if self._stop.is_set():
+                    self._recorder_silent = True
+                    raise CampaignStopped()
+                self.bus.publish(item.topic, item.message)
+
     def event(self, kind: msg.EventKind, detail: str, **fields) -> bool:
         """Publish a campaign event and log it (a warning for ``WARNING_EVENTS``, else info);
         also for events from outside the loop (paused, solved, finished, ...).
@@ -390,6 +461,10 @@ class Sequencer:
         """
         event = msg.EventMessage(campaign=self.store.id, kind=kind, detail=detail, timestamp_ns=time.time_ns(),
                                  **fields)
+        if self.on_event is not None:
+            self.on_event(event)
+        if event.kind in CLOSING_STATES:             # progress says how it ended, with no ETA
+            self._progress(CLOSING_STATES[event.kind], final=True)
         level = logging.WARNING if event.kind in msg.WARNING_EVENTS else logging.INFO
         closing = event.kind in msg.CLOSING_EVENTS
         if closing:
@@ -423,16 +498,29 @@ class Sequencer:
             if not (durable if required is None else required):
                 log.warning("not recorded (%s): %s %s", err, topic, message.get("kind", ""))
                 return False
-            detail = f"cannot write {self.store.directory}: {err}"
-            self.event(msg.EventKind.RECORDER_ERROR, detail,
-                       reason="disk_full" if err.errno in (28, 27) else "write_failed")
-            raise CampaignPaused("recorder_error", detail) from err
+            self._write_failed(err)
 
-    def _progress(self, state: str) -> None:
+    def _hand_over_pending(self, topic: str, message: dict) -> PendingAck:
+        """Give a durable ``message`` to the in-process recorder without waiting for its fsync."""
+        assert self.recorder is not None
+        try:
+            return self.recorder.record_pending(topic, message)
+        except LogWriteError as err:
+            self._write_failed(err)
+
+    def _write_failed(self, err: LogWriteError) -> NoReturn:
+        """The in-process recorder cannot write the record: say so, and pause."""
+        detail = f"cannot write {self.store.directory}: {err}"
+        self.event(msg.EventKind.RECORDER_ERROR, detail,
+                   reason="disk_full" if err.errno in (28, 27) else "write_failed")
+        raise CampaignPaused("recorder_error", detail) from err
+
+    def _progress(self, state: str, final: bool = False) -> None:
+        """Publish progress; ``final`` (the campaign ended, or stopped): no ETA."""
         total = len(self.plan.ids)
         elapsed = time.monotonic() - self.stats.started_wall
         run_done = len(self.stats.overhead_s)
-        eta = elapsed / run_done * (total - self.stats.done) if run_done else None
+        eta = elapsed / run_done * (total - self.stats.done) if run_done and not final else None
         progress = msg.ProgressMessage(self.store.id, state, self.stats.done, total, self.stats.measured,
                                        self.stats.skipped, self.stats.retries, elapsed, eta, time.time_ns())
         self.bus.publish(msg.PROGRESS, msg.to_dict(progress))

@@ -7,7 +7,10 @@ waiting for the disk. Two ways to run, one class:
 * **in the cell's process** (the default, ``Recorder.for_campaign``): the runner gives it the
   campaign, so the segment is fixed when the recorder is created. The sequencer hands it every
   measurement and event by a method call (``record``), which returns once the message is written
-  (and fsynced, when durable): the acknowledgement is the return. Measurements and events that
+  (and fsynced, when durable): the acknowledgement is the return. ``record_pending`` is the
+  pipelined form: it returns once the message is committed to the file, with a ``PendingAck``
+  whose ``wait`` returns after the fsync that covers it (one fsync serves every reading committed
+  before it started, and runs while the tracker measures the next SMR). Measurements and events that
   arrive *from the bus* are ignored — any local process can put on those keys, only the
   sequencer's own count;
 * **as its own process** (``cell record``, ``Recorder(bus, root=...)``): it takes everything from
@@ -15,7 +18,8 @@ waiting for the disk. Two ways to run, one class:
   (``cell.record.bus.acl_config``). A ``started`` / ``resumed`` / ``announce`` event names the
   campaign, and the recorder writes only under ``root/<that name>`` when that directory holds a
   campaign with the announced plan; it acknowledges each durable message on ``recorder/ack``
-  after the fsync, and the sequencer repeats what is not acknowledged.
+  after the fsync, and the sequencer repeats what is not acknowledged. It writes what has queued
+  up, then fsyncs once and acknowledges all of it (an ack still follows the fsync covering it).
 
 Every message is parsed with its schema (strict) and checked against the campaign and its plan
 (``messages.CampaignScope``) before it is written; a refusal is logged, at most once per kind per
@@ -34,6 +38,7 @@ import queue
 import threading
 import time
 from collections import deque
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +57,22 @@ QUEUE_SIZE = 4096            # samples waiting for the writer thread, all kinds
 TELEMETRY_BACKLOG = 2048     # telemetry is dropped once this many wait: durable ones keep room
 REFUSAL_LOG_S = 10.0         # one log line per refusal kind (and per drop) in this many seconds
 OWN_ECHOES = 64              # the sequencer's last messages, recognised when they come back on the bus
+ACK_BATCH = 64               # a separate recorder fsyncs and acks at least this often in a burst,
+ACK_DELAY_S = 0.005          # and when its oldest unacknowledged write waited this long (telemetry flowing)
 _STOP = object()
+
+
+@dataclass(frozen=True)
+class PendingAck:
+    """A durable message committed to ``writer``'s segment but perhaps not yet fsynced."""
+
+    writer: SegmentWriter
+    ticket: int                   # the segment's committed bytes just after the message
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        """Whether the message is durable within ``timeout_s`` (None: however long the disk
+        takes); raises ``LogWriteError`` when the disk refused it."""
+        return self.writer.wait_durable(self.ticket, timeout_s)
 
 
 class Recorder:
@@ -61,6 +81,8 @@ class Recorder:
     ``root``: a separate recorder, writing under ``root/<campaign name>`` as announced.
     Use ``for_campaign`` for the in-process recorder of one campaign.
     """
+
+    writer_class = SegmentWriter            # a test's slow disk is a subclass of it
 
     def __init__(self, bus: Any, root: Path | None = None, segment_options: dict | None = None,
                  *, _campaign: Any = None) -> None:
@@ -83,6 +105,8 @@ class Recorder:
         self.dropped = 0                          # telemetry dropped because the queue was full
         self.refused = 0                          # messages refused by validation
         self._own: deque[bytes] = deque(maxlen=OWN_ECHOES)   # what record() took, as on the wire
+        self._unsynced: list[tuple[str, str, str]] = []    # a separate recorder's acks awaiting the fsync
+        self._synced: list[tuple[str, str, str]] = []      # ... fsynced (by a close), to publish
         if _campaign is not None:
             self._open(*_campaign)
         self._thread = threading.Thread(target=self._drain, name="recorder", daemon=True)
@@ -121,6 +145,18 @@ class Recorder:
         return the segment's name: the acknowledgement. Raises ``LogWriteError`` when the disk
         refuses (the campaign must pause) and ``messages.Refused`` for a message outside the
         campaign (a bug of the caller)."""
+        return self._take(topic, message, durable, sync=True).path.name
+
+    def record_pending(self, topic: str, message: dict) -> PendingAck:
+        """Write the sequencer's own durable ``message`` and have it fsynced in the background:
+        its acknowledgement is ``wait()`` of the returned ``PendingAck``. Raises as ``record``."""
+        writer = self._take(topic, message, True, sync=False)
+        ticket = writer.committed_bytes
+        writer.request_sync()
+        return PendingAck(writer, ticket)
+
+    def _take(self, topic: str, message: dict, durable: bool, sync: bool) -> SegmentWriter:
+        """Validate and write one of the sequencer's messages; the writer it went to."""
         parsed = msg.parse_strict(topic, message)
         assert self._scope is not None, "record() is the in-process recorder's"
         self._scope.check(parsed)
@@ -132,10 +168,10 @@ class Recorder:
             if writer is None:
                 raise LogWriteError(errno.EBADF, "the recorder is closed", Path(str(self._directory)),
                                     durable_bytes=0)
-            self._write(self._prefix + topic, topic, message, durable=durable)
+            self._write(self._prefix + topic, topic, message, durable=durable, sync=sync)
             if self._error is not None:
                 raise self._error
-            return writer.path.name
+            return writer
 
     # ------------------------------------------------------------------------ the bus's path
     def _on_sample(self, key: str, message: dict) -> None:
@@ -169,23 +205,66 @@ class Recorder:
                                "(%d dropped so far)", topic, self.dropped)
 
     def _drain(self) -> None:
+        """The writer thread: handle what arrives; once nothing more waits (or ``ACK_BATCH``
+        acks are due, or the oldest has waited ``ACK_DELAY_S``), one fsync and the acks it covers."""
+        since: float | None = None          # when the oldest unacknowledged write was made
         while True:
             item = self._queue.get()
             if item is _STOP:
+                self._acknowledge()
                 return
             try:
                 self._handle(*item)
             except Exception:
                 log.exception("recorder failed on a message on %s", item[1])
+            if not (self._unsynced or self._synced):
+                continue
+            since = since or time.monotonic()
+            if (self._queue.empty() or len(self._unsynced) >= ACK_BATCH
+                    or time.monotonic() - since >= ACK_DELAY_S):
+                self._acknowledge()
+                since = None
+
+    def _acknowledge(self) -> None:
+        """fsync what was written for the pending acks, then publish them (without the lock)."""
+        with self._write_lock:
+            failure = self._sync_unsynced()
+            acks, self._synced = self._synced, []
+        for ack in acks:
+            self._bus.publish(msg.ACK, msg.to_dict(msg.AckMessage(*ack)))
+        if failure is not None:
+            self._bus.publish(msg.EVENT, failure)
+
+    def _sync_unsynced(self) -> dict | None:
+        """(Write lock held.) fsync the segment for the acks waiting on it; they move to the
+        ones to publish. A failed fsync drops them (never acknowledged) and returns the
+        ``recorder_error`` event to publish, on which the sequencer pauses."""
+        if not self._unsynced:
+            return None
+        acks, self._unsynced = self._unsynced, []
+        if self._writer is None or self._error is not None:
+            return None
+        try:
+            self._writer.sync()
+        except LogWriteError as err:
+            self._error = err
+            log.error("recording failed: %s", err)
+            return self._failure(acks[0][0])
+        self._synced.extend(acks)
+        return None
 
     def _handle(self, key: str, topic: str, message: dict) -> None:
         """On the writer thread: validate, open/close as announced, write, acknowledge."""
         kind = message.get("kind") if topic == msg.EVENT else None
-        ack: tuple[str, str, str] | None = None
         failure: dict | None = None
         with self._write_lock:
             if kind in msg.OPENING_EVENTS and not self._in_process:
+                failure = self._sync_unsynced()         # the acks due go with their segment
                 self._open_announced(message)
+        if failure is not None:
+            self._bus.publish(msg.EVENT, failure)
+            failure = None
+        with self._write_lock:
             if self._writer is None or self._scope is None:
                 return                                # nothing announced yet: not a campaign's data
             try:
@@ -202,18 +281,18 @@ class Recorder:
                 return                                # closed meanwhile (a closing event)
             if topic in DURABLE_TOPICS:
                 ack_key = parsed.key
+                # committed now, fsynced (and acknowledged) with what else has queued up
                 if ack_key in self._durable_keys or self._write(key, topic, message, durable=True):
                     self._durable_keys.add(ack_key)   # a repeat after a lost ack: just ack again
-                    ack = (parsed.campaign, ack_key, self._writer.path.name)
+                    self._unsynced.append((parsed.campaign, ack_key, self._writer.path.name))
                 elif self._error is not None:
                     failure = self._failure(parsed.campaign)
             elif not self._write(key, topic, message, durable=False) and self._error is not None:
                 failure = self._failure(self._scope.campaign)
             if kind in msg.CLOSING_EVENTS:
+                failure = self._sync_unsynced() or failure
                 self._close_segment()
         # published without the lock: a publish may wait on the network, nothing may wait on us
-        if ack is not None:
-            self._bus.publish(msg.ACK, msg.to_dict(msg.AckMessage(*ack)))
         if failure is not None:
             self._bus.publish(msg.EVENT, failure)
 
@@ -255,7 +334,7 @@ class Recorder:
                                                 plan.robot.n_smrs), plan.fingerprint())
 
     def _open(self, directory: Path, scope: msg.CampaignScope, fingerprint: str) -> None:
-        self._writer = SegmentWriter.create_next(
+        self._writer = self.writer_class.create_next(
             directory / "log", metadata={"campaign": {"campaign": scope.campaign, "plan_fingerprint": fingerprint}},
             **self._options)
         # the durable record's channels are sealed from their first message on, whatever it is
@@ -268,8 +347,13 @@ class Recorder:
         self._error = None
         log.info("recording %s", self._writer.path)
 
-    def _write(self, key: str, topic: str, message: dict, durable: bool) -> bool:
+    def _write(self, key: str, topic: str, message: dict, durable: bool, sync: bool | None = None) -> bool:
+        """Write one message; False if the writer failed. A durable one is fsynced now when
+        ``sync`` (default: in-process), else only committed: a separate recorder fsyncs in
+        ``_acknowledge``, once for what has queued up."""
         assert self._writer is not None
+        if sync is None:
+            sync = self._in_process
         if self._error is not None:
             return False
         if topic in FOXGLOVE_TOPICS:
@@ -279,7 +363,7 @@ class Recorder:
             schema_name, schema = msg.schema_name(cls), msg.schema_of(cls)
         try:
             self._writer.write(key, message, time.time_ns(), durable=durable,
-                               schema_name=schema_name, schema=schema)
+                               schema_name=schema_name, schema=schema, sync=sync)
             return True
         except LogWriteError as err:
             # A full disk must pause the campaign, not corrupt it: stop acknowledging and say why.

@@ -9,7 +9,10 @@ rebuilds progress from segments alone. So the writer is built for a SIGKILL at a
 * bytes reach the file only through our own ``os.write`` calls, in whole records, and a failed
   write is cut back to the last whole record, so no half-record is followed by good data;
 * ``durable=True`` writes are flushed and ``os.fsync``ed before ``write`` returns: that is the
-  moment the recorder may acknowledge a measurement;
+  moment the recorder may acknowledge a measurement; with ``sync=False`` the write is committed
+  (``os.write``) and its fsync left to a background thread (``request_sync``), which one fsync
+  can serve for several writes: the recorder acknowledges each once ``wait_durable`` says the
+  fsync covering it is done (group commit);
 * ``close()`` appends the summary/index/footer, so a cleanly stopped segment opens with
   ``mcap.reader.make_reader``; a cut one is rewritten by ``recover_segment``.
 
@@ -352,6 +355,13 @@ class SegmentWriter:
     record's hash ``prev`` and ``hash`` = SHA-256(prev, seq, topic, times, payload), a hash chain
     that ``read_segment`` verifies record by record. Payloads and schemas stay as given.
 
+    Group commit: ``write(..., durable=True, sync=False)`` commits the message without the
+    fsync and returns; ``committed_bytes`` right after is its ticket. ``request_sync`` wakes
+    the syncer thread, which fsyncs outside the lock (writes go on meanwhile) everything
+    committed when it starts; ``wait_durable(ticket)`` returns once an fsync that began after
+    the ticket's bytes were committed has finished. So an acknowledgement still follows the
+    fsync that covers it, but one fsync serves every write committed before it started.
+
     Free space: a write is refused with a *recoverable* LogWriteError (nothing touched) when the
     file system's free space would fall below ``reserve_bytes`` (default: ``default_reserve``
     of the file system), which keeps room for the summary so the segment can still be closed
@@ -377,6 +387,10 @@ class SegmentWriter:
         self._reserve_bytes = 0 if reserve_bytes is None else reserve_bytes
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
+        self._synced = threading.Condition(self._lock)   # the syncer thread and its waiters
+        self._sync_wanted = 0                            # committed bytes someone waits to see fsynced
+        self._syncer: threading.Thread | None = None
+        self._finished = False                           # close() is done: the fd is gone
         self._sink = _RecordSink()
         self._writer = Writer(self._sink, use_chunking=False, index_types=IndexType.ALL,
                               compression=CompressionType.NONE, enable_data_crcs=True)
@@ -445,6 +459,13 @@ class SegmentWriter:
             return self._durable_bytes
 
     @property
+    def committed_bytes(self) -> int:
+        """Bytes handed to the OS so far: right after a ``sync=False`` write, its ticket for
+        ``wait_durable``."""
+        with self._lock:
+            return self._sink.offset
+
+    @property
     def messages_written(self) -> int:
         """Messages accepted by ``write`` (durable or buffered)."""
         with self._lock:
@@ -474,13 +495,15 @@ class SegmentWriter:
     def write(self, topic: str, message: Mapping[str, Any], log_time_ns: int,
               publish_time_ns: int | None = None, durable: bool = False, *,
               schema_name: str | None = None, schema: Mapping[str, Any] | None = None,
-              sequence: int = 0) -> int:
+              sequence: int = 0, sync: bool = True) -> int:
         """Append one message; returns its index in the segment (0-based).
 
         The topic's channel is registered on first use with ``schema_name`` and a JSON-Schema
         ``schema`` (looked up in cell.record.foxglove.FOXGLOVE_SCHEMAS when omitted). With ``durable=True`` the
-        message and everything before it are fsynced when this returns. A channel registered by
-        a durable write is sealed: this and every later message on it carry a seal.
+        message and everything before it are fsynced when this returns; with ``sync=False`` as
+        well they are only committed (see group commit: ``committed_bytes``, ``request_sync``,
+        ``wait_durable``). A channel registered by a durable write is sealed: this and every
+        later message on it carry a seal.
         """
         if not isinstance(message, Mapping):
             raise TypeError("an MCAP JSON message must be a mapping")
@@ -518,7 +541,7 @@ class SegmentWriter:
             self._messages_written += 1
             self._counts[topic] = self._counts.get(topic, 0) + 1
             if durable:
-                self._commit(fsync=True)
+                self._commit(fsync=sync)
             elif self._flush_due():
                 self._commit(fsync=False)
             elif self._pending_since is None:
@@ -553,6 +576,31 @@ class SegmentWriter:
             self._check_usable()
             self._commit(fsync=True)
 
+    def request_sync(self) -> None:
+        """Have the syncer thread fsync everything committed so far, soon; returns at once."""
+        with self._lock:
+            self._check_usable()
+            self._want_sync()
+
+    def wait_durable(self, ticket: int, timeout_s: float | None = None) -> bool:
+        """Wait until the first ``ticket`` bytes are fsynced (asking for it if nobody has);
+        False on timeout. Raises the writer's LogWriteError if it failed before they were."""
+        deadline = None if timeout_s is None else time.monotonic() + timeout_s
+        with self._lock:
+            if (self._durable_bytes < ticket and self._sync_wanted < ticket and not self._closed
+                    and self._failure is None):
+                self._want_sync()
+            while self._durable_bytes < ticket:
+                if self._failure is not None:
+                    raise self._failure
+                if self._finished:            # closed without a failure: close() fsynced it all
+                    break
+                left = None if deadline is None else deadline - time.monotonic()
+                if left is not None and left <= 0:
+                    return False
+                self._synced.wait(left)
+            return True
+
     def close(self) -> None:
         """Clean stop: write summary, indexes and footer, fsync, close. After a write failure
         the file is left cut at its last whole record (for ``recover_segment``) and closed."""
@@ -561,8 +609,11 @@ class SegmentWriter:
                 return
             self._closed = True
             self._wake.notify_all()
+            self._synced.notify_all()
         if self._flusher is not None:
             self._flusher.join()
+        if self._syncer is not None:      # its fsync may be in flight: the fd must outlive it
+            self._syncer.join()
         with self._lock:
             try:
                 if self._failure is None:
@@ -575,6 +626,8 @@ class SegmentWriter:
                         pass
             finally:
                 os.close(self._fd)
+                self._finished = True
+                self._synced.notify_all()
 
     def __enter__(self) -> "SegmentWriter":
         return self
@@ -661,11 +714,54 @@ class SegmentWriter:
             self._pending_since = None
         if fsync:
             try:
-                os.fsync(self._fd)
+                self._fsync(self._fd)
             except OSError as e:
                 self._fail(LogWriteError(e.errno or errno.EIO, f"fsync failed: {e.strerror}",
                                          self.path, durable_bytes=self._durable_bytes), e)
-            self._durable_bytes = sink.offset
+            self._durable_bytes = max(self._durable_bytes, sink.offset)
+            self._synced.notify_all()
+
+    def _want_sync(self) -> None:
+        """(Lock held.) Ask the syncer thread, started on first use, for everything committed."""
+        self._sync_wanted = max(self._sync_wanted, self._sink.offset)
+        if self._syncer is None:
+            self._syncer = threading.Thread(target=self._sync_loop, daemon=True,
+                                            name=f"mcap-sync-{self.path.name}")
+            self._syncer.start()
+        self._synced.notify_all()
+
+    def _fsync(self, fd: int) -> None:
+        """The one place bytes are made durable (a test's slow disk overrides it)."""
+        os.fsync(fd)
+
+    def _sync_loop(self) -> None:
+        """The syncer thread: fsync what is committed whenever someone waits for it, without
+        the lock (writes go on), then wake the waiters. A failed fsync kills the writer."""
+        with self._lock:
+            while True:
+                while (self._sync_wanted <= self._durable_bytes and not self._closed
+                       and self._failure is None):
+                    self._synced.wait()
+                if self._closed or self._failure is not None:
+                    return
+                target = self._sink.offset        # everything committed before this fsync starts
+                self._lock.release()
+                try:
+                    self._fsync(self._fd)
+                    error = None
+                except OSError as e:
+                    error = e
+                finally:
+                    self._lock.acquire()
+                if error is not None:
+                    self._failure = LogWriteError(error.errno or errno.EIO, f"fsync failed: {error.strerror}",
+                                                  self.path, durable_bytes=self._durable_bytes)
+                    self._failure.__cause__ = error
+                    self._wake.notify_all()
+                    self._synced.notify_all()
+                    return
+                self._durable_bytes = max(self._durable_bytes, target)
+                self._synced.notify_all()
 
     def _fail_write(self, err: OSError, written: int) -> None:
         sink = self._sink
@@ -694,6 +790,7 @@ class SegmentWriter:
     def _fail(self, error: LogWriteError, cause: OSError) -> None:
         self._failure = error
         self._wake.notify_all()
+        self._synced.notify_all()         # waiters for a durability that will not come
         raise error from cause
 
     def _flush_loop(self) -> None:
