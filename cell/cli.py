@@ -112,8 +112,9 @@ def _parser() -> argparse.ArgumentParser:
     dm = sub.add_parser("daemon", help="run the cell as a service commanded over Zenoh (cell ctl)")
     dm.add_argument("--config", type=Path)
 
-    ctl = sub.add_parser("ctl", help="command a running daemon")
-    ctl.add_argument("action", choices=CTL_ACTIONS)
+    ctl = sub.add_parser("ctl", help="command a running daemon; `ctl status` shows its campaign, "
+                         "`ctl watch` follows it to its end (and exits as `cell run` would)")
+    ctl.add_argument("action", choices=(*CTL_ACTIONS, "watch"))
     ctl.add_argument("plan", nargs="?", help="for start: the plan's name in the daemon's plan directory")
     ctl.add_argument("--cell", help="cell id (default: the config's)")
     ctl.add_argument("--config", type=Path, help="cell config with the bus endpoint and credentials")
@@ -125,6 +126,8 @@ def _parser() -> argparse.ArgumentParser:
     _solve_options(ctl)
     ctl.add_argument("--no-solve", action="store_true")
     ctl.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for the daemon")
+    ctl.add_argument("--json", action="store_true", help="status: the daemon's reply as JSON (the machine form)")
+    ctl.add_argument("--interval", type=float, default=0.5, help="watch: seconds between polls of the daemon")
 
     sim = sub.add_parser("simulate", help="write a simulated data set with its true robot")
     sim.add_argument("robot", type=Path, help="nominal robot model YAML")
@@ -525,11 +528,16 @@ def cmd_ctl(args: argparse.Namespace, console: Console) -> int:
             payload[key] = value
     if args.no_solve:
         payload["no_solve"] = True
+    if args.action == "watch" and not 0.05 <= args.interval <= 60:
+        raise InputError(None, f"must be between 0.05 and 60 seconds, got {args.interval}", field="--interval")
     cell, bus_config = args.cell or config.cell, ctl_bus_config(config.bus)
     where = ", ".join(bus_config.connect)
     start = "cell daemon" + (f" --config {args.config}" if args.config else "")
     try:
         with Bus(cell, bus_config) as bus:
+            if args.action == "watch":
+                from cell.console import watch
+                return watch(bus, console, interval_s=args.interval, timeout_s=args.timeout)
             reply = bus.request(f"cmd/{args.action}", payload or None, timeout_s=args.timeout)
     except BusUnreachable:
         refused = f" (or it refused user {bus_config.user!r})" if bus_config.user else ""
@@ -544,6 +552,10 @@ def cmd_ctl(args: argparse.Namespace, console: Console) -> int:
     except BusError as err:          # an error reply: the daemon refused the request, and says why
         console.print(f"[red]refused:[/red] {escape(str(err))}", highlight=False, soft_wrap=True)
         return 2
+    if args.action == "status" and not args.json:
+        from cell.console import status_block
+        Console(emoji=False, highlight=False, soft_wrap=True).print(status_block(reply), markup=False)
+        return 0
     print(json.dumps(reply, indent=2))
     return 0
 

@@ -27,6 +27,7 @@ import re
 import signal
 import threading
 from contextlib import ExitStack
+from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -42,6 +43,9 @@ from cell.systemd import Watchdog, notify
 from solver.errors import InputError
 
 log = logging.getLogger(__name__)
+EVENTS_KEPT = 50              # the job's last warning events, for `cell ctl watch` (status "events")
+# how `cell run` exits on each outcome, reported as the ended campaign's exit_code
+EXIT_CODES = {"finished": 0, "stopped": 4, "paused": 1}
 
 COMMANDS = msg.COMMANDS
 # what a command's refusal looks like: the operator's mistake or the campaign's state, not a fault
@@ -61,6 +65,25 @@ class _Job:
     result: RunResult | None = None
     error: str | None = None
     progress: dict | None = field(default=None)
+    last_event: dict | None = None
+    events: deque = field(default_factory=lambda: deque(maxlen=EVENTS_KEPT))   # warnings, numbered
+    n_events: int = 0
+    events_lock: threading.Lock = field(default_factory=threading.Lock)   # the campaign thread adds
+
+    def on_event(self, event: msg.EventMessage) -> None:
+        """Keep the campaign's last event, and its warnings numbered (``seq``) for a watcher."""
+        with self.events_lock:
+            self.n_events += 1
+            seen = {"seq": self.n_events, "kind": event.kind.value, "detail": event.detail,
+                    "timestamp_ns": event.timestamp_ns}
+            self.last_event = seen
+            if event.kind in msg.WARNING_EVENTS:
+                self.events.append(seen)
+
+    def seen(self) -> tuple[dict | None, list[dict]]:
+        """The last event and the warnings kept, as of now."""
+        with self.events_lock:
+            return self.last_event, list(self.events)
 
 
 class Daemon:
@@ -120,19 +143,28 @@ class Daemon:
         return self._stop_job("aborted")
 
     def _cmd_status(self, payload: dict | None) -> dict:
+        """The daemon's one view of its campaign: ``state`` is the truth, and ``progress`` says
+        the same (its state is the daemon's, its ETA only while running, with ``eta_at`` the
+        clock time, UTC); an ended campaign has the ``exit_code`` `cell run` would have
+        exited with; ``events`` are its last warnings, numbered, and ``last_event`` its last event."""
         with self._lock:
             job = self._job
             if job is None:
                 return {"state": "idle", "campaign": None if self._last_campaign is None else str(self._last_campaign)}
+            exit_code = None
             if job.thread.is_alive():     # pausing / aborting: the reading in hand comes first
                 state = {"paused": "pausing", "aborted": "aborting"}.get(job.stop_as or "", "running")
             elif job.error:
-                state = "error"
+                state, exit_code = "error", 1
             else:
                 state = job.stop_as or (job.result.state if job.result else "error")
-            return {"state": state, "campaign": str(job.store.directory.resolve()), "progress": job.progress,
+                exit_code = EXIT_CODES.get(job.result.state, 1) if job.result else 1
+            last_event, events = job.seen()
+            return {"state": state, "campaign": str(job.store.directory.resolve()),
+                    "progress": _progress_view(job.progress, state),
                     "detail": job.error or (job.result.detail if job.result else ""),
-                    "calibration": str(job.result.calibration) if job.result and job.result.calibration else None}
+                    "calibration": str(job.result.calibration) if job.result and job.result.calibration else None,
+                    "exit_code": exit_code, "last_event": last_event, "events": events}
 
     # ------------------------------------------------------------------------ jobs
     def _request(self, payload: dict) -> RunRequest:
@@ -176,6 +208,7 @@ class Daemon:
     def _work(self, job: _Job, options: RunOptions | None, resumed: bool) -> None:
         def on_sequencer(sequencer: Sequencer) -> None:
             job.sequencer = sequencer
+            sequencer.on_event = job.on_event
             if job.stop_as or self._terminate.is_set():
                 sequencer.request_stop()
         hooks = RunHooks(on_sequencer=on_sequencer,
@@ -237,6 +270,20 @@ class Daemon:
         self._logs.close()
         self._closed = True
         self.bus.close()
+
+
+def _progress_view(progress: dict | None, state: str) -> dict | None:
+    """The last progress message as of the daemon's ``state``: a campaign that is not running
+    (pausing, paused, stopped, finished ...) has no ETA; a running one's is also a clock time."""
+    if progress is None:
+        return None
+    view = dict(progress, state=state)
+    if state != "running":
+        view["eta_s"] = None
+    eta = view.get("eta_s")
+    view["eta_at"] = None if eta is None else dt.datetime.fromtimestamp(
+        progress["timestamp_ns"] / 1e9 + eta, dt.timezone.utc).isoformat(timespec="seconds")
+    return view
 
 
 def _checked(payload: dict | None, keys: frozenset[str]) -> dict:

@@ -318,7 +318,7 @@ def test_the_default_daemon_is_reachable_by_its_own_user_only(tmp_path: Path,
         walls = []
         for _ in range(3):
             t0 = time.perf_counter()
-            proc = subprocess.run([sys.executable, "-m", "cell.cli", "ctl", "status", "--config", str(config)],
+            proc = subprocess.run([sys.executable, "-m", "cell.cli", "ctl", "status", "--json", "--config", str(config)],
                                   cwd=REPO, capture_output=True, text=True, timeout=30)
             walls.append(time.perf_counter() - t0)
             assert proc.returncode == 0 and '"idle"' in proc.stdout, proc.stdout + proc.stderr

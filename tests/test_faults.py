@@ -203,7 +203,7 @@ def test_daemon_sigkill_matrix_loses_nothing(tmp_path: Path) -> None:
     rng = random.Random(int(os.environ.get("KINCELL_TEST_SEED", "7")))
 
     def ctl(*args: str) -> dict | None:
-        out = cell("ctl", *args, "--config", str(config), "--timeout", "3", timeout=30)
+        out = cell("ctl", *args, "--json", "--config", str(config), "--timeout", "3", timeout=30)
         return json.loads(out.stdout) if out.returncode == 0 else None
 
     kills, started = 0, False
