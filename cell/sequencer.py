@@ -253,7 +253,6 @@ class Sequencer:
         flange = flange_poses(model, np.radians(joints)[None, :])[0]
         aimed = flange[:3, 3] + model.smrs @ flange[:3, :3].T   # the model's prediction, uncorrected
         predicted = aimed.copy()
-        self._publish_scene_frames(model, flange)
         measured = 0
         new_readings = 0                             # counted once acknowledged
         # Until a registration exists the layout guess can be tens of mm off: search wide.
@@ -273,6 +272,7 @@ class Sequencer:
                 predicted[smr - 1] = aimed[smr - 1] + shift
             reading, reason = self._measure(pose, smr, predicted[smr - 1], first_radius)
             if reading is None and may_defer and on_guess and measured == 0 and reason == "not_found":
+                self._publish_scene_frames(model, flange)
                 self._collect_acks()
                 self.event(msg.EventKind.POSE_DEFERRED, f"configuration {pose}: not found on the layout guess; "
                            "back once a registration exists", pose=pose, reason=reason)
@@ -294,7 +294,9 @@ class Sequencer:
             new_readings += 1
             measured += 1
             spheres.append((smr, reading.xyz_mm, predicted[smr - 1]))
-        if spheres:                                  # while the last reading is fsynced
+        # for viewers, while the last reading is fsynced: the frames as modelled, the SMRs as found
+        self._publish_scene_frames(model, flange)
+        if spheres:
             self._publish_smr_scene(pose, spheres)
         self._collect_acks()                         # before the robot moves on, and before counting
         self.stats.measured += new_readings

@@ -391,6 +391,7 @@ class SegmentWriter:
         self._sync_wanted = 0                            # committed bytes someone waits to see fsynced
         self._syncer: threading.Thread | None = None
         self._finished = False                           # close() is done: the fd is gone
+        self._syncing = False                            # an fsync without the lock is in flight
         self._sink = _RecordSink()
         self._writer = Writer(self._sink, use_chunking=False, index_types=IndexType.ALL,
                               compression=CompressionType.NONE, enable_data_crcs=True)
@@ -595,6 +596,9 @@ class SegmentWriter:
                     raise self._failure
                 if self._finished:            # closed without a failure: close() fsynced it all
                     break
+                if not self._syncing and not self._closed:
+                    self._sync_unlocked()     # nobody is at it yet: this thread waits in the fsync itself
+                    continue
                 left = None if deadline is None else deadline - time.monotonic()
                 if left is not None and left <= 0:
                     return False
@@ -615,6 +619,8 @@ class SegmentWriter:
         if self._syncer is not None:      # its fsync may be in flight: the fd must outlive it
             self._syncer.join()
         with self._lock:
+            while self._syncing:          # ... and a waiter's own
+                self._synced.wait()
             try:
                 if self._failure is None:
                     self._writer.finish()
@@ -739,29 +745,35 @@ class SegmentWriter:
         the lock (writes go on), then wake the waiters. A failed fsync kills the writer."""
         with self._lock:
             while True:
-                while (self._sync_wanted <= self._durable_bytes and not self._closed
+                while ((self._sync_wanted <= self._durable_bytes or self._syncing) and not self._closed
                        and self._failure is None):
                     self._synced.wait()
                 if self._closed or self._failure is not None:
                     return
-                target = self._sink.offset        # everything committed before this fsync starts
-                self._lock.release()
-                try:
-                    self._fsync(self._fd)
-                    error = None
-                except OSError as e:
-                    error = e
-                finally:
-                    self._lock.acquire()
-                if error is not None:
-                    self._failure = LogWriteError(error.errno or errno.EIO, f"fsync failed: {error.strerror}",
-                                                  self.path, durable_bytes=self._durable_bytes)
-                    self._failure.__cause__ = error
-                    self._wake.notify_all()
-                    self._synced.notify_all()
-                    return
-                self._durable_bytes = max(self._durable_bytes, target)
-                self._synced.notify_all()
+                self._sync_unlocked()
+
+    def _sync_unlocked(self) -> None:
+        """(Lock held on entry and exit.) fsync everything committed so far with the lock
+        released, so writes go on; then wake the waiters. A failed fsync kills the writer."""
+        self._syncing = True
+        target = self._sink.offset                # everything committed before this fsync starts
+        self._lock.release()
+        try:
+            self._fsync(self._fd)
+            error = None
+        except OSError as e:
+            error = e
+        finally:
+            self._lock.acquire()
+            self._syncing = False
+        if error is not None:
+            self._failure = LogWriteError(error.errno or errno.EIO, f"fsync failed: {error.strerror}",
+                                          self.path, durable_bytes=self._durable_bytes)
+            self._failure.__cause__ = error
+            self._wake.notify_all()
+        else:
+            self._durable_bytes = max(self._durable_bytes, target)
+        self._synced.notify_all()
 
     def _fail_write(self, err: OSError, written: int) -> None:
         sink = self._sink
