@@ -7,7 +7,8 @@ is timed, so the overlap is read off the clock, not assumed.
 What must hold, pipelined: some reading is still not durable when the next SMR's measurement
 starts; no move starts before every reading of the previous configuration is durable; one fsync
 covers several readings; every reading reaches the record. One ack at a time: no measurement
-starts before the previous reading is durable (the same check, so it can fail).
+starts before the previous reading is durable (the same check, so it can fail). The same holds
+with a separate recorder (acks over the bus, each after the fsync that covers it).
 """
 from __future__ import annotations
 
@@ -180,3 +181,61 @@ def test_one_ack_at_a_time_measures_only_after_the_previous_fsync(tmp_path: Path
     measures = [m for m, _ in t.measures]
     assert all(next_after(measures, h) >= durable for h, durable in readings)
     assert all(durable - h >= FSYNC_DELAY_S for h, durable in readings)      # each waited for its fsync
+
+
+def test_a_separate_recorder_acks_after_one_fsync_and_the_robot_waits_for_the_acks(tmp_path: Path) -> None:
+    """``cell record``'s path: the sequencer publishes readings and collects their acks off the
+    bus before the next move; the recorder writes what has queued up, fsyncs, then acks."""
+    config = CellConfig(cell="pipe")
+    store = start_campaign(QUICK, tmp_path / "separate", config)
+    plan = store.plan()
+    timeline = Timeline()
+    SlowWriter.timeline = timeline
+    acks: list[float] = []                           # of readings
+    all_acks: list[float] = []                       # events are durable on this path too
+    devices = open_devices(config, plan, time_scale=0.0)
+    with Bus("pipe", BusConfig()) as bus:
+        def on_ack(key: str, message: dict) -> None:
+            now = time.perf_counter()
+            all_acks.append(now)
+            if not str(message.get("key")).startswith("e/"):
+                acks.append(now)
+        bus.subscribe(msg.ACK, on_ack)
+        recorder = SlowSeparate(bus, root=tmp_path)
+        try:
+            sequencer = Sequencer(plan, store, TimedRobot(devices.robot, timeline),
+                                  TimedTracker(devices.tracker, timeline), bus, devices.clock, dwell_s=0.0)
+            published: list[float] = []
+            real_publish = bus.publish
+
+            def publish(topic: str, message: dict, lossy: bool = False) -> None:
+                if topic == msg.MEASUREMENT and not lossy:
+                    published.append(time.perf_counter())
+                real_publish(topic, message, lossy)
+            bus.publish = publish                        # type: ignore[method-assign]
+            stop_after(sequencer, CONFIGURATIONS)
+            with pytest.raises(CampaignStopped):
+                sequencer.run(resumed=False)
+        finally:
+            bus.publish = real_publish                   # type: ignore[method-assign]
+            recorder.close()
+            devices.close()
+    store.release()
+    n = len(measured_readings(store))
+    assert n >= CONFIGURATIONS * plan.robot.n_smrs - 1 and len(published) == n      # no repeats needed
+    fsync_ends = [end for end, _ in timeline.fsyncs]
+    measures = [m for m, _ in timeline.measures]
+    # the next SMR is measured before the reading before it is acknowledged (pipelined) ...
+    assert sum(next_after(measures, p) < next_after(acks, p) < next_after(timeline.moves, p)
+               for p in published) >= CONFIGURATIONS
+    # ... each ack follows an fsync made after its reading was published, and fewer fsyncs than acks
+    assert all(next_after(acks, p) >= next_after(fsync_ends, p) for p in published)
+    assert len([e for e in fsync_ends if e > published[0]]) < len([a for a in all_acks if a > published[0]])
+    # and no move starts before the acks of every reading published before it
+    for move in timeline.moves[1:]:
+        before = [p for p in published if p < move]
+        assert before and all(next_after(acks, p) <= move for p in before)
+
+
+class SlowSeparate(Recorder):
+    writer_class = SlowWriter
