@@ -116,6 +116,6 @@ def test_terminal_log_prints_messages_literally() -> None:
 
 def test_choice_names_are_the_solvers_own() -> None:
     from solver import calibrate, methods, qp, robust
-    assert calibrate.METHODS is methods.METHODS and calibrate.MODELS is methods.MODELS
+    assert calibrate.METHODS is methods.METHODS and calibrate.parse_model is methods.parse_model
     assert robust.LOSSES is methods.LOSSES
     assert tuple(qp.QP_SOLVERS) == methods.QP_SOLVER_NAMES
