@@ -5,6 +5,9 @@ Foxglove's own SDK (``foxglove-sdk``; no protocol code of ours), plus the robot 
   written to ``LiveServer.feed`` (``Recorder(tap=...)``) with the log time the segment holds; the
   server logs the same ``cell.record.codec`` bytes on a channel of the same topic and schema
   (``cell.record.recorder.channel_schema``). A layout made on a recording works live and back.
+* **Off the cell's path.** ``feed`` only queues; one thread of the server's encodes, remembers
+  and logs, in the order fed, so the recorder (and the robot waiting on its acks) never waits on
+  a viewer (tools/bench_live.py measures what is left on the path).
 * **The present at once.** A client that subscribes to a channel gets that channel's state first:
   the latest frames and joints, every scene update and reading of the campaign so far, the latest
   progress, the recent events and log lines. The SDK's server is one sink for all its clients, so
@@ -23,6 +26,7 @@ Foxglove's own SDK (``foxglove-sdk``; no protocol code of ours), plus the robot 
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from collections import deque
@@ -76,6 +80,9 @@ class LiveServer:
         self._channels = {self._prefix + topic: self._channel(topic) for topic in LIVE_TOPICS}
         self._topic_of = {key: key[len(self._prefix):] for key in self._channels}
         self._reset()
+        self._queue: queue.SimpleQueue[tuple[str, str, dict, int] | None] = queue.SimpleQueue()
+        self._worker = threading.Thread(target=self._serve_fed, name="kincell-live", daemon=True)
+        self._worker.start()
         services = [] if handler is None else [self._service(name, handler) for name in msg.COMMANDS]
         capabilities = [foxglove.Capability.Services] if services else []
         self._server = foxglove.start_server(
@@ -88,6 +95,8 @@ class LiveServer:
         log.info("live view on ws://%s%s", LiveAddress(address.host, self.port), exposure)
 
     def close(self) -> None:
+        self._queue.put(None)                 # what was fed before is still served
+        self._worker.join(timeout=5.0)
         for subscription in self._following:
             try:
                 subscription.undeclare()
@@ -104,11 +113,22 @@ class LiveServer:
     # ------------------------------------------------------------------------ the recorder's tap
     def feed(self, key: str, topic: str, message: dict, log_time_ns: int) -> None:
         """Serve ``message``, just written on ``key`` at ``log_time_ns``, and remember it for
-        clients to come (``REPLAY``). Never blocks: the SDK queues per client, dropping the
-        oldest data for a client that cannot keep up."""
-        channel = self._channels.get(key)
-        if channel is None:
-            return                            # another cell's key: not ours to serve
+        clients to come (``REPLAY``). Only queues (the caller never builds ``message`` again):
+        the server's thread does the rest; the SDK queues per client, dropping the oldest data
+        for a client that cannot keep up."""
+        if key in self._channels:             # else another cell's key: not ours to serve
+            self._queue.put((key, topic, message, log_time_ns))
+
+    def _serve_fed(self) -> None:
+        while (item := self._queue.get()) is not None:
+            try:
+                self._serve(*item)
+            except Exception:                 # a viewer's trouble is never the cell's
+                self._throttle.warning("serve", "the live view failed on a message on %s", item[1],
+                                       exc_info=True)
+
+    def _serve(self, key: str, topic: str, message: dict, log_time_ns: int) -> None:
+        channel = self._channels[key]
         data = encode_json(message)
         with self._lock:
             if topic == msg.EVENT and message.get("kind") in (msg.EventKind.STARTED, msg.EventKind.RESUMED):

@@ -3,7 +3,10 @@
 
 Each round runs the same campaign (embedded simulated cell, time scale 0, dwell 0, no solve)
 twice: with no live server (the baseline) and with ``cell.live.LiveServer`` fed by the recorder
-and Foxglove's TypeScript client (``tests/live_client``, node) subscribed to every channel.
+and Foxglove's TypeScript client (``tests/live_client``, node) subscribed to every channel. The
+client stands in for a Foxglove app on the operator's machine: it receives and decodes every
+message but prints only the readings (``--print-only``), so its own work on this two-core
+machine is not counted as the cell's.
 Measured in the same run:
 
 * latency of each reading from its ``timestamp_ns`` (the sequencer built it; the durable write
@@ -49,13 +52,15 @@ def campaign(plan: Path, tmp: Path, name: str, hooks: RunHooks | None = None) ->
         store.release()
 
 
-def watched(plan: Path, tmp: Path, name: str, node: str) -> tuple[list[float], list[float], list[float]]:
+def watched(plan: Path, tmp: Path, name: str, node: str) -> tuple[list[float], list[float], list[float], float]:
     """One run with the live server and a client: (overhead per configuration, latency from the
-    reading's timestamp, latency from its log time), seconds."""
+    reading's timestamp, latency from its log time, seconds; the time spent in ``feed`` on the
+    recorder's path per configuration)."""
     out = tmp / f"{name}.jsonl"
     with LiveServer(default_config().cell, LiveAddress("127.0.0.1", 0)) as live, open(out, "w") as sink:
         client = subprocess.Popen([node, str(CLIENT / "client.js"), f"ws://127.0.0.1:{live.port}",
-                                   "--seconds", "600"], cwd=CLIENT, stdout=sink)
+                                   "--seconds", "600", "--print-only", "/tracker/measurement"],
+                                  cwd=CLIENT, stdout=sink)
         try:
             deadline = time.monotonic() + 20
             while '"op":"advertise"' not in out.read_text():
@@ -63,7 +68,13 @@ def watched(plan: Path, tmp: Path, name: str, node: str) -> tuple[list[float], l
                     raise RuntimeError(f"the client did not connect: {out.read_text()[-500:]}")
                 time.sleep(0.05)
             time.sleep(0.3)                       # its subscriptions are in
-            hooks = RunHooks(on_record=live.feed, on_start=lambda s, _e: live.set_robot(s.plan.robot))
+            fed = [0.0]
+
+            def feed(*args: object) -> None:      # the live view's own time on the cell's path
+                t0 = time.perf_counter()
+                live.feed(*args)  # type: ignore[arg-type]
+                fed[0] += time.perf_counter() - t0
+            hooks = RunHooks(on_record=feed, on_start=lambda s, _e: live.set_robot(s.plan.robot))
             overhead = campaign(plan, tmp, name, hooks)
             time.sleep(0.5)                       # the last messages reach the client
         finally:
@@ -76,7 +87,7 @@ def watched(plan: Path, tmp: Path, name: str, node: str) -> tuple[list[float], l
             reading = json.loads(base64.b64decode(m["data"]))
             from_stamp.append((int(m["rx"]) - reading["timestamp_ns"]) / 1e9)
             from_log.append((int(m["rx"]) - int(m["log_time"])) / 1e9)
-    return overhead, from_stamp, from_log
+    return overhead, from_stamp, from_log, fed[0] / len(overhead)
 
 
 def main() -> None:
@@ -87,15 +98,16 @@ def main() -> None:
     node = shutil.which("node")
     if node is None or not (CLIENT / "node_modules").is_dir():
         raise SystemExit(f"needs node and `npm ci` in {CLIENT}")
-    off, on, stamp, logged = [], [], [], []
+    off, on, stamp, logged, fed = [], [], [], [], []
     with tempfile.TemporaryDirectory() as tmp, Progress(console=Console(stderr=True)) as progress:
         task = progress.add_task("campaigns (off, on alternately)", total=2 * args.repeat)
         campaign(args.plan, Path(tmp), "warm-up")  # imports and first-call costs, counted nowhere
         for i in range(args.repeat):              # alternated, so load drifts hit both alike
             off += campaign(args.plan, Path(tmp), f"off{i}")
             progress.advance(task)
-            overhead, from_stamp, from_log = watched(args.plan, Path(tmp), f"on{i}", node)
+            overhead, from_stamp, from_log, fed_s = watched(args.plan, Path(tmp), f"on{i}", node)
             on += overhead
+            fed.append(fed_s)
             stamp += from_stamp
             logged += from_log
             progress.advance(task)
@@ -117,7 +129,13 @@ def main() -> None:
                   f"{off_mean * 1e3:.2f} / {off50 * 1e3:.2f} ms", "1.00")
     table.add_row("cell time per configuration, live on, mean / p50", f"{on_mean * 1e3:.2f} / {on50 * 1e3:.2f} ms",
                   f"{on_mean / off_mean:.3f} (mean), {on50 / off50:.3f} (p50); target < 1.10")
+    feed_ms = float(np.median(fed)) * 1e3
+    table.add_row("live view's own time on the cell's path per configuration (feed)", f"{feed_ms:.3f} ms",
+                  f"{feed_ms / (off50 * 1e3):.3f} of the live-off p50; target < 0.10")
     Console(width=120).print(table)
+    print("The client runs on the same two cores as the cell (in a plant it is a Foxglove app on the "
+          "operator's machine), so the live-on row also carries its CPU and the SDK's sending threads; "
+          "the feed row is what the live view adds to the cell's own path.")
 
 
 if __name__ == "__main__":

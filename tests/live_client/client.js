@@ -4,7 +4,11 @@
 // thing it received (messages as base64, with the receipt time in ns since the epoch).
 //
 //   node client.js ws://127.0.0.1:PORT [--topics a,b] [--seconds S] [--until-event KIND]
-//                  [--call SERVICE JSON] [--asset URI]
+//                  [--call SERVICE JSON] [--asset URI] [--print-only TOPIC-SUFFIX]
+//
+// --print-only: receive everything subscribed, but print only the messages of topics ending so
+// (tools/bench_live.py: the client stands in for a Foxglove app on another machine, so its own
+// printing must not load the cell's two cores); the others are counted in the "end" line.
 //
 // @foxglove/ws-protocol 0.8 offers the subprotocol foxglove.websocket.v1; foxglove-sdk 0.30 serves
 // foxglove.sdk.v1 only, the same messages under a new name. The client takes the caller's
@@ -15,7 +19,7 @@ const WebSocket = require("ws");
 
 const args = process.argv.slice(2);
 const url = args.shift();
-const opt = { topics: null, seconds: 10, untilEvent: null, call: null, asset: null };
+const opt = { topics: null, seconds: 10, untilEvent: null, call: null, asset: null, printOnly: null };
 while (args.length) {
   const a = args.shift();
   if (a === "--topics") opt.topics = args.shift().split(",");
@@ -23,6 +27,7 @@ while (args.length) {
   else if (a === "--until-event") opt.untilEvent = args.shift();
   else if (a === "--call") opt.call = [args.shift(), args.shift()];
   else if (a === "--asset") opt.asset = args.shift();
+  else if (a === "--print-only") opt.printOnly = args.shift();
   else { console.error(`unknown argument ${a}`); process.exit(2); }
 }
 const origin = performance.timeOrigin;
@@ -33,10 +38,11 @@ const ws = new WebSocket(url, ["foxglove.sdk.v1", FoxgloveClient.SUPPORTED_SUBPR
 const client = new FoxgloveClient({ ws });
 const topicOf = new Map();                     // subscription id -> topic
 let done = false;
+let unprinted = 0;                             // messages received but not printed (--print-only)
 const finish = (code) => {
   if (done) return;
   done = true;
-  out({ op: "end", t: nowNs() });
+  out({ op: "end", t: nowNs(), unprinted });
   client.close();
   setTimeout(() => process.exit(code), 50);
 };
@@ -55,6 +61,7 @@ client.on("advertise", (channels) => {
 client.on("message", ({ subscriptionId, timestamp, data }) => {
   const bytes = Buffer.from(data.buffer, data.byteOffset, data.byteLength);
   const topic = topicOf.get(subscriptionId);
+  if (opt.printOnly !== null && !topic.endsWith(opt.printOnly)) { unprinted += 1; return; }
   out({ op: "message", topic, log_time: timestamp, rx: nowNs(), data: bytes.toString("base64") });
   if (opt.untilEvent && topic.endsWith("/campaign/event") && JSON.parse(bytes.toString()).kind === opt.untilEvent) {
     setTimeout(() => finish(0), 200);          // what follows the event in the same instant comes too
