@@ -257,6 +257,9 @@ CONFIG_ERRORS = {    # section -> (the error's token: its line and column, field
                                                                    "node id 3 is listed twice"),
     "time_scale: -1\n": ("time_scale", "time_scale", "greater than or equal to 0"),
     "time_scale: fast\n": ("time_scale", "time_scale", "must be a number, got 'fast'"),
+    # these joined no bus until the first put, after the campaign directory existed (exit 1)
+    "bus:\n  connect: [udpx/127.0.0.1:7447]\n": ("connect", "bus.connect", "unknown protocol 'udpx'"),
+    "bus:\n  connect: [tcp/localhost]\n": ("connect", "bus.connect", "tcp needs <host>:<port>"),
 }
 
 

@@ -40,10 +40,10 @@ import time
 from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
-from typing import Any, Callable, Iterator, Literal
+from typing import Annotated, Any, Callable, Iterator, Literal
 
 import zenoh
-from pydantic import BaseModel, ConfigDict, field_validator, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, field_validator, model_validator
 
 from cell.record.codec import decode_object, encode_json
 from solver.errors import InputError
@@ -170,25 +170,28 @@ def _check_driver_suffixes(user: str, suffixes: list[str]) -> None:
             raise ValueError(f"driver {user!r}: {suffix!r} reaches the command keys")
 
 
+def _check_endpoints(endpoints: tuple[str, ...]) -> tuple[str, ...]:
+    for endpoint in endpoints:
+        _split_endpoint(endpoint)
+    return endpoints
+
+
+# Zenoh endpoints ("tcp/HOST:PORT", ...), each checked where a config is read
+Endpoints = Annotated[tuple[str, ...], AfterValidator(_check_endpoints)]
+
+
 class BusConfig(_Strict):
     """The ``bus:`` section of the cell config: how this process joins the cell's Zenoh network."""
 
     mode: Literal["peer", "client", "router"] = "peer"
-    listen: tuple[str, ...] = ()          # empty: listen nowhere
-    connect: tuple[str, ...] = ()
+    listen: Endpoints = ()                # empty: listen nowhere
+    connect: Endpoints = ()
     multicast_scouting: bool = False      # discovery on the LAN: for closed lab networks only
     user: str | None = None               # this process's identity when it connects
     password_file: str | None = None      # the password lives in a file, never in the config
     users_file: str | None = None         # accepting side: "user:password" lines
     tls: TlsConfig | None = None
     acl: AclConfig | None = None
-
-    @field_validator("listen", "connect")
-    @classmethod
-    def _endpoints(cls, endpoints: tuple[str, ...]) -> tuple[str, ...]:
-        for endpoint in endpoints:
-            _split_endpoint(endpoint)
-        return endpoints
 
     @model_validator(mode="after")
     def _consistent(self) -> BusConfig:
@@ -234,13 +237,26 @@ def is_loopback_endpoint(endpoint: str) -> bool:
         return False                       # a host name: it may resolve to anything
 
 
+# the link protocols of Zenoh 1.x (a typo must fail when the config is read, not at the first put)
+IP_PROTOCOLS = frozenset({"tcp", "udp", "tls", "quic", "ws"})
+ZENOH_PROTOCOLS = IP_PROTOCOLS | {"unixsock-stream", "unixpipe", "serial", "vsock"}
+
+
 def _split_endpoint(endpoint: str) -> tuple[str, str]:
     locator = endpoint.split("#", 1)[0].split("?", 1)[0]
     protocol, sep, address = locator.partition("/")
     if not sep or not protocol or not address:
         raise ValueError(f"{endpoint!r}: a Zenoh endpoint reads <protocol>/<address>, "
                          f"e.g. tcp/127.0.0.1:7447")
-    return protocol.lower(), address
+    protocol = protocol.lower()
+    if protocol not in ZENOH_PROTOCOLS:
+        raise ValueError(f"{endpoint!r}: unknown protocol {protocol!r}; Zenoh speaks "
+                         f"{', '.join(sorted(ZENOH_PROTOCOLS))}")
+    if protocol in IP_PROTOCOLS:
+        host, colon, port = address.rpartition(":")
+        if not colon or not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ValueError(f"{endpoint!r}: {protocol} needs <host>:<port>, e.g. {protocol}/127.0.0.1:7447")
+    return protocol, address
 
 
 def _check_suffix(suffix: str) -> None:
@@ -357,18 +373,11 @@ class RouterConfig(_Strict):
     ``connect``: other routers (the plant's), so halls form one network. The exposure rule is
     the cell's: listening beyond loopback needs ``users_file`` and ``acl``."""
 
-    listen: tuple[str, ...] = ("tcp/127.0.0.1:7447",)
-    connect: tuple[str, ...] = ()
+    listen: Endpoints = ("tcp/127.0.0.1:7447",)
+    connect: Endpoints = ()
     users_file: str | None = None
     tls: TlsConfig | None = None
     acl: FleetAcl | None = None
-
-    @field_validator("listen", "connect")
-    @classmethod
-    def _endpoints(cls, endpoints: tuple[str, ...]) -> tuple[str, ...]:
-        for endpoint in endpoints:
-            _split_endpoint(endpoint)
-        return endpoints
 
     @model_validator(mode="after")
     def _exposure(self) -> RouterConfig:
