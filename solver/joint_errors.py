@@ -37,6 +37,8 @@ from typing import TYPE_CHECKING, Literal, Protocol
 import numpy as np
 
 if TYPE_CHECKING:
+    from typing_extensions import Self      # typing's own from Python 3.11
+
     from solver.kinematics import ChainFrames
     from solver.model import RobotModel
 
@@ -97,8 +99,22 @@ def _to_joints(model: "RobotModel", side: Side, phi: np.ndarray) -> np.ndarray:
     return np.einsum("ij,njc->nic", np.linalg.inv(t), phi)
 
 
+class _AngularTerm:
+    """What periodic and backlash terms share: angles (one milliradian weighs as one unit), no
+    frames needed, coefficients replaced whole."""
+
+    angular = True
+    needs_frames = False
+
+    def scale(self) -> float:
+        return ANGLE_UNIT
+
+    def with_coefficients(self, values: np.ndarray) -> Self:
+        return replace(self, coefficients=np.asarray(values, dtype=float))  # type: ignore[type-var]
+
+
 @dataclass(frozen=True)
-class Periodic:
+class Periodic(_AngularTerm):
     """First and second harmonics of each of ``joints`` (0-based) on ``side``."""
 
     joints: tuple[int, ...]
@@ -106,18 +122,10 @@ class Periodic:
     side: Side = "joint"
 
     prefix = "per"
-    angular = True
-    needs_frames = False
 
     def names(self, n_joints: int) -> list[str]:
         tag = "m" if self.side == "motor" else "j"
         return [f"per.{tag}{i + 1}.{h}" for i in self.joints for h in HARMONICS]
-
-    def scale(self) -> float:
-        return ANGLE_UNIT
-
-    def with_coefficients(self, values: np.ndarray) -> "Periodic":
-        return replace(self, coefficients=np.asarray(values, dtype=float))
 
     def joint_design(self, model: "RobotModel", frames: "ChainFrames | None", q: np.ndarray,
                      approach: np.ndarray) -> np.ndarray:
@@ -132,7 +140,7 @@ class Periodic:
 
 
 @dataclass(frozen=True)
-class Backlash:
+class Backlash(_AngularTerm):
     """A hysteresis h_i per joint of ``joints`` (0-based) on ``side``: dq_i = h_i ramp(x_i - x_from_i)."""
 
     joints: tuple[int, ...]
@@ -140,18 +148,10 @@ class Backlash:
     side: Side = "joint"
 
     prefix = "bl"
-    angular = True
-    needs_frames = False
 
     def names(self, n_joints: int) -> list[str]:
         tag = "m" if self.side == "motor" else "j"
         return [f"bl.{tag}{i + 1}" for i in self.joints]
-
-    def scale(self) -> float:
-        return ANGLE_UNIT
-
-    def with_coefficients(self, values: np.ndarray) -> "Backlash":
-        return replace(self, coefficients=np.asarray(values, dtype=float))
 
     def joint_design(self, model: "RobotModel", frames: "ChainFrames | None", q: np.ndarray,
                      approach: np.ndarray) -> np.ndarray:
