@@ -43,9 +43,10 @@ from drivers.base import (LimitError, RobotDriver, RobotFault, TrackerDriver, Tr
                           TrackerFailureKind, TrackerReading)
 from drivers.motion import Clock, MotionModel
 from solver.calibrate import calibrate
-from solver.kinematics import chain_frames, flange_poses
+from solver.kinematics import chain_frames
 from solver.model import RobotModel
 from solver.registration import register
+from solver.pinocchio_model import ChainPlacements, chain_placements
 from solver.urdf import link_transforms
 
 log = logging.getLogger(__name__)
@@ -177,6 +178,9 @@ class Sequencer:
         self._model: RobotModel = plan.robot.with_base(plan.base_guess)
         self._fingerprint = plan.fingerprint()
         self._joints_rad: np.ndarray | None = None     # the arm's last reading, for publish_frames
+        # ... its deflection by the model that predicted there (None: none, or not walked yet)
+        self._deflection: tuple[RobotModel, np.ndarray | None] | None = None
+        self._placements: tuple[RobotModel, ChainPlacements] | None = None   # the last model's URDF placements
 
     # ------------------------------------------------------------------------ control
     def request_stop(self) -> None:
@@ -260,10 +264,12 @@ class Sequencer:
         self.bus.publish(msg.JOINTS, msg.to_dict(msg.JointsMessage(
             self.store.id, pose, [float(v) for v in target], [float(v) for v in joints], time.time_ns())))
         model = self._prediction_model(record, pose)
-        flange = flange_poses(model, np.radians(joints)[None, :])[0]
-        aimed = flange[:3, 3] + model.smrs @ flange[:3, :3].T   # the model's prediction, uncorrected
-        predicted = aimed.copy()
         self._joints_rad = np.radians(joints)
+        # one walk per configuration: the prediction, and the deflection the frames are drawn at
+        walk = chain_frames(model, self._joints_rad[None, :], full=False)
+        self._deflection = (model, walk.deflection)
+        aimed = walk.flange_t[0] + model.smrs @ walk.flange_R[0].T   # the model's prediction, uncorrected
+        predicted = aimed.copy()
         measured = 0
         new_readings = 0                             # counted once acknowledged
         # Until a registration exists the layout guess can be tens of mm off: search wide.
@@ -300,7 +306,7 @@ class Sequencer:
                 prediction_error_mm=float(np.linalg.norm(np.subtract(reading.xyz_mm, predicted[smr - 1]))),
                 search_radius_mm=float(self._last_radius), duration_s=float(reading.duration_s),
                 timestamp_ns=time.time_ns(), approach_deg=[float(v) for v in came_from])
-            self._publish_durable(msg.MEASUREMENT, msg.to_dict(message), message.key)
+            self._publish_durable(msg.MEASUREMENT, message)
             record.readings[(pose, smr)] = message     # aims the next SMR, acknowledged or not yet
             new_readings += 1
             measured += 1
@@ -426,24 +432,27 @@ class Sequencer:
         return model
 
     # ------------------------------------------------------------------------ publishing
-    def _publish_durable(self, topic: str, message: dict, key: str) -> None:
+    def _publish_durable(self, topic: str, typed: msg.MeasurementMessage | msg.EventMessage) -> None:
         """Make ``message`` durable, then go on. In-process: the recorder writes and fsyncs it
         before it returns, and it is published for viewers after. Separate recorder: publish and
         wait for its ack; while it is missing (recorder away, sample dropped) repeat the
         announcement and the message. Never gives up on its own; a stop request (SIGTERM) ends
         the wait within ``ACK_TIMEOUT_S``, the message left out of the record.
 
-        Pipelined, inside a configuration: hand it over and go on; ``_collect_acks`` waits."""
+        Pipelined, inside a configuration: hand it over and go on; ``_collect_acks`` waits.
+        The in-process recorder is handed ``typed`` itself: the sequencer's own message, built
+        typed, needs no parse (what comes off the bus is parsed strictly)."""
+        message, key = msg.to_dict(typed), typed.key
         if self._unacked is not None:
             pending = None
             if self.recorder is not None:
-                pending = self._hand_over_pending(topic, message)
+                pending = self._hand_over_pending(topic, typed)
             else:
                 self.bus.publish(topic, message)
             self._unacked.append(_Unacked(topic, message, key, pending))
             return
         if self.recorder is not None:
-            self._hand_over(topic, message, durable=True)
+            self._hand_over(topic, typed, durable=True)
             self.bus.publish(topic, message, lossy=True)     # durable already: viewers' copy
             return
         assert self._acks is not None
@@ -504,10 +513,10 @@ class Sequencer:
         if closing:
             log.log(level, "%s: %s", event.kind.value, detail)
         if event.kind in msg.DURABLE_EVENTS:
-            self._publish_durable(msg.EVENT, msg.to_dict(event), event.key)
+            self._publish_durable(msg.EVENT, event)
         else:
             # a closing event is made durable too: the record must say how the run ended
-            written = self._hand_over(msg.EVENT, msg.to_dict(event), durable=closing, required=False)
+            written = self._hand_over(msg.EVENT, event, durable=closing, required=False)
             self.bus.publish(msg.EVENT, msg.to_dict(event), lossy=self.recorder is not None)
         if closing:
             if self._acks is None:                   # in-process: written (fsynced) or not, just now
@@ -518,7 +527,8 @@ class Sequencer:
         log.log(level, "%s: %s", event.kind.value, detail)
         return True
 
-    def _hand_over(self, topic: str, message: dict, durable: bool, required: bool | None = None) -> bool:
+    def _hand_over(self, topic: str, message: msg.MeasurementMessage | msg.EventMessage, durable: bool,
+                   required: bool | None = None) -> bool:
         """Give ``message`` to the in-process recorder (nothing without one); whether it was
         written. A ``required`` one (default: the durable ones) that cannot be written pauses the
         campaign; another failure is only logged (the pause that follows a failure is itself an
@@ -530,11 +540,11 @@ class Sequencer:
             return True
         except LogWriteError as err:
             if not (durable if required is None else required):
-                log.warning("not recorded (%s): %s %s", err, topic, message.get("kind", ""))
+                log.warning("not recorded (%s): %s %s", err, topic, getattr(message, "kind", ""))
                 return False
             self._write_failed(err)
 
-    def _hand_over_pending(self, topic: str, message: dict) -> PendingAck:
+    def _hand_over_pending(self, topic: str, message: msg.MeasurementMessage | msg.EventMessage) -> PendingAck:
         """Give a durable ``message`` to the in-process recorder without waiting for its fsync."""
         assert self.recorder is not None
         try:
@@ -564,14 +574,25 @@ class Sequencer:
     def publish_frames(self, model: RobotModel) -> None:
         """Every link of the robot's URDF tree (``solver.urdf.link_transforms``: tracker,
         base_link, link1..N, flange, smrK) at the arm's last reading, as ``model`` has it (metres,
-        as Foxglove wants): the model in use while measuring, the calibrated one after the solve."""
+        as Foxglove wants): the model in use while measuring, the calibrated one after the solve.
+
+        Published at every configuration, so what is constant is not recomputed: the deflection
+        comes from the configuration's prediction walk when ``model`` made it (a model without
+        joint errors has none), the URDF placements are kept while the model stays."""
         if self._joints_rad is None:
             return
         q = self._joints_rad
-        deflection = chain_frames(model, q[None, :]).deflection
+        if not model.joint_errors:
+            deflection = None
+        elif self._deflection is not None and self._deflection[0] is model:
+            deflection = self._deflection[1]
+        else:
+            deflection = chain_frames(model, q[None, :], full=False).deflection
         if deflection is not None:            # drawn where the model predicts: deflected
             q = q + deflection[0]
-        self.bus.publish(msg.TF, link_frames(link_transforms(model, q), time.time_ns()))
+        if self._placements is None or self._placements[0] is not model:
+            self._placements = (model, chain_placements(model))
+        self.bus.publish(msg.TF, link_frames(link_transforms(model, q, self._placements[1]), time.time_ns()))
 
     def _publish_smr_scene(self, pose: int, spheres: list) -> None:
         """One SceneUpdate per pose: measured and predicted SMRs as spheres in the tracker frame,

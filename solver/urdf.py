@@ -35,7 +35,7 @@ import pinocchio as pin
 
 from solver.model import RobotModel
 from solver.pinocchio_model import (EFFORT_PLACEHOLDER, MM_PER_M, VELOCITY_PLACEHOLDER,
-                                    chain_placements)
+                                    ChainPlacements, chain_placements)
 
 
 def _floats(values: np.ndarray) -> str:
@@ -86,23 +86,28 @@ def _visuals(link: ET.Element, to_next_mm: np.ndarray) -> None:
                   length=repr(length / MM_PER_M))
 
 
-def link_transforms(robot: RobotModel, q_rad: np.ndarray) -> list[tuple[str, str, np.ndarray]]:
+def link_transforms(robot: RobotModel, q_rad: np.ndarray,
+                    chain: ChainPlacements | None = None) -> list[tuple[str, str, np.ndarray]]:
     """(parent, child, parent<-child 4x4 in mm) of every joint of ``robot_to_urdf``'s tree at the
-    joint reading ``q_rad`` (n,): tracker -> base_link -> link1 ... linkN -> flange -> smrK."""
-    chain = chain_placements(robot)
+    joint reading ``q_rad`` (n,): tracker -> base_link -> link1 ... linkN -> flange -> smrK.
+
+    ``chain``: ``chain_placements(robot)``, when the caller keeps it (the cell publishes these
+    frames at every configuration of one model; the placements are a per-model constant). The
+    joint rotation about z mixes only the first two columns of each placement, so all joints
+    turn at once, without a 4x4 product each."""
+    chain = chain_placements(robot) if chain is None else chain
     q = np.asarray(q_rad, dtype=float)
+    c, s = np.cos(q)[:, None], np.sin(q)[:, None]
+    turned = chain.joints.copy()
+    turned[:, :, 0] = chain.joints[:, :, 0] * c + chain.joints[:, :, 1] * s
+    turned[:, :, 1] = chain.joints[:, :, 1] * c - chain.joints[:, :, 0] * s
     out = [("tracker", "base_link", chain.base)]
-    parent = "base_link"
-    for i in range(robot.n_joints):
-        c, s = np.cos(q[i]), np.sin(q[i])
-        turn = np.array([[c, -s, 0.0, 0.0], [s, c, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
-        out.append((parent, f"link{i + 1}", chain.joints[i] @ turn))
-        parent = f"link{i + 1}"
-    out.append((parent, "flange", chain.flange))
-    for k, smr in enumerate(robot.smrs):
-        mount = np.eye(4)
-        mount[:3, 3] = smr
-        out.append(("flange", f"smr{k + 1}", mount))
+    parents = ["base_link"] + [f"link{i}" for i in range(1, robot.n_joints)]
+    out += [(parent, f"link{i + 1}", turned[i]) for i, parent in enumerate(parents)]
+    out.append((f"link{robot.n_joints}" if robot.n_joints else "base_link", "flange", chain.flange))
+    mounts = np.broadcast_to(np.eye(4), (len(robot.smrs), 4, 4)).copy()
+    mounts[:, :3, 3] = robot.smrs
+    out += [("flange", f"smr{k + 1}", mounts[k]) for k in range(len(robot.smrs))]
     return out
 
 

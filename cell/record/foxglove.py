@@ -219,13 +219,28 @@ def frame_transforms(transforms: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 def link_frames(links: Sequence[tuple[str, str, Any]], timestamp_ns: int) -> dict[str, Any]:
     """A foxglove.FrameTransforms of (parent, child, parent<-child 4x4 in mm) links, such as
     ``solver.urdf.link_transforms`` gives: the robot's URDF tree at one joint reading, so a 3-D
-    panel that loads the URDF draws the arm where the cell's model puts it."""
+    panel that loads the URDF draws the arm where the cell's model puts it.
+
+    What ``frame_transform`` builds, for all links at once (the cell publishes this at every
+    configuration): finiteness is checked on the whole array, each quaternion is normalised as
+    ``_quat`` does it."""
     import numpy as np
     from scipy.spatial.transform import Rotation
     matrices = np.asarray([m for _, _, m in links], dtype=float)
-    quats = Rotation.from_matrix(matrices[:, :3, :3]).as_quat()
-    return frame_transforms([frame_transform(parent, child, (m[:3, 3] / 1000.0).tolist(), q.tolist(), timestamp_ns)
-                             for (parent, child, _), m, q in zip(links, matrices, quats)])
+    if not np.isfinite(matrices).all():
+        raise ValueError("link transforms must be finite")
+    stamp = foxglove_time(timestamp_ns)
+    quats = Rotation.from_matrix(matrices[:, :3, :3]).as_quat().tolist()
+    out = []
+    for (parent, child, _), (x, y, z), q in zip(links, (matrices[:, :3, 3] / 1000.0).tolist(), quats):
+        norm = math.sqrt(sum(v * v for v in q))
+        if norm < 1e-12:
+            raise ValueError("quaternion has zero norm")
+        qx, qy, qz, qw = (v / norm for v in q)
+        out.append({"timestamp": dict(stamp), "parent_frame_id": parent, "child_frame_id": child,
+                    "translation": {"x": x, "y": y, "z": z},
+                    "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}})
+    return {"transforms": out}
 
 
 def sphere_entity(entity_id: str, position_m: Sequence[float], diameter_m: float,

@@ -120,6 +120,7 @@ class Recorder:
         self.refused = 0                          # messages refused by validation
         self._own: deque[bytes] = deque(maxlen=OWN_ECHOES)   # what record() took, as on the wire
         self._tap = tap
+        self._channels: dict[str, tuple[str, dict]] = {}   # channel_schema per topic, made once
         self._unsynced: list[tuple[str, str, str]] = []    # a separate recorder's acks awaiting the fsync
         self._synced: list[tuple[str, str, str]] = []      # ... fsynced (by a close), to publish
         if _campaign is not None:
@@ -155,14 +156,15 @@ class Recorder:
             self._close_segment()
 
     # ------------------------------------------------------------------------ the sequencer's path
-    def record(self, topic: str, message: dict, durable: bool) -> str:
+    def record(self, topic: str, message: Any, durable: bool) -> str:
         """Write the sequencer's own ``message`` on ``topic`` (fsynced first when ``durable``) and
-        return the segment's name: the acknowledgement. Raises ``LogWriteError`` when the disk
-        refuses (the campaign must pause) and ``messages.Refused`` for a message outside the
-        campaign (a bug of the caller)."""
+        return the segment's name: the acknowledgement. ``message``: the topic's dataclass, as
+        the sequencer built it (typed: not parsed again), or a payload dict (parsed strictly).
+        Raises ``LogWriteError`` when the disk refuses (the campaign must pause) and
+        ``messages.Refused`` for a message outside the campaign (a bug of the caller)."""
         return self._take(topic, message, durable, sync=True).path.name
 
-    def record_pending(self, topic: str, message: dict) -> PendingAck:
+    def record_pending(self, topic: str, message: Any) -> PendingAck:
         """Write the sequencer's own durable ``message`` and have it fsynced in the background:
         its acknowledgement is ``wait()`` of the returned ``PendingAck``. Raises as ``record``."""
         writer = self._take(topic, message, True, sync=False)
@@ -170,9 +172,13 @@ class Recorder:
         writer.request_sync()
         return PendingAck(writer, ticket)
 
-    def _take(self, topic: str, message: dict, durable: bool, sync: bool) -> SegmentWriter:
-        """Validate and write one of the sequencer's messages; the writer it went to."""
-        parsed = msg.parse_strict(topic, message)
+    def _take(self, topic: str, message: Any, durable: bool, sync: bool) -> SegmentWriter:
+        """Validate and write one of the sequencer's messages; the writer it went to. A typed
+        one is only checked against the campaign (it was built, not received); a dict is parsed."""
+        if isinstance(message, msg.MESSAGE_TYPES[topic]):
+            parsed, message = message, msg.to_dict(message)
+        else:
+            parsed = msg.parse_strict(topic, message)
         assert self._scope is not None, "record() is the in-process recorder's"
         self._scope.check(parsed)
         self._own.append(encode_json(message))   # its echo from the bus is no forgery
@@ -371,7 +377,10 @@ class Recorder:
             sync = self._in_process
         if self._error is not None:
             return False
-        schema_name, schema = channel_schema(topic)
+        channel = self._channels.get(topic)
+        if channel is None:
+            channel = self._channels[topic] = channel_schema(topic)
+        schema_name, schema = channel
         log_time_ns = time.time_ns()
         try:
             self._writer.write(key, message, log_time_ns, durable=durable,
