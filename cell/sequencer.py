@@ -175,6 +175,8 @@ class Sequencer:
         self.on_event: Callable[[msg.EventMessage], None] | None = None   # a front end's view (daemon status)
         self._unacked: list[_Unacked] | None = None   # inside a configuration, pipelined: acks to collect
         self._model_key: tuple | None = None
+        # the record's reading keys in plan order: (the readings dict, how many of it, the keys)
+        self._ordered: tuple[dict, int, list[tuple[int, int]]] | None = None
         self._model: RobotModel = plan.robot.with_base(plan.base_guess)
         self._fingerprint = plan.fingerprint()
         self._joints_rad: np.ndarray | None = None     # the arm's last reading, for publish_frames
@@ -410,8 +412,7 @@ class Sequencer:
         aims exactly as an uninterrupted one did: the layout guess; a rigid registration once
         three readings exist; a quick ``sum`` calibration on the first 10, 20, ... configurations
         with readings."""
-        order = {pid: i for i, pid in enumerate(self.plan.ids)}
-        keys = sorted((k for k in record.readings if k[0] != pose), key=lambda k: (order.get(k[0], 0), k[1]))
+        keys = [k for k in self._readings_in_order(record) if k[0] != pose]
         poses = list(dict.fromkeys(k[0] for k in keys))
         if len(poses) >= REFIT_EVERY:
             kind, used = "refit", set(poses[:len(poses) // REFIT_EVERY * REFIT_EVERY])
@@ -419,10 +420,10 @@ class Sequencer:
             kind, used = "register", set(poses)
         else:
             kind, used = "guess", set()
-        rows = [record.readings[k] for k in keys if k[0] in used]
-        key = (kind, tuple((r.pose, r.smr) for r in rows))
+        key = (kind, tuple(k for k in keys if k[0] in used))
         if key == self._model_key:
             return self._model
+        rows = [record.readings[k] for k in key[1]]
         if kind == "guess":
             model = self.plan.robot.with_base(self.plan.base_guess)
         else:
@@ -430,6 +431,24 @@ class Sequencer:
             model = calibrate(self.plan.robot, data, "sum").model if kind == "refit" else register(self.plan.robot, data)
         self._model_key, self._model = key, model
         return model
+
+    def _readings_in_order(self, record: CampaignRecord) -> list[tuple[int, int]]:
+        """The keys (pose, SMR) of ``record``'s readings in plan order, then SMR order. Kept
+        between configurations and only the readings added since merged in (readings are only
+        ever added, and a dict keeps their order of arrival), so the per-configuration cost is
+        not a sort of the whole record."""
+        readings = record.readings
+        kept = self._ordered
+        if kept is None or kept[0] is not readings or kept[1] > len(readings):
+            kept = self._ordered = (readings, 0, [])
+        _, seen, ordered = kept
+        if seen < len(readings):
+            index = self._plan_index
+            fresh = list(readings)[seen:]
+            ordered.extend(fresh)
+            ordered.sort(key=lambda k: (index.get(k[0], 0), k[1]))    # stable, mostly sorted: linear
+            self._ordered = (readings, len(readings), ordered)
+        return ordered
 
     # ------------------------------------------------------------------------ publishing
     def _publish_durable(self, topic: str, typed: msg.MeasurementMessage | msg.EventMessage) -> None:

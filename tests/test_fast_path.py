@@ -109,3 +109,22 @@ def test_link_frames_are_frame_transforms_of_the_urdf_links(nominal) -> None:
     bad[1] = (bad[1][0], bad[1][1], np.full((4, 4), np.nan))
     with pytest.raises(ValueError):
         link_frames(bad, 42)
+
+
+def test_the_readings_kept_in_plan_order_are_the_record_sorted() -> None:
+    """``Sequencer._readings_in_order`` merges only what arrived since its last call, and gives
+    the record's keys sorted as the prediction model's rule takes them; a new record is new."""
+    from types import SimpleNamespace
+
+    from cell.sequencer import Sequencer
+    rng = np.random.default_rng(5)
+    ids = [int(p) for p in rng.permutation(np.arange(100, 140))]
+    me = SimpleNamespace(_plan_index={p: i for i, p in enumerate(ids)}, _ordered=None)
+    readings: dict = {}
+    for pose in rng.permutation(ids):          # deferred and resumed poses arrive out of plan order
+        for smr in rng.permutation([1, 2, 3]):
+            readings[(int(pose), int(smr))] = None
+            expected = sorted(readings, key=lambda k: (me._plan_index[k[0]], k[1]))
+            assert Sequencer._readings_in_order(me, SimpleNamespace(readings=readings)) == expected
+    fresh = {(ids[0], 2): None}
+    assert Sequencer._readings_in_order(me, SimpleNamespace(readings=fresh)) == [(ids[0], 2)]
