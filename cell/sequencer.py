@@ -452,7 +452,7 @@ class Sequencer:
 
     # ------------------------------------------------------------------------ publishing
     def _publish_durable(self, topic: str, typed: msg.MeasurementMessage | msg.EventMessage) -> None:
-        """Make ``message`` durable, then go on. In-process: the recorder writes and fsyncs it
+        """Make ``typed`` durable, then go on. In-process: the recorder writes and fsyncs it
         before it returns, and it is published for viewers after. Separate recorder: publish and
         wait for its ack; while it is missing (recorder away, sample dropped) repeat the
         announcement and the message. Never gives up on its own; a stop request (SIGTERM) ends
