@@ -16,7 +16,6 @@ exists; else the cell as it is, one mode).
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import shutil
@@ -167,26 +166,14 @@ def run_fleet(n: int, plan: str, root: Path) -> dict:
 
 
 def overheads(plan: Path, root: Path, repeat: int) -> dict:
-    """Orchestration per configuration: pipelined vs one-at-a-time acks where the cell bench
-    can tell them apart, else the cell as it is."""
-    spec = importlib.util.spec_from_file_location("bench_cell", REPO / "tools" / "bench_cell.py")
-    assert spec is not None and spec.loader is not None
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    """Orchestration per configuration, pipelined against one-at-a-time acks on the same disk,
+    interleaved (``tools/bench_cell.cell_overhead``, the cell benchmark's own measurement)."""
+    from bench_cell import cell_overhead         # tools/ is this script's directory
     out: dict[str, list[float]] = {}
-    if hasattr(bench, "cell_overhead"):
-        for i in range(repeat):
-            for pipelined in ((True, False) if i % 2 == 0 else (False, True)):
-                run = bench.cell_overhead(plan, pipelined, root)
-                out.setdefault("pipelined" if pipelined else "one-at-a-time", []).extend(run.overhead_s)
-        return out
-    from cell.config import default_config
-    from cell.runner import RunOptions, run_campaign, start_campaign
     for i in range(repeat):
-        config = default_config()
-        store = start_campaign(plan, root / f"overhead-{i}", config)
-        result = run_campaign(store, config, RunOptions(dwell_s=0.0, time_scale=0.0, solve=False), resumed=False)
-        out.setdefault("as it is (one mode)", []).extend(result.overhead_s)
+        for pipelined in ((True, False) if i % 2 == 0 else (False, True)):
+            run = cell_overhead(plan, pipelined, root, solve=False)
+            out.setdefault("pipelined" if pipelined else "one-at-a-time", []).extend(run.overhead_s)
     return out
 
 
