@@ -121,6 +121,19 @@ class TlsConfig(_Strict):
         return self
 
 
+def _one_role_per_user(roles: list[tuple[str, list[str]]]) -> None:
+    """Each (role, users): every user a plain username, in one role only (Zenoh checks a rule
+    once per matching subject, so a user in two roles is ambiguous)."""
+    seen: dict[str, str] = {}
+    for role, users in roles:
+        for user in users:
+            if not user or ":" in user:
+                raise ValueError(f"{role}: {user!r} is not a username")
+            if user in seen:
+                raise ValueError(f"user {user!r} is in both {seen[user]} and {role}")
+            seen[user] = role
+
+
 class AclConfig(_Strict):
     """Who may do what on the cell's keys, by authenticated username (see ``acl_config``).
 
@@ -137,15 +150,8 @@ class AclConfig(_Strict):
     @model_validator(mode="after")
     def _one_role_each(self) -> AclConfig:
         """Zenoh checks a rule once per matching subject: a user in two roles is ambiguous."""
-        seen: dict[str, str] = {}
-        for role, users in (("operators", self.operators), ("observers", self.observers),
-                            ("drivers", list(self.drivers)), ("services", self.services)):
-            for user in users:
-                if not user or ":" in user:
-                    raise ValueError(f"{role}: {user!r} is not a username")
-                if user in seen:
-                    raise ValueError(f"user {user!r} is in both {seen[user]} and {role}")
-                seen[user] = role
+        _one_role_per_user([("operators", self.operators), ("observers", self.observers),
+                            ("drivers", list(self.drivers)), ("services", self.services)])
         return self
 
     @field_validator("drivers")
@@ -338,17 +344,9 @@ class FleetAcl(_Strict):
 
     @model_validator(mode="after")
     def _coherent(self) -> FleetAcl:
-        seen: dict[str, str] = {}
-        roles = [(f"cells.{c}", users) for c, users in self.cells.items()]
-        roles += [("operators", list(self.operators)), ("observers", self.observers),
-                  ("drivers", list(self.drivers))]
-        for role, users in roles:
-            for user in users:
-                if not user or ":" in user:
-                    raise ValueError(f"{role}: {user!r} is not a username")
-                if user in seen:
-                    raise ValueError(f"user {user!r} is in both {seen[user]} and {role}")
-                seen[user] = role
+        _one_role_per_user([*((f"cells.{c}", users) for c, users in self.cells.items()),
+                            ("operators", list(self.operators)), ("observers", self.observers),
+                            ("drivers", list(self.drivers))])
         for cell in self.cells:
             if not CELL_RE.match(cell):
                 raise ValueError(f"cells: {cell!r} is not a cell name (letters, digits, '_', '-')")
