@@ -80,7 +80,7 @@ class LiveServer:
         self._channels = {self._prefix + topic: self._channel(topic) for topic in LIVE_TOPICS}
         self._topic_of = {key: key[len(self._prefix):] for key in self._channels}
         self._reset()
-        self._queue: queue.SimpleQueue[tuple[str, str, dict, int] | None] = queue.SimpleQueue()
+        self._queue: queue.SimpleQueue[tuple[str, str, dict, int, bytes | None] | None] = queue.SimpleQueue()
         self._worker = threading.Thread(target=self._serve_fed, name="kincell-live", daemon=True)
         self._worker.start()
         services = [] if handler is None else [self._service(name, handler) for name in msg.COMMANDS]
@@ -111,13 +111,14 @@ class LiveServer:
         self.close()
 
     # ------------------------------------------------------------------------ the recorder's tap
-    def feed(self, key: str, topic: str, message: dict, log_time_ns: int) -> None:
-        """Serve ``message``, just written on ``key`` at ``log_time_ns``, and remember it for
-        clients to come (``REPLAY``). Only queues (the caller never builds ``message`` again):
+    def feed(self, key: str, topic: str, message: dict, log_time_ns: int, data: bytes | None = None) -> None:
+        """Serve ``message``, just written on ``key`` at ``log_time_ns`` as ``data`` (its
+        ``encode_json`` bytes; encoded here when not given), and remember it for clients to come
+        (``REPLAY``). Only queues (the caller never builds ``message`` again):
         the server's thread does the rest; the SDK queues per client, dropping the oldest data
         for a client that cannot keep up."""
         if key in self._channels:             # else another cell's key: not ours to serve
-            self._queue.put((key, topic, message, log_time_ns))
+            self._queue.put((key, topic, message, log_time_ns, data))
 
     def _serve_fed(self) -> None:
         while (item := self._queue.get()) is not None:
@@ -127,9 +128,10 @@ class LiveServer:
                 self._throttle.warning("serve", "the live view failed on a message on %s", item[1],
                                        exc_info=True)
 
-    def _serve(self, key: str, topic: str, message: dict, log_time_ns: int) -> None:
+    def _serve(self, key: str, topic: str, message: dict, log_time_ns: int, data: bytes | None) -> None:
         channel = self._channels[key]
-        data = encode_json(message)
+        if data is None:
+            data = encode_json(message)
         with self._lock:
             if topic == msg.EVENT and message.get("kind") in (msg.EventKind.STARTED, msg.EventKind.RESUMED):
                 self._reset()                 # a new run: the previous one's scene is not its

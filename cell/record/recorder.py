@@ -60,8 +60,9 @@ OWN_ECHOES = 64              # the sequencer's last messages, recognised when th
 ACK_BATCH = 64               # a separate recorder fsyncs and acks at least this often in a burst,
 ACK_DELAY_S = 0.005          # and when its oldest unacknowledged write waited this long (telemetry flowing)
 _STOP = object()
-# what the recorder hands a live view of each message it wrote: (key, topic, message, log_time_ns)
-Tap = Callable[[str, str, dict, int], None]
+# what the recorder hands a live view of each message it wrote: (key, topic, message,
+# log_time_ns, the bytes written)
+Tap = Callable[[str, str, dict, int, bytes], None]
 
 
 def channel_schema(topic: str) -> tuple[str, dict]:
@@ -181,7 +182,8 @@ class Recorder:
             parsed = msg.parse_strict(topic, message)
         assert self._scope is not None, "record() is the in-process recorder's"
         self._scope.check(parsed)
-        self._own.append(encode_json(message))   # its echo from the bus is no forgery
+        payload = encode_json(message)             # one encoding: the echo check, the segment, the tap
+        self._own.append(payload)                  # its echo from the bus is no forgery
         with self._write_lock:
             if self._error is not None:
                 raise self._error
@@ -189,7 +191,7 @@ class Recorder:
             if writer is None:
                 raise LogWriteError(errno.EBADF, "the recorder is closed", Path(str(self._directory)),
                                     durable_bytes=0)
-            self._write(self._prefix + topic, topic, message, durable=durable, sync=sync)
+            self._write(self._prefix + topic, topic, message, durable=durable, sync=sync, payload=payload)
             if self._error is not None:
                 raise self._error
             return writer
@@ -368,10 +370,12 @@ class Recorder:
         self._error = None
         log.info("recording %s", self._writer.path)
 
-    def _write(self, key: str, topic: str, message: dict, durable: bool, sync: bool | None = None) -> bool:
-        """Write one message; False if the writer failed. A durable one is fsynced now when
-        ``sync`` (default: in-process), else only committed: a separate recorder fsyncs in
-        ``_acknowledge``, once for what has queued up."""
+    def _write(self, key: str, topic: str, message: dict, durable: bool, sync: bool | None = None,
+               payload: bytes | None = None) -> bool:
+        """Write one message (``payload``: its ``encode_json`` bytes, if the caller has them);
+        False if the writer failed. A durable one is fsynced now when ``sync`` (default:
+        in-process), else only committed: a separate recorder fsyncs in ``_acknowledge``, once
+        for what has queued up."""
         assert self._writer is not None
         if sync is None:
             sync = self._in_process
@@ -382,9 +386,11 @@ class Recorder:
             channel = self._channels[topic] = channel_schema(topic)
         schema_name, schema = channel
         log_time_ns = time.time_ns()
+        if payload is None:
+            payload = encode_json(message)
         try:
             self._writer.write(key, message, log_time_ns, durable=durable,
-                               schema_name=schema_name, schema=schema, sync=sync)
+                               schema_name=schema_name, schema=schema, sync=sync, payload=payload)
         except LogWriteError as err:
             # A full disk must pause the campaign, not corrupt it: stop acknowledging and say why.
             self._error = err
@@ -392,7 +398,7 @@ class Recorder:
             return False
         if self._tap is not None:
             try:
-                self._tap(key, topic, message, log_time_ns)
+                self._tap(key, topic, message, log_time_ns, payload)
             except Exception:            # a viewer's trouble is never the record's
                 self._throttle.warning("tap", "the live view failed on a message on %s", topic,
                                        exc_info=True)

@@ -496,8 +496,10 @@ class SegmentWriter:
     def write(self, topic: str, message: Mapping[str, Any], log_time_ns: int,
               publish_time_ns: int | None = None, durable: bool = False, *,
               schema_name: str | None = None, schema: Mapping[str, Any] | None = None,
-              sequence: int = 0, sync: bool = True) -> int:
-        """Append one message; returns its index in the segment (0-based).
+              sequence: int = 0, sync: bool = True, payload: bytes | None = None) -> int:
+        """Append one message; returns its index in the segment (0-based). ``payload``: the
+        message as ``cell.record.codec.encode_json`` already gave it (a caller that needs the
+        bytes too encodes once), else encoded here.
 
         The topic's channel is registered on first use with ``schema_name`` and a JSON-Schema
         ``schema`` (looked up in cell.record.foxglove.FOXGLOVE_SCHEMAS when omitted). With ``durable=True`` the
@@ -508,7 +510,8 @@ class SegmentWriter:
         """
         if not isinstance(message, Mapping):
             raise TypeError("an MCAP JSON message must be a mapping")
-        payload = encode_json(message if isinstance(message, dict) else dict(message))
+        if payload is None:
+            payload = encode_json(message if isinstance(message, dict) else dict(message))
         publish = log_time_ns if publish_time_ns is None else publish_time_ns
         # validated here: mcap's Writer would fail half-way through a record otherwise
         if not (0 <= log_time_ns < 1 << 64 and 0 <= publish < 1 << 64):
