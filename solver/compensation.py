@@ -28,7 +28,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from solver.errors import InputError
-from solver.fileio import csv_rows, parse_real, write_text_atomic
+from solver.fileio import csv_records, csv_rows, parse_real, write_text_atomic
 from solver.kinematics import CHAINS, chain_frames
 from solver.calibfile import load_forward_model
 from solver.model import RobotModel
@@ -263,11 +263,7 @@ def read_targets(path: str | Path, model: RobotModel, with_poses: bool) -> Targe
     ids: list[str] = []
     values: list[list[float]] = []
     lines: list[int] = []
-    for line, row in rows:
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) < len(header):
-            raise InputError(path, f"{len(row)} values but the header has {len(header)} columns", line=line)
+    for line, row in csv_records(path, rows, len(header)):
         vals = [parse_real(path, line, c, row[col[c]]) for c in need]
         for i, name in enumerate(joints):
             v = vals[len(need) - len(joints) + i]

@@ -110,6 +110,17 @@ def csv_rows(path: str | Path) -> Iterator[tuple[int, list[str]]]:
         yield reader.line_num, row
 
 
+def csv_records(path: str | Path, rows: Iterator[tuple[int, list[str]]], width: int) -> Iterator[tuple[int, list[str]]]:
+    """The data rows left in ``rows`` (``csv_rows`` after its header): blank rows skipped, a row
+    with fewer than the header's ``width`` values an InputError at its line."""
+    for line, row in rows:
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) < width:
+            raise InputError(path, f"{len(row)} values but the header has {width} columns", line=line)
+        yield line, row
+
+
 def parse_real(path: str | Path, line: int, field: str, text: str, limit: float | None = None,
                unit: str = "") -> float:
     """A finite number from a CSV cell, or an InputError at ``path:line: field``. With ``limit``,

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from solver.errors import InputError
-from solver.fileio import csv_rows, parse_real
+from solver.fileio import csv_records, csv_rows, parse_real
 from solver.model import MAX_SMRS, RobotModel
 
 # 1 km: laser trackers measure out to ~80 m, so a coordinate beyond this is a unit or typing error
@@ -157,11 +157,7 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
     seen: dict[tuple[int, int], int] = {}
     first_q: dict[int, tuple[list[float], int]] = {}
     first_from: dict[int, tuple[list[float], int]] = {}
-    for line, row in rows:
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) < len(header):
-            raise InputError(path, f"{len(row)} values but the header has {len(header)} columns", line=line)
+    for line, row in csv_records(path, rows, len(header)):
         pose = _integer(path, line, "pose", row[col["pose"]])
         if not POSE_ID_RANGE[0] <= pose <= POSE_ID_RANGE[1]:
             raise InputError(path, f"pose id {pose} does not fit a 64-bit integer", line=line, field="pose")
@@ -285,11 +281,7 @@ def read_deviation_csv(path: str | Path) -> Measurements:
     col = {name: header.index(name) for name in (*DEVIATION_COLUMNS, *joints)}
     poses, qs, xyzs = [], [], []
     seen: dict[int, int] = {}
-    for line, row in rows:
-        if not row or all(not c.strip() for c in row):
-            continue
-        if len(row) < len(header):
-            raise InputError(path, f"{len(row)} values but the header has {len(header)} columns", line=line)
+    for line, row in csv_records(path, rows, len(header)):
         pose = _integer(path, line, "step_order", row[col["step_order"]])
         if pose in seen:
             raise InputError(path, f"step {pose} is already on line {seen[pose]}", line=line, field="step_order")
