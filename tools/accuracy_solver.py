@@ -154,33 +154,18 @@ def joint_faults_case(nominal, args: argparse.Namespace, console: Console) -> No
 
 
 def coupled_case(nominal, args: argparse.Namespace, console: Console) -> None:
-    """A coupled wrist with play on its motors: backlash modelled on the motors against on the joints."""
+    """A coupled wrist: its terms modelled on the motors against on the joints, with play on the
+    motors (``--model backlash``) and with soft motor gears (``--model compliance``)."""
     coupled = replace(nominal, extra={**nominal.extra, "transmission": [list(map(float, r)) for r in WRIST]})
     on_joints = replace(coupled, extra={**coupled.extra, "joint_errors_on": "joint"})
-    table = Table(title="coupled wrist, play 0.04 / 0.05 / 0.06 deg on motors 4-6, --model backlash; "
-                        "held-out error against truth")
-    for col in ("seed", "motor side µm", "CR µm", "ratio", "joint side µm", "ratio", "geometric µm"):
-        table.add_column(col, justify="right")
-    err2, joint2, cr2 = [], [], []
-    for seed in track(range(args.seeds), description="coupled wrist", console=Console(stderr=True)):
-        world = make_world(coupled, seed=seed, faults=JointFaults(play_deg=WRIST_PLAY_DEG, transmission=WRIST))
-        fit, true_fit = world.dataset(args.poses, seed)
-        held, true_held = world.dataset(args.held_out, seed + 10_000, first_pose=100_001)
-        motor = calibrate(coupled, fit, "sum", model="backlash")
-        joint = calibrate(on_joints, fit, "sum", model="backlash")
-        geometric = calibrate(coupled, fit, "sum")
-        err, cr = truth_error_mm(motor.model, held, true_held), cramer_rao(world, motor, fit, true_fit, held)
-        joint_err = truth_error_mm(joint.model, held, true_held)
-        err2.append(err ** 2)
-        joint2.append(joint_err ** 2)
-        cr2.append(cr ** 2)
-        table.add_row(str(seed), f"{err * 1e3:.2f}", f"{cr * 1e3:.2f}", f"{err / cr:.2f}", f"{joint_err * 1e3:.2f}",
-                      f"{joint_err / cr:.2f}", f"{truth_error_mm(geometric.model, held, true_held) * 1e3:.2f}")
-    console.print(table)
-    console.print(f"coupled wrist: held-out error / Cramér–Rao (RMS over seeds): motor side "
-                  f"{np.sqrt(np.sum(err2) / np.sum(cr2)):.2f} (target <= 1.2), joint side "
-                  f"{np.sqrt(np.sum(joint2) / np.sum(cr2)):.2f}")
-    coupled_compliance(coupled, on_joints, args, console)
+    motor_against_joint(coupled, on_joints, "backlash", "coupled wrist",
+                        "coupled wrist, play 0.04 / 0.05 / 0.06 deg on motors 4-6, --model backlash",
+                        lambda seed: make_world(coupled, seed=seed,
+                                                faults=JointFaults(play_deg=WRIST_PLAY_DEG, transmission=WRIST)),
+                        args, console, with_geometric=True)
+    motor_against_joint(coupled, on_joints, "compliance", "coupled wrist compliance",
+                        "coupled wrist, motor gears bend (WRIST_COMPLIANCE), --model compliance",
+                        lambda seed: make_world(coupled, seed=seed, compliance=WRIST_COMPLIANCE), args, console)
 
 
 # the wrist motors' gears are the soft ones, under a tool 100 mm off the flange axis
@@ -188,32 +173,35 @@ WRIST_COMPLIANCE = JointCompliance(masses=OFF_AXIS_TOOL_MASSES, stiffness_nm_per
                                    transmission=WRIST)
 
 
-def coupled_compliance(coupled, on_joints, args: argparse.Namespace, console: Console) -> None:
-    """The coupled wrist's motors bend (``WRIST_COMPLIANCE``): compliance on the motors against on the joints."""
-    table = Table(title="coupled wrist, motor gears bend (WRIST_COMPLIANCE), --model compliance; "
-                        "held-out error against truth")
-    for col in ("seed", "motor side µm", "CR µm", "ratio", "joint side µm", "ratio"):
+def motor_against_joint(coupled, on_joints, model: str, label: str, title: str, world_of,
+                        args: argparse.Namespace, console: Console, with_geometric: bool = False) -> None:
+    """``model`` fitted with its terms on the motors (``coupled``) and on the joints
+    (``on_joints``) in the worlds ``world_of(seed)``: held-out error against truth and the
+    Cramér–Rao floor of the motor-side fit."""
+    table = Table(title=f"{title}; held-out error against truth")
+    for col in ("seed", "motor side µm", "CR µm", "ratio", "joint side µm", "ratio",
+                *(("geometric µm",) if with_geometric else ())):
         table.add_column(col, justify="right")
     err2, joint2, cr2 = [], [], []
-    for seed in track(range(args.seeds), description="coupled compliance", console=Console(stderr=True)):
-        world = make_world(coupled, seed=seed, compliance=WRIST_COMPLIANCE)
+    for seed in track(range(args.seeds), description=label, console=Console(stderr=True)):
+        world = world_of(seed)
         fit, true_fit = world.dataset(args.poses, seed)
         held, true_held = world.dataset(args.held_out, seed + 10_000, first_pose=100_001)
-        motor = calibrate(coupled, fit, "sum", model="compliance")
-        joint = calibrate(on_joints, fit, "sum", model="compliance")
+        motor = calibrate(coupled, fit, "sum", model=model)
+        joint = calibrate(on_joints, fit, "sum", model=model)
         err, cr = truth_error_mm(motor.model, held, true_held), cramer_rao(world, motor, fit, true_fit, held)
         joint_err = truth_error_mm(joint.model, held, true_held)
         err2.append(err ** 2)
         joint2.append(joint_err ** 2)
         cr2.append(cr ** 2)
+        geometric = ((f"{truth_error_mm(calibrate(coupled, fit, 'sum').model, held, true_held) * 1e3:.2f}",)
+                     if with_geometric else ())
         table.add_row(str(seed), f"{err * 1e3:.2f}", f"{cr * 1e3:.2f}", f"{err / cr:.2f}", f"{joint_err * 1e3:.2f}",
-                      f"{joint_err / cr:.2f}")
+                      f"{joint_err / cr:.2f}", *geometric)
     console.print(table)
-    console.print(f"coupled wrist compliance: held-out error / Cramér–Rao (RMS over seeds): motor side "
+    console.print(f"{label}: held-out error / Cramér–Rao (RMS over seeds): motor side "
                   f"{np.sqrt(np.sum(err2) / np.sum(cr2)):.2f} (target <= 1.2), joint side "
                   f"{np.sqrt(np.sum(joint2) / np.sum(cr2)):.2f}")
-
-
 
 
 def compliance_case(nominal, args: argparse.Namespace, console: Console) -> None:
