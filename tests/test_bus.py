@@ -692,6 +692,10 @@ def test_a_flood_of_bad_payloads_is_a_few_log_lines(router: tuple[Bus, str],
                 publisher.put(b'{"i": "' + b"x" * 2_000_000 + b'"}')
             for _ in range(1000):
                 publisher.put(b'{"boom": true}')
+            # the last puts before a session closes may never leave it: go on until the failing
+            # callback is seen (its warning is throttled, so repeats add no line)
+            assert wait_for(lambda: publisher.put(b'{"boom": true}') or any(
+                "callback failed" in r.getMessage() for r in caplog.records), 20.0)
         finally:
             raw.close()
         # after the flood the subscriber still works (repeated: a put just before a session
