@@ -12,7 +12,7 @@ import scipy.linalg
 
 from solver import kinematics
 from solver.compliance import compliance_for
-from solver.identifiability import RESOLVABLE_PIVOT, analyse
+from solver.identifiability import RESOLVABLE_PIVOT, TIE_BREAK, analyse
 from solver.kinematics import chain_frames, flange_poses, identification_jacobian
 from solver.model import RobotModel, se3_exp
 
@@ -78,6 +78,20 @@ def test_jacobian_is_built_in_place(nominal: RobotModel) -> None:
     assert peak < J.nbytes + p.nbytes + 2 * block, (peak, J.nbytes, block)
 
 
+def test_of_columns_equal_to_rounding_the_earlier_is_kept_whatever_rounding_favours() -> None:
+    """j1.theta and base.rz move the readings alike, to rounding; which of the two pivoted QR
+    picks followed the rounding of the LAPACK build (a new scipy held j1.theta, not base.rz).
+    The earlier in the layout is kept, with the later's pivot a hair larger or smaller."""
+    rng = np.random.default_rng(3)
+    J = rng.normal(size=(60, 4))
+    for hair in (1 + 4e-16, 1 - 4e-16, 1 + 1e-13):
+        twin = J.copy()
+        twin[:, 2] = twin[:, 0] * hair                     # column 2 is column 0, rounding aside
+        ident = analyse(twin, np.ones(4), ["a", "b", "c", "d"])
+        assert list(ident.identified) == [0, 1, 3], hair
+        assert {f.name: f.reason for f in ident.fixed}["c"].startswith("linearly dependent: ≈ +1·a")
+
+
 def test_identifiability_from_r_says_what_the_tall_matrix_says(nominal: RobotModel) -> None:
     """The held columns' residuals after projection on the identified ones, and the condition
     number, computed on the tall scaled Jacobian itself, agree with what ``analyse`` derives
@@ -88,7 +102,7 @@ def test_identifiability_from_r_says_what_the_tall_matrix_says(nominal: RobotMod
     J = J.reshape(-1, J.shape[2])
     scale, names = model.parameter_scale(), model.parameter_names()
     ident = analyse(J, scale, names)
-    Js = J * scale
+    Js = J * scale * (1.0 - TIE_BREAK * np.arange(J.shape[1]) / J.shape[1])   # analyse's tie-break
     _, R, perm = scipy.linalg.qr(Js, mode="economic", pivoting=True)
     pivots = np.abs(np.diag(R))
     rank = int((pivots > RESOLVABLE_PIVOT * pivots[0]).sum())
