@@ -64,22 +64,37 @@ def store(tmp_path: Path) -> CampaignStore:
 # ------------------------------------------------------------------------------------ 1. the recorder
 
 def test_in_process_recorder_takes_the_record_only_from_its_sequencer(
-        bus: Bus, store: CampaignStore, caplog: pytest.LogCaptureFixture) -> None:
+        store: CampaignStore, caplog: pytest.LogCaptureFixture) -> None:
+    """Another process on the cell's bus (here a second session on loopback) puts on the
+    durable keys: refused, every one; the cell's own viewers' copy of what ``record`` took is
+    no refusal; the other's telemetry is recorded."""
     plan = store.plan()
     pose = plan.ids[0]
-    recorder = Recorder.for_campaign(bus, store, plan)
-    try:
-        for _ in range(50):                                  # someone else's, on the very keys
-            bus.publish(msg.MEASUREMENT, reading(store.id, pose, 1, x=666.0))
-            bus.publish(msg.EVENT, msg.to_dict(msg.EventMessage(store.id, msg.EventKind.FINISHED, "forged", 1)))
-        own = reading(store.id, pose, 1, x=42.0)
-        assert recorder.record(msg.MEASUREMENT, own, durable=True) == recorder.segment.name
-        bus.publish(msg.MEASUREMENT, own)                    # its echo for viewers: not a refusal
-    finally:
-        recorder.close()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Bus("atk", BusConfig(mode="router", listen=(endpoint,))) as bus, \
+            Bus("atk", BusConfig(mode="client", connect=(endpoint,))) as other:
+        recorder = Recorder.for_campaign(bus, store, plan)
+        try:
+            forged = reading(store.id, pose, 1, x=666.0)
+            assert wait_for(lambda: other.publish(msg.MEASUREMENT, forged) or recorder.refused > 0)
+            time.sleep(0.3)                                  # the probes still on their way land
+            before = recorder.refused                        # connected: from now on none is lost
+            joints = msg.to_dict(msg.JointsMessage(store.id, pose, [0.0] * 6, [0.0] * 6, 1))
+            for _ in range(50):                              # someone else's, on the very keys
+                other.publish(msg.MEASUREMENT, reading(store.id, pose, 1, x=666.0))
+                other.publish(msg.EVENT, msg.to_dict(msg.EventMessage(store.id, msg.EventKind.FINISHED,
+                                                                      "forged", 1)))
+            other.publish(msg.JOINTS, joints)
+            own = reading(store.id, pose, 1, x=42.0)
+            assert recorder.record(msg.MEASUREMENT, own, durable=True) == recorder.segment.name
+            bus.publish(msg.MEASUREMENT, own)                # its copy for viewers: not a refusal
+            wait_for(lambda: recorder.refused - before >= 100)
+        finally:
+            recorder.close()
     assert [m["xyz_mm"][0] for m in recorded(store.directory, msg.MEASUREMENT)] == [42.0]
     assert not store.record().finished, "a forged finished event reached the record"
-    assert recorder.refused == 100
+    assert len(recorded(store.directory, msg.JOINTS)) == 1
+    assert recorder.refused - before == 100
     lines = [r.getMessage() for r in caplog.records if "did not hand over" in r.getMessage()]
     assert len(lines) == 1, lines                            # refused and logged, once per 10 s
 

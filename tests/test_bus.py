@@ -108,6 +108,31 @@ def test_publish_subscribe_between_sessions(router: tuple[Bus, str]) -> None:
         assert b.key("robot/joints") == f"kincell/{CELL}/robot/joints"
 
 
+def test_own_messages_reach_local_sinks_and_not_remote_only_subscribers(router: tuple[Bus, str]) -> None:
+    """What the in-process recorder stands on: this process's own publishes come to an
+    ``on_publish`` sink as built and as encoded (never decoded again), a ``remote_only``
+    subscription sees only other sessions' puts, and a failing sink stops neither the publish
+    nor the other sinks."""
+    bus, endpoint = router
+    own: list[tuple[str, dict, bytes]] = []
+    remote, everything = Inbox(), Inbox()
+    bus.on_publish(lambda key, m, payload: 1 / 0)                # a broken sink: logged, no more
+    sink = bus.on_publish(lambda key, m, payload: own.append((key, m, payload)))
+    bus.subscribe("robot/**", remote, remote_only=True)
+    bus.subscribe("robot/**", everything)
+    with client(endpoint) as other:
+        assert publish_until(other, "robot/joints", {"who": "other"},
+                             lambda: remote.has(f"kincell/{CELL}/robot/joints"))
+        bus.publish("robot/joints", {"who": "own", "q": [1.5]})
+        assert wait_for(lambda: {"who": "own", "q": [1.5]} in [m for _, m in everything.items])
+        time.sleep(0.1)
+        assert all(m == {"who": "other"} for _, m in remote.items)
+        assert own == [(f"kincell/{CELL}/robot/joints", {"who": "own", "q": [1.5]}, b'{"who":"own","q":[1.5]}')]
+        sink.undeclare()
+        bus.publish("robot/joints", {"who": "own", "q": [2.5]})
+        assert len(own) == 1
+
+
 def test_bad_payloads_and_raising_callbacks_do_not_kill_the_subscriber(
         router: tuple[Bus, str], caplog: pytest.LogCaptureFixture) -> None:
     _, endpoint = router

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -93,10 +94,10 @@ def test_holdout_is_what_was_measured_in_plan_order() -> None:
 class SlowRecorder(Recorder):
     """The real recorder on a slow disk: a closing event takes 0.3 s to reach the segment."""
 
-    def _write(self, key: str, topic: str, message: dict, durable: bool) -> bool:
+    def _write(self, key: str, topic: str, message: dict, durable: bool, **kw: Any) -> bool:
         if topic == msg.EVENT and message.get("kind") in msg.CLOSING_EVENTS:
             time.sleep(0.3)
-        return super()._write(key, topic, message, durable)
+        return super()._write(key, topic, message, durable, **kw)
 
 
 def test_the_closing_event_is_recorded_before_the_run_returns(tmp_path: Path) -> None:

@@ -657,6 +657,17 @@ def answer(key: str, handler: Callable[[dict[str, Any] | None], dict[str, Any]],
     return False, encode_json({"error": reason})
 
 
+class LocalSink:
+    """A ``Bus.on_publish`` callback; ``undeclare()`` ends it (as a subscriber's does)."""
+
+    def __init__(self, bus: Bus, callback: Callable[[str, dict[str, Any], bytes], None]) -> None:
+        self._bus, self.callback = bus, callback
+        self.throttle = Throttle(_log, 10.0)
+
+    def undeclare(self) -> None:
+        self._bus._drop_sink(self)
+
+
 class Bus:
     """The process's Zenoh session on one cell; every key is ``kincell/<cell>/<suffix>``.
 
@@ -678,6 +689,7 @@ class Bus:
         self._lock = threading.Lock()
         self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}    # by (key, blocking)
         self._declared: list[Any] = []      # subscribers, queryables, tokens: alive until close
+        self._sinks: tuple[LocalSink, ...] = ()   # on_publish's: this process's own messages
         self._closed = False
 
     def __enter__(self) -> Bus:
@@ -694,6 +706,7 @@ class Bus:
             self._closed = True
             entities = [*self._declared, *self._publishers.values()]
             self._declared.clear()
+            self._sinks = ()
             self._publishers.clear()
         for entity in reversed(entities):
             try:
@@ -748,11 +761,36 @@ class Bus:
             publisher.put(payload)
         except zenoh.ZError as exc:
             raise BusError(f"publish on {key}: {zenoh_reason(exc)}") from None
+        for sink in self._sinks:
+            with _running_callback():           # a sink's log line goes out after, not inside
+                try:
+                    sink.callback(key, message, payload)
+                except Exception:
+                    sink.throttle.warning("sink", "a local sink failed on %s", short(key), exc_info=True)
+
+    def on_publish(self, callback: Callable[[str, dict[str, Any], bytes], None]) -> LocalSink:
+        """Hand ``callback(full key, message, payload)`` every message this process publishes,
+        on the publishing thread, right after the put (so it must only enqueue). The in-process
+        recorder takes the process's own messages here, as built and encoded once, instead of
+        back through Zenoh (decoded, parsed and encoded again), and subscribes with
+        ``remote_only`` for what other processes put. ``undeclare()`` of the returned handle
+        ends it; closing the bus does too."""
+        sink = LocalSink(self, callback)
+        with self._lock:
+            if self._closed:
+                raise BusError("the bus is closed")
+            self._sinks = (*self._sinks, sink)
+        return sink
+
+    def _drop_sink(self, sink: LocalSink) -> None:
+        with self._lock:
+            self._sinks = tuple(s for s in self._sinks if s is not sink)
 
     def subscribe(self, pattern: str, callback: Callable[[str, dict[str, Any]], None],
-                  cell: str | None = None) -> zenoh.Subscriber[None]:
+                  cell: str | None = None, remote_only: bool = False) -> zenoh.Subscriber[None]:
         """Call ``callback(full key, message)`` for each JSON object put on keys matching
-        ``pattern``. Non-JSON payloads and payloads over ``MAX_MESSAGE_BYTES`` (not decoded) are
+        ``pattern`` (``remote_only``: put by other processes, not this one's session). Non-JSON
+        payloads and payloads over ``MAX_MESSAGE_BYTES`` (not decoded) are
         dropped; a raising callback is logged and the subscription goes on: one bad message must
         not silence a recorder. Each kind of trouble is logged at most once per 10 s per
         subscription, so a flood of bad messages is a few log lines.
@@ -782,7 +820,8 @@ class Bus:
                     throttle.warning(f"callback:{type(exc).__name__}", "subscriber callback failed on %s",
                                      short(where), exc_info=True)
 
-        return self._keep(self._session.declare_subscriber(key, on_sample))
+        return self._keep(self._session.declare_subscriber(
+            key, on_sample, allowed_origin=zenoh.Locality.REMOTE if remote_only else zenoh.Locality.ANY))
 
     def serve(self, suffix: str,
               handler: Callable[[dict[str, Any] | None], dict[str, Any]]) -> zenoh.Queryable[None]:

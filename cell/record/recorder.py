@@ -10,9 +10,11 @@ waiting for the disk. Two ways to run, one class:
   (and fsynced, when durable): the acknowledgement is the return. ``record_pending`` is the
   pipelined form: it returns once the message is committed to the file, with a ``PendingAck``
   whose ``wait`` returns after the fsync that covers it (one fsync serves every reading committed
-  before it started, and runs while the tracker measures the next SMR). Measurements and events that
-  arrive *from the bus* are ignored — any local process can put on those keys, only the
-  sequencer's own count;
+  before it started, and runs while the tracker measures the next SMR). The process's own
+  telemetry (joints, progress, tf, scene, log) comes by ``Bus.on_publish``, as built and encoded
+  once, never back through Zenoh; the bus subscription takes only what other processes put.
+  Measurements and events that arrive *from the bus* are refused — any local process can put on
+  those keys, only the sequencer's own count;
 * **as its own process** (``cell record``, ``Recorder(bus, root=...)``): it takes everything from
   the bus, which is why only the cell's sequencer identity may put on the durable keys there
   (``cell.record.bus.acl_config``). A ``started`` / ``resumed`` / ``announce`` event names the
@@ -37,7 +39,6 @@ import logging
 import queue
 import threading
 import time
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
@@ -56,7 +57,6 @@ DURABLE_TOPICS = (msg.MEASUREMENT, msg.EVENT)
 QUEUE_SIZE = 4096            # samples waiting for the writer thread, all kinds
 TELEMETRY_BACKLOG = 2048     # telemetry is dropped once this many wait: durable ones keep room
 REFUSAL_LOG_S = 10.0         # one log line per refusal kind (and per drop) in this many seconds
-OWN_ECHOES = 64              # the sequencer's last messages, recognised when they come back on the bus
 ACK_BATCH = 64               # a separate recorder fsyncs and acks at least this often in a burst,
 ACK_DELAY_S = 0.005          # and when its oldest unacknowledged write waited this long (telemetry flowing)
 _STOP = object()
@@ -119,7 +119,6 @@ class Recorder:
         self._count_lock = threading.Lock()
         self.dropped = 0                          # telemetry dropped because the queue was full
         self.refused = 0                          # messages refused by validation
-        self._own: deque[bytes] = deque(maxlen=OWN_ECHOES)   # what record() took, as on the wire
         self._tap = tap
         self._channels: dict[str, tuple[str, dict]] = {}   # channel_schema per topic, made once
         self._unsynced: list[tuple[str, str, str]] = []    # a separate recorder's acks awaiting the fsync
@@ -128,7 +127,9 @@ class Recorder:
             self._open(*_campaign)
         self._thread = threading.Thread(target=self._drain, name="recorder", daemon=True)
         self._thread.start()
-        self._subscription = bus.subscribe("**", self._on_sample)
+        # in-process: this process's messages by hand (on_publish), the bus for the others'
+        self._local = bus.on_publish(self._on_local) if self._in_process else None
+        self._subscription = bus.subscribe("**", self._on_sample, remote_only=self._in_process)
 
     @classmethod
     def for_campaign(cls, bus: Any, store: Any, plan: Any,
@@ -145,10 +146,10 @@ class Recorder:
 
     def close(self) -> None:
         """Stop listening, write what is queued, close the segment."""
-        undeclare = getattr(self._subscription, "undeclare", None)
-        if undeclare:
+        for entity in (self._local, self._subscription):
             try:
-                undeclare()
+                if entity is not None:
+                    entity.undeclare()
             except Exception:             # the bus may be closed already
                 pass
         self._queue.put(_STOP)
@@ -182,8 +183,7 @@ class Recorder:
             parsed = msg.parse_strict(topic, message)
         assert self._scope is not None, "record() is the in-process recorder's"
         self._scope.check(parsed)
-        payload = encode_json(message)             # one encoding: the echo check, the segment, the tap
-        self._own.append(payload)                  # its echo from the bus is no forgery
+        payload = encode_json(message)             # one encoding: the segment and the tap
         with self._write_lock:
             if self._error is not None:
                 raise self._error
@@ -197,22 +197,39 @@ class Recorder:
             return writer
 
     # ------------------------------------------------------------------------ the bus's path
+    def _topic(self, key: str) -> str | None:
+        """The suffix of ``key`` if it is data to record (acks and commands are not)."""
+        topic = key[len(self._prefix):] if key.startswith(self._prefix) else key
+        return None if topic == msg.ACK or topic.startswith(msg.CMD + "/") else topic
+
     def _on_sample(self, key: str, message: dict) -> None:
         """On a Zenoh thread: sort out what is not ours, enqueue the rest, never wait."""
-        topic = key[len(self._prefix):] if key.startswith(self._prefix) else key
-        if topic == msg.ACK or topic.startswith(msg.CMD + "/"):
-            return                                    # acks are not data; commands are not data
+        topic = self._topic(key)
+        if topic is None:
+            return
         durable = topic in DURABLE_TOPICS
         if durable and self._in_process:              # only the sequencer's own count, by record()
-            if encode_json(message) not in self._own:
-                self._refuse("not-ours", "refused a message on %s that the sequencer did not hand "
-                             "over (%d refused so far)", topic, self.refused + 1)
+            self._refuse("not-ours", "refused a message on %s that the sequencer did not hand "
+                         "over (%d refused so far)", topic, self.refused + 1)
             return
+        self._enqueue(key, topic, message, None, durable)
+
+    def _on_local(self, key: str, message: dict, payload: bytes) -> None:
+        """On the publishing thread of this process (``Bus.on_publish``): its telemetry, to be
+        written as built. Its durable messages came by ``record`` already (this is their copy
+        for viewers)."""
+        topic = self._topic(key)
+        if topic is not None and topic not in DURABLE_TOPICS:
+            self._enqueue(key, topic, message, payload, False)
+
+    def _enqueue(self, key: str, topic: str, message: dict, payload: bytes | None, durable: bool) -> None:
+        """Queue one message for the writer thread (``payload``: this process's own, as encoded
+        when published; None: from the bus, to be validated); never waits."""
         if not durable and self._queue.qsize() >= TELEMETRY_BACKLOG:
             self._dropped(topic)
             return
         try:
-            self._queue.put_nowait((key, topic, message))
+            self._queue.put_nowait((key, topic, message, payload))
         except queue.Full:                            # durable: unacknowledged, so repeated
             self._dropped(topic)
 
@@ -276,8 +293,9 @@ class Recorder:
         self._synced.extend(acks)
         return None
 
-    def _handle(self, key: str, topic: str, message: dict) -> None:
-        """On the writer thread: validate, open/close as announced, write, acknowledge."""
+    def _handle(self, key: str, topic: str, message: dict, payload: bytes | None = None) -> None:
+        """On the writer thread: validate (not this process's own telemetry, which comes with its
+        ``payload``), open/close as announced, write, acknowledge."""
         kind = message.get("kind") if topic == msg.EVENT else None
         failure: dict | None = None
         with self._write_lock:
@@ -291,7 +309,7 @@ class Recorder:
             if self._writer is None or self._scope is None:
                 return                                # nothing announced yet: not a campaign's data
             try:
-                parsed = self._validate(topic, message)
+                parsed = message if payload is not None else self._validate(topic, message)
             except msg.Refused as err:
                 refusal = err
             else:
@@ -310,7 +328,7 @@ class Recorder:
                     self._unsynced.append((parsed.campaign, ack_key, self._writer.path.name))
                 elif self._error is not None:
                     failure = self._failure(parsed.campaign)
-            elif not self._write(key, topic, message, durable=False) and self._error is not None:
+            elif not self._write(key, topic, message, durable=False, payload=payload) and self._error is not None:
                 failure = self._failure(self._scope.campaign)
             if kind in msg.CLOSING_EVENTS:
                 failure = self._sync_unsynced() or failure
