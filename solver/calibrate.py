@@ -282,7 +282,8 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
     initial = register(nominal, fit)
     names = initial.parameter_names()
     objective = _objective(method, fit, initial)          # minimax starts from the sum fit
-    ident: Identifiability = analyse(objective(initial)[1], initial.parameter_scale(), names)
+    ident: Identifiability = analyse(objective(initial)[1], initial.parameter_scale(), names,
+                                     preference=initial.layout.preference)
     free = ident.identified
     group = 6 if method == "pose" else 3            # residual rows per weighted unit
     fitted = robust_fit(initial, objective, free, group, loss)

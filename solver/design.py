@@ -89,7 +89,8 @@ def observability_model(robot: RobotModel, base_guess: np.ndarray, q_pool: np.nd
     q = np.atleast_2d(q_pool)
     k = located.n_smrs
     _, J = identification_jacobian(located, q, np.tile(np.arange(k), q.shape[0]), np.repeat(np.arange(q.shape[0]), k))
-    ident = analyse(J.reshape(-1, len(names)), located.parameter_scale(), names)
+    ident = analyse(J.reshape(-1, len(names)), located.parameter_scale(), names,
+                    preference=located.layout.preference)
     return ObservabilityModel(located, tuple(names[j] for j in ident.identified), ident.identified)
 
 

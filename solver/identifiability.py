@@ -23,9 +23,9 @@ import scipy.linalg
 
 RESOLVABLE_PIVOT = 1e-4     # relative pivot on the scaled Jacobian below which a column is held
 # Columns equal up to rounding (j1.theta and base.rz, say) tie in the pivot search, and which one
-# rounding favours changes with the LAPACK build. Column k is weighted by 1 - TIE_BREAK * k / P
-# for the search only: far above rounding (1e-16), far below any difference that means
-# something, so of tied columns the one earlier in the layout is kept, on every machine.
+# rounding favours changes with the LAPACK build. The column of preference rank r is weighted by
+# 1 - TIE_BREAK * r / P: far above rounding (1e-16), far below any difference that means
+# something, so of tied columns the preferred is kept, on every machine.
 TIE_BREAK = 1e-9
 EXACT_DEPENDENCE = 1e-9     # relative size of what the identified columns leave of an exact combination
 
@@ -48,10 +48,13 @@ class Identifiability:
 
 
 def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
-            tol: float = RESOLVABLE_PIVOT) -> Identifiability:
-    """Identifiable parameter set of ``jacobian`` (rows, P) whose columns are in ``names`` order."""
+            tol: float = RESOLVABLE_PIVOT, preference: np.ndarray | None = None) -> Identifiability:
+    """Identifiable parameter set of ``jacobian`` (rows, P) whose columns are in ``names`` order.
+    ``preference``: (P,) ranks, lower kept first among columns the readings cannot tell apart
+    (``ParameterLayout.preference``); None: the earlier column."""
     P = jacobian.shape[1]
-    Js = jacobian * (scale * (1.0 - TIE_BREAK * np.arange(P) / max(P, 1)))
+    rank_of = np.arange(P) if preference is None else np.asarray(preference)
+    Js = jacobian * (scale * (1.0 - TIE_BREAK * rank_of / max(P, 1)))
     # Only R is needed: Q's columns are orthonormal, so what the identified columns leave of a
     # held one, its least-squares combination of them and the condition number all follow from
     # R (forming Q, then lstsq and an SVD on the tall matrix, was most of the time at 10^4 poses).

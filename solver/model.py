@@ -73,6 +73,11 @@ class ParameterLayout:
     angle_mask: np.ndarray                     # (P,) bool: radians inside, degrees in files
     scale: np.ndarray                          # (P,) 1 mm ~ 1 mrad ~ one compliance unit
     units: tuple[str, ...]                     # file unit per parameter: "mm", "deg" or ""
+    # (P,) which of parameters the readings cannot tell apart is identified (lower first):
+    # the base and the SMRs, placed by the installation and truly unknown, before the arm's own
+    # geometry (the maker's nominal, which the controller's compensation then changes less),
+    # then the joint errors; layout order within each (solver.identifiability)
+    preference: np.ndarray
 
     @staticmethod
     def of(model: "RobotModel") -> "ParameterLayout":
@@ -156,6 +161,9 @@ def _layout(convention: str, has_beta: tuple[bool, ...], n_smrs: int,
     scale = np.where(angle, ANGLE_SCALE, LENGTH_SCALE)
     scale[first_comp:] = error_scales
     units = tuple("deg" if angle[i] else "" if i >= first_comp else "mm" for i in range(len(names)))
+    preferred = [*range(base, first_comp), *range(base), *range(first_comp, len(names))]
+    preference = np.empty(len(names), dtype=int)
+    preference[preferred] = np.arange(len(names))
     return ParameterLayout(
         structure=(convention, has_beta, n_smrs, error_blocks),
         convention=convention, names=tuple(names),
@@ -166,7 +174,8 @@ def _layout(convention: str, has_beta: tuple[bool, ...], n_smrs: int,
         base_rotation=slice(base + 3, base + 6), smr_blocks=smr_blocks,
         smrs=slice(first_smr, first_comp), compliance=error_slices[0], periodic=error_slices[1],
         backlash=error_slices[2], joint_errors=slice(first_comp, len(names)),
-        angle_mask=_frozen(angle, bool), scale=_frozen(scale, float), units=units)
+        angle_mask=_frozen(angle, bool), scale=_frozen(scale, float), units=units,
+        preference=_frozen(preference, int))
 
 
 @dataclass(frozen=True)

@@ -78,10 +78,12 @@ def test_jacobian_is_built_in_place(nominal: RobotModel) -> None:
     assert peak < J.nbytes + p.nbytes + 2 * block, (peak, J.nbytes, block)
 
 
-def test_of_columns_equal_to_rounding_the_earlier_is_kept_whatever_rounding_favours() -> None:
+def test_of_columns_equal_to_rounding_the_preferred_is_kept_whatever_rounding_favours(
+        nominal: RobotModel) -> None:
     """j1.theta and base.rz move the readings alike, to rounding; which of the two pivoted QR
-    picks followed the rounding of the LAPACK build (a new scipy held j1.theta, not base.rz).
-    The earlier in the layout is kept, with the later's pivot a hair larger or smaller."""
+    picked followed the rounding of the LAPACK build (scipy 1.17 swapped them). The preferred
+    one is kept, with the other's pivot a hair larger or smaller: the earlier column by default,
+    the layout's preference (the base and the SMRs before the arm's geometry) in the solver."""
     rng = np.random.default_rng(3)
     J = rng.normal(size=(60, 4))
     for hair in (1 + 4e-16, 1 - 4e-16, 1 + 1e-13):
@@ -90,6 +92,12 @@ def test_of_columns_equal_to_rounding_the_earlier_is_kept_whatever_rounding_favo
         ident = analyse(twin, np.ones(4), ["a", "b", "c", "d"])
         assert list(ident.identified) == [0, 1, 3], hair
         assert {f.name: f.reason for f in ident.fixed}["c"].startswith("linearly dependent: ≈ +1·a")
+        ident = analyse(twin, np.ones(4), ["a", "b", "c", "d"], preference=np.array([3, 2, 1, 0]))
+        assert list(ident.identified) == [1, 2, 3], hair
+    layout = nominal.layout
+    ranks = {name: layout.preference[i] for i, name in enumerate(layout.names)}
+    assert ranks["base.rz"] < ranks["j1.theta"] and ranks["smr1.z"] < ranks["j6.d"]
+    assert sorted(layout.preference) == list(range(layout.size))
 
 
 def test_identifiability_from_r_says_what_the_tall_matrix_says(nominal: RobotModel) -> None:
@@ -101,8 +109,8 @@ def test_identifiability_from_r_says_what_the_tall_matrix_says(nominal: RobotMod
     _, J = identification_jacobian(model, q, np.tile(np.arange(3), 30), np.repeat(np.arange(30), 3))
     J = J.reshape(-1, J.shape[2])
     scale, names = model.parameter_scale(), model.parameter_names()
-    ident = analyse(J, scale, names)
-    Js = J * scale * (1.0 - TIE_BREAK * np.arange(J.shape[1]) / J.shape[1])   # analyse's tie-break
+    ident = analyse(J, scale, names, preference=model.layout.preference)
+    Js = J * scale * (1.0 - TIE_BREAK * model.layout.preference / J.shape[1])   # analyse's tie-break
     _, R, perm = scipy.linalg.qr(Js, mode="economic", pivoting=True)
     pivots = np.abs(np.diag(R))
     rank = int((pivots > RESOLVABLE_PIVOT * pivots[0]).sum())

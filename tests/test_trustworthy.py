@@ -102,7 +102,7 @@ def test_ur5_keeps_the_25_resolvable_parameters_and_converges(ur5: RobotModel, s
     assert result.condition_number < 1e4
     reasons = {f.name: f.reason for f in result.fixed}
     assert "not resolved by these readings" in reasons["j5.theta"]
-    assert "linearly dependent" in reasons["base.rz"]
+    assert "linearly dependent: ≈ +1·base.rz" in reasons["j1.theta"]   # the base takes it (layout.preference)
     assert result.solver.converged and result.solver.lm_iterations < 20
     assert result.solver.stop_reason
     # the calibrated arm predicts the held-out poses to the noise (0.02 mm per axis)

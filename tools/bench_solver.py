@@ -199,7 +199,8 @@ def main() -> None:
     with threadpool_limits(limits=1, user_api="blas"):
         initial = register(nominal, data)
         objective = point_residuals(data)
-        free = analyse(objective(initial)[1], initial.parameter_scale(), initial.parameter_names()).identified
+        free = analyse(objective(initial)[1], initial.parameter_scale(), initial.parameter_names(),
+                       preference=initial.layout.preference).identified
         warm = levenberg_marquardt(initial, objective, free).model
         cons = DistanceConstraints.from_data(data, warm.n_smrs)
         sqp_s, sqp = timed(lambda: minimax_sqp(warm, data, free, cons), args.repeat)
