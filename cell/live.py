@@ -7,7 +7,9 @@ Foxglove's own SDK (``foxglove-sdk``; no protocol code of ours), plus the robot 
   (``cell.record.recorder.channel_schema``). A layout made on a recording works live and back.
 * **Off the cell's path.** ``feed`` only queues; one thread of the server's encodes, remembers
   and logs, in the order fed, so the recorder (and the robot waiting on its acks) never waits on
-  a viewer (tools/bench_live.py measures what is left on the path).
+  a viewer; it wakes every ``SERVE_EVERY_S`` at most and serves what came meanwhile in one
+  pass, so the cell's threads are not switched away from once per message
+  (tools/bench_live.py measures what is left on the path).
 * **The present at once.** A client that subscribes to a channel gets that channel's state first:
   the latest frames and joints, every scene update and reading of the campaign so far, the latest
   progress, the recent events and log lines. The SDK's server is one sink for all its clients, so
@@ -51,6 +53,12 @@ REPLAY: dict[str, str | int] = {msg.JOINTS: "latest", msg.PROGRESS: "latest", ms
 # messages the SDK queues per client before it drops the oldest: room for the replay of a long
 # campaign (a reading and a scene update per SMR and configuration) on top of the live stream
 BACKLOG = 32768
+# The server's thread wakes at most this often: what was fed meanwhile goes out in one pass, so
+# a campaign's ~9 messages per configuration cost the cell's threads a few thread switches, not
+# one each. A viewer sees a message at most this much later: about one frame of a 60 Hz display.
+# tools/bench_live.py, same run: waking per message cost the cell 20 % more time per
+# configuration, 5 ms 11 %, 15 ms 6 %.
+SERVE_EVERY_S = 0.015
 VIEW_COMMANDS = frozenset({"status"})     # what a view-only server still answers: it changes nothing
 URDF_URI = "package://kincell/robot.urdf"
 Handler = Callable[[str, "dict | None"], dict]
@@ -121,12 +129,19 @@ class LiveServer:
             self._queue.put((key, topic, message, log_time_ns, data))
 
     def _serve_fed(self) -> None:
-        while (item := self._queue.get()) is not None:
-            try:
-                self._serve(*item)
-            except Exception:                 # a viewer's trouble is never the cell's
-                self._throttle.warning("serve", "the live view failed on a message on %s", item[1],
-                                       exc_info=True)
+        while True:
+            batch = [self._queue.get()]
+            while not self._queue.empty():
+                batch.append(self._queue.get_nowait())
+            for item in batch:
+                if item is None:
+                    return
+                try:
+                    self._serve(*item)
+                except Exception:             # a viewer's trouble is never the cell's
+                    self._throttle.warning("serve", "the live view failed on a message on %s", item[1],
+                                           exc_info=True)
+            time.sleep(SERVE_EVERY_S)
 
     def _serve(self, key: str, topic: str, message: dict, log_time_ns: int, data: bytes | None) -> None:
         channel = self._channels[key]
