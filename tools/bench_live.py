@@ -13,15 +13,21 @@ Measured in the same run:
   and fsync come next) to the client's receipt, p50 / p99 — target p99 < 50 ms; and from the
   record's log time (written) to receipt: the live path alone;
 * the cell's own time per configuration (``RunResult.overhead_s``), live on against off —
-  target: less than 10 % more.
+  target: less than 10 % more — pooled over the rounds, and round by round (each live-on run
+  against the live-off run just before it, the median over rounds: this machine's load drifts
+  between rounds by more than the difference measured).
 
-    python tools/bench_live.py [--plan plans/irb2600.yaml] [--repeat 2]
+``--client-cpu N`` runs the client on CPU N only and the cell on the others, live off and on
+alike: as near as one machine comes to the viewer on the operator's machine.
+
+    python tools/bench_live.py [--plan plans/irb2600.yaml] [--repeat 2] [--client-cpu N]
 """
 from __future__ import annotations
 
 import argparse
 import base64
 import json
+import os
 import shutil
 import subprocess
 import tempfile
@@ -52,7 +58,8 @@ def campaign(plan: Path, tmp: Path, name: str, hooks: RunHooks | None = None) ->
         store.release()
 
 
-def watched(plan: Path, tmp: Path, name: str, node: str) -> tuple[list[float], list[float], list[float], float]:
+def watched(plan: Path, tmp: Path, name: str, node: str,
+            client_cpus: set[int] | None = None) -> tuple[list[float], list[float], list[float], float]:
     """One run with the live server and a client: (overhead per configuration, latency from the
     reading's timestamp, latency from its log time, seconds; the time spent in ``feed`` on the
     recorder's path per configuration)."""
@@ -60,7 +67,8 @@ def watched(plan: Path, tmp: Path, name: str, node: str) -> tuple[list[float], l
     with LiveServer(default_config().cell, LiveAddress("127.0.0.1", 0)) as live, open(out, "w") as sink:
         client = subprocess.Popen([node, str(CLIENT / "client.js"), f"ws://127.0.0.1:{live.port}",
                                    "--seconds", "600", "--print-only", "/tracker/measurement"],
-                                  cwd=CLIENT, stdout=sink)
+                                  cwd=CLIENT, stdout=sink, preexec_fn=None if client_cpus is None
+                                  else lambda: os.sched_setaffinity(0, client_cpus))
         try:
             deadline = time.monotonic() + 20
             while '"op":"advertise"' not in out.read_text():
@@ -94,19 +102,33 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--plan", type=Path, default=REPO / "plans" / "irb2600.yaml")
     ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--client-cpu", type=int, default=None,
+                    help="run the client on this CPU only and the cell on the others, live off "
+                         "and on alike: the viewer's machine, as far as one machine can stand in")
     args = ap.parse_args()
+    client_cpus = None
+    if args.client_cpu is not None:
+        cpus = os.sched_getaffinity(0)
+        if args.client_cpu not in cpus or len(cpus) < 2:
+            raise SystemExit(f"--client-cpu {args.client_cpu}: not one of this process's CPUs {sorted(cpus)}, "
+                             "or no other left for the cell")
+        client_cpus = {args.client_cpu}
+        os.sched_setaffinity(0, cpus - client_cpus)
     node = shutil.which("node")
     if node is None or not (CLIENT / "node_modules").is_dir():
         raise SystemExit(f"needs node and `npm ci` in {CLIENT}")
     off, on, stamp, logged, fed = [], [], [], [], []
+    paired: list[tuple[float, float]] = []    # per round: on / off, mean and p50 (same load)
     with tempfile.TemporaryDirectory() as tmp, Progress(console=Console(stderr=True)) as progress:
         task = progress.add_task("campaigns (off, on alternately)", total=2 * args.repeat)
         campaign(args.plan, Path(tmp), "warm-up")  # imports and first-call costs, counted nowhere
         for i in range(args.repeat):              # alternated, so load drifts hit both alike
-            off += campaign(args.plan, Path(tmp), f"off{i}")
+            off_run = campaign(args.plan, Path(tmp), f"off{i}")
+            off += off_run
             progress.advance(task)
-            overhead, from_stamp, from_log, fed_s = watched(args.plan, Path(tmp), f"on{i}", node)
+            overhead, from_stamp, from_log, fed_s = watched(args.plan, Path(tmp), f"on{i}", node, client_cpus)
             on += overhead
+            paired.append((np.mean(overhead) / np.mean(off_run), np.median(overhead) / np.median(off_run)))
             fed.append(fed_s)
             stamp += from_stamp
             logged += from_log
@@ -129,6 +151,9 @@ def main() -> None:
                   f"{off_mean * 1e3:.2f} / {off50 * 1e3:.2f} ms", "1.00")
     table.add_row("cell time per configuration, live on, mean / p50", f"{on_mean * 1e3:.2f} / {on50 * 1e3:.2f} ms",
                   f"{on_mean / off_mean:.3f} (mean), {on50 / off50:.3f} (p50); target < 1.10")
+    pair_mean, pair50 = np.median(np.array(paired), axis=0)
+    table.add_row("the same, round by round (each live-on run against the live-off run before it)",
+                  f"{pair_mean:.3f} / {pair50:.3f}", "median over rounds of on / off, mean / p50; target < 1.10")
     feed_ms = float(np.median(fed)) * 1e3
     table.add_row("live view's own time on the cell's path per configuration (feed)", f"{feed_ms:.3f} ms",
                   f"{feed_ms / (off50 * 1e3):.3f} of the live-off p50; target < 0.10")
