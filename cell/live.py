@@ -88,7 +88,7 @@ class LiveServer:
         self._channels = {self._prefix + topic: self._channel(topic) for topic in LIVE_TOPICS}
         self._topic_of = {key: key[len(self._prefix):] for key in self._channels}
         self._reset()
-        self._queue: queue.SimpleQueue[tuple[str, str, dict, int, bytes | None] | None] = queue.SimpleQueue()
+        self._queue: queue.Queue[tuple[str, str, dict, int, bytes | None] | None] = queue.Queue()
         self._worker = threading.Thread(target=self._serve_fed, name="kincell-live", daemon=True)
         self._worker.start()
         services = [] if handler is None else [self._service(name, handler) for name in msg.COMMANDS]
@@ -135,13 +135,20 @@ class LiveServer:
                 batch.append(self._queue.get_nowait())
             for item in batch:
                 if item is None:
+                    self._queue.task_done()
                     return
                 try:
                     self._serve(*item)
                 except Exception:             # a viewer's trouble is never the cell's
                     self._throttle.warning("serve", "the live view failed on a message on %s", item[1],
                                            exc_info=True)
+                finally:
+                    self._queue.task_done()
             time.sleep(SERVE_EVERY_S)
+
+    def wait_served(self) -> None:
+        """Return once everything fed so far is served (and remembered for newcomers)."""
+        self._queue.join()
 
     def _serve(self, key: str, topic: str, message: dict, log_time_ns: int, data: bytes | None) -> None:
         channel = self._channels[key]

@@ -263,8 +263,8 @@ class Sequencer:
         joints = self._move(pose, target)
         with self._device_time():
             self.clock.wait(self.dwell_s, self._stop)
-        self.bus.publish(msg.JOINTS, msg.to_dict(msg.JointsMessage(
-            self.store.id, pose, [float(v) for v in target], [float(v) for v in joints], time.time_ns())))
+        self._telemetry(msg.JOINTS, msg.JointsMessage(
+            self.store.id, pose, [float(v) for v in target], [float(v) for v in joints], time.time_ns()))
         model = self._prediction_model(record, pose)
         self._joints_rad = np.radians(joints)
         # one walk per configuration: the prediction, and the deflection the frames are drawn at
@@ -546,16 +546,25 @@ class Sequencer:
         log.log(level, "%s: %s", event.kind.value, detail)
         return True
 
-    def _hand_over(self, topic: str, message: msg.MeasurementMessage | msg.EventMessage, durable: bool,
-                   required: bool | None = None) -> bool:
+    def _telemetry(self, topic: str, message: msg.JointsMessage | msg.ProgressMessage | dict) -> None:
+        """Publish telemetry (a message dataclass, or a Foxglove message dict) for viewers, and
+        have the in-process recorder write the same bytes, here on this thread (no disk wait:
+        it is not fsynced)."""
+        typed = not isinstance(message, dict)
+        payload = self.bus.publish(topic, msg.to_dict(message) if typed else message)
+        self._hand_over(topic, message, durable=False, payload=payload)
+
+    def _hand_over(self, topic: str, message: msg.MeasurementMessage | msg.EventMessage | msg.JointsMessage
+                   | msg.ProgressMessage | dict, durable: bool, required: bool | None = None,
+                   payload: bytes | None = None) -> bool:
         """Give ``message`` to the in-process recorder (nothing without one); whether it was
         written. A ``required`` one (default: the durable ones) that cannot be written pauses the
         campaign; another failure is only logged (the pause that follows a failure is itself an
-        event the disk will not take)."""
+        event the disk will not take). ``payload``: its bytes, when already encoded."""
         if self.recorder is None:
             return True
         try:
-            self.recorder.record(topic, message, durable)
+            self.recorder.record(topic, message, durable, payload=payload)
             return True
         except LogWriteError as err:
             if not (durable if required is None else required):
@@ -586,7 +595,7 @@ class Sequencer:
         eta = elapsed / run_done * (total - self.stats.done) if run_done and not final else None
         progress = msg.ProgressMessage(self.store.id, state, self.stats.done, total, self.stats.measured,
                                        self.stats.skipped, self.stats.retries, elapsed, eta, time.time_ns())
-        self.bus.publish(msg.PROGRESS, msg.to_dict(progress))
+        self._telemetry(msg.PROGRESS, progress)
         if self.on_progress:
             self.on_progress(progress)
 
@@ -611,7 +620,7 @@ class Sequencer:
             q = q + deflection[0]
         if self._placements is None or self._placements[0] is not model:
             self._placements = (model, chain_placements(model))
-        self.bus.publish(msg.TF, link_frames(link_transforms(model, q, self._placements[1]), time.time_ns()))
+        self._telemetry(msg.TF, link_frames(link_transforms(model, q, self._placements[1]), time.time_ns()))
 
     def _publish_smr_scene(self, pose: int, spheres: list) -> None:
         """One SceneUpdate per pose: measured and predicted SMRs as spheres in the tracker frame,
@@ -621,4 +630,4 @@ class Sequencer:
                     for smr, measured, predicted in spheres
                     for kind, xyz in (("measured", measured), ("predicted", predicted))]
         entities.append(beam_entity([float(v) for v in spheres[-1][1]], now))   # the beam, as it ends
-        self.bus.publish(msg.SCENE, scene_update(entities))
+        self._telemetry(msg.SCENE, scene_update(entities))

@@ -28,6 +28,7 @@ from cell.campaign import CampaignStore
 from cell.config import CellConfig, default_config
 from cell.record import messages as msg
 from cell.record.bus import Bus, BusConfig
+from cell.record.foxglove import log_message
 from cell.record.recorder import TELEMETRY_BACKLOG, Recorder
 from cell.record.segments import list_segments, read_segment
 from cell.runner import RunOptions, run_campaign, start_campaign
@@ -119,16 +120,17 @@ def test_a_reading_outside_the_schema_or_the_plan_is_refused(bus: Bus, store: Ca
 
 def test_a_telemetry_flood_is_bounded_and_the_record_still_goes_through(
         bus: Bus, store: CampaignStore, caplog: pytest.LogCaptureFixture) -> None:
-    """Zenoh callbacks only enqueue: 10,000 joints messages in a burst cost no waiting, the
-    queue keeps at most ``TELEMETRY_BACKLOG`` of them, and a durable record made meanwhile is
-    written at once (it has no queue to wait in)."""
+    """What reaches the recorder on its own (log lines of this process, by ``Bus.on_publish``;
+    another process's telemetry, by Zenoh callbacks) is only enqueued: 10,000 log lines in a
+    burst cost no waiting, the queue keeps at most ``TELEMETRY_BACKLOG`` of them, and a durable
+    record made meanwhile is written at once (it has no queue to wait in)."""
     plan = store.plan()
     recorder = Recorder.for_campaign(bus, store, plan)
-    joints = msg.to_dict(msg.JointsMessage(store.id, plan.ids[0], [0.0] * 6, [0.0] * 6, 1))
+    line = log_message("INFO", "flood", "attacker", 1)
     try:
         t0 = time.perf_counter()
         for _ in range(10_000):
-            bus.publish(msg.JOINTS, joints)
+            bus.publish(msg.LOG, line)
         flood_s = time.perf_counter() - t0
         t0 = time.perf_counter()
         recorder.record(msg.MEASUREMENT, reading(store.id, plan.ids[0], 1), durable=True)
@@ -138,7 +140,7 @@ def test_a_telemetry_flood_is_bounded_and_the_record_still_goes_through(
     print(f"10,000 puts in {flood_s:.2f} s; durable record meanwhile {record_s * 1000:.1f} ms; "
           f"dropped {recorder.dropped}")
     assert record_s < 1.0
-    written = len(recorded(store.directory, msg.JOINTS))
+    written = len([m for m in recorded(store.directory, msg.LOG) if m["message"] == "flood"])
     assert written + recorder.dropped == 10_000, (written, recorder.dropped, recorder.refused)
     assert recorder.dropped == 0 or written >= TELEMETRY_BACKLOG
     assert len([r for r in caplog.records if "queue full" in r.getMessage()]) <= 2

@@ -411,6 +411,7 @@ def test_a_long_campaign_is_replayed_whole(tmp_path: Path) -> None:
     with LiveServer(CELL, LiveAddress("127.0.0.1", free_port())) as live:
         for k in range(n):
             live.feed(TOPICS[1], "scene", scene_update([smr_sphere("measured", 1, [k, 0.0, 0.0], 1, pose=k)]), 1 + k)
+        live.wait_served()                    # the client joins after the campaign, not during it
         client = Client(command, f"ws://127.0.0.1:{live.port}", tmp_path / "long.jsonl", "--topics", TOPICS[1],
                         "--seconds", "4")
         client.wait()

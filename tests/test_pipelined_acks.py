@@ -79,9 +79,9 @@ class SlowRecorder(Recorder):
             self.timeline.handed.append((handed, pending.ticket))
         return pending
 
-    def record(self, topic: str, message: dict, durable: bool) -> str:
+    def record(self, topic: str, message: dict, durable: bool, payload: bytes | None = None) -> str:
         handed = time.perf_counter()
-        name = super().record(topic, message, durable)
+        name = super().record(topic, message, durable, payload)
         if topic == msg.MEASUREMENT:                  # returned: fsynced, the ack
             self.timeline.acked.append((handed, time.perf_counter()))
         return name

@@ -736,8 +736,9 @@ class Bus:
             self._declared.append(entity)
         return entity
 
-    def publish(self, suffix: str, message: dict[str, Any], lossy: bool = False) -> None:
-        """Put ``message`` as JSON, reliably. On a congested link a ``BLOCKING_TOPICS`` message
+    def publish(self, suffix: str, message: dict[str, Any], lossy: bool = False) -> bytes:
+        """Put ``message`` as JSON, reliably; returns the bytes put (a caller that also records
+        them encodes once). On a congested link a ``BLOCKING_TOPICS`` message
         waits for room (Zenoh closes a link that never drains, so the wait ends); any other, or
         any with ``lossy`` (a copy for viewers of what is already durable), is dropped, so a
         flood or a stalled viewer never holds up the publisher.
@@ -767,6 +768,7 @@ class Bus:
                     sink.callback(key, message, payload)
                 except Exception:
                     sink.throttle.warning("sink", "a local sink failed on %s", short(key), exc_info=True)
+        return payload
 
     def on_publish(self, callback: Callable[[str, dict[str, Any], bytes], None]) -> LocalSink:
         """Hand ``callback(full key, message, payload)`` every message this process publishes,

@@ -10,11 +10,14 @@ waiting for the disk. Two ways to run, one class:
   (and fsynced, when durable): the acknowledgement is the return. ``record_pending`` is the
   pipelined form: it returns once the message is committed to the file, with a ``PendingAck``
   whose ``wait`` returns after the fsync that covers it (one fsync serves every reading committed
-  before it started, and runs while the tracker measures the next SMR). The process's own
-  telemetry (joints, progress, tf, scene, log) comes by ``Bus.on_publish``, as built and encoded
-  once, never back through Zenoh; the bus subscription takes only what other processes put.
-  Measurements and events that arrive *from the bus* are refused — any local process can put on
-  those keys, only the sequencer's own count;
+  before it started, and runs while the tracker measures the next SMR). The sequencer hands over
+  its telemetry (joints, progress, tf, scene) the same way (``record(..., durable=False)``),
+  written on its own thread: a queue to the writer thread cost it more, the two threads
+  convoying on the segment's lock. The rest of the process's messages (the log) come by
+  ``Bus.on_publish``, as built and encoded once; nothing of its own comes back through Zenoh,
+  whose subscription takes only what other processes put. Measurements and events that arrive
+  *from the bus* are refused — any local process can put on those keys, only the sequencer's
+  own count;
 * **as its own process** (``cell record``, ``Recorder(bus, root=...)``): it takes everything from
   the bus, which is why only the cell's sequencer identity may put on the durable keys there
   (``cell.record.bus.acl_config``). A ``started`` / ``resumed`` / ``announce`` event names the
@@ -54,6 +57,9 @@ log = logging.getLogger(__name__)
 FOXGLOVE_TOPICS = {msg.TF: "foxglove.FrameTransforms", msg.SCENE: "foxglove.SceneUpdate",
                    msg.LOG: "foxglove.Log"}
 DURABLE_TOPICS = (msg.MEASUREMENT, msg.EVENT)
+# what the sequencer hands the in-process recorder itself (record, record_pending); the rest of
+# its process's messages come by Bus.on_publish
+SEQUENCER_TOPICS = frozenset({*DURABLE_TOPICS, msg.JOINTS, msg.PROGRESS, msg.TF, msg.SCENE})
 QUEUE_SIZE = 4096            # samples waiting for the writer thread, all kinds
 TELEMETRY_BACKLOG = 2048     # telemetry is dropped once this many wait: durable ones keep room
 REFUSAL_LOG_S = 10.0         # one log line per refusal kind (and per drop) in this many seconds
@@ -158,13 +164,15 @@ class Recorder:
             self._close_segment()
 
     # ------------------------------------------------------------------------ the sequencer's path
-    def record(self, topic: str, message: Any, durable: bool) -> str:
+    def record(self, topic: str, message: Any, durable: bool, payload: bytes | None = None) -> str:
         """Write the sequencer's own ``message`` on ``topic`` (fsynced first when ``durable``) and
         return the segment's name: the acknowledgement. ``message``: the topic's dataclass, as
-        the sequencer built it (typed: not parsed again), or a payload dict (parsed strictly).
-        Raises ``LogWriteError`` when the disk refuses (the campaign must pause) and
-        ``messages.Refused`` for a message outside the campaign (a bug of the caller)."""
-        return self._take(topic, message, durable, sync=True).path.name
+        the sequencer built it (typed: not parsed again), a payload dict (parsed strictly), or
+        a Foxglove message (tf, scene: the viewer's shape, not checked); ``payload``: its
+        ``encode_json`` bytes, if the caller has them. Raises ``LogWriteError`` when the disk
+        refuses (the campaign must pause) and ``messages.Refused`` for a message outside the
+        campaign (a bug of the caller)."""
+        return self._take(topic, message, durable, sync=True, payload=payload).path.name
 
     def record_pending(self, topic: str, message: Any) -> PendingAck:
         """Write the sequencer's own durable ``message`` and have it fsynced in the background:
@@ -174,16 +182,19 @@ class Recorder:
         writer.request_sync()
         return PendingAck(writer, ticket)
 
-    def _take(self, topic: str, message: Any, durable: bool, sync: bool) -> SegmentWriter:
+    def _take(self, topic: str, message: Any, durable: bool, sync: bool,
+              payload: bytes | None = None) -> SegmentWriter:
         """Validate and write one of the sequencer's messages; the writer it went to. A typed
         one is only checked against the campaign (it was built, not received); a dict is parsed."""
-        if isinstance(message, msg.MESSAGE_TYPES[topic]):
-            parsed, message = message, msg.to_dict(message)
-        else:
-            parsed = msg.parse_strict(topic, message)
         assert self._scope is not None, "record() is the in-process recorder's"
-        self._scope.check(parsed)
-        payload = encode_json(message)             # one encoding: the segment and the tap
+        if topic not in FOXGLOVE_TOPICS:
+            if isinstance(message, msg.MESSAGE_TYPES[topic]):
+                parsed, message = message, msg.to_dict(message)
+            else:
+                parsed = msg.parse_strict(topic, message)
+            self._scope.check(parsed)
+        if payload is None:
+            payload = encode_json(message)         # one encoding: the segment and the tap
         with self._write_lock:
             if self._error is not None:
                 raise self._error
@@ -215,11 +226,11 @@ class Recorder:
         self._enqueue(key, topic, message, None, durable)
 
     def _on_local(self, key: str, message: dict, payload: bytes) -> None:
-        """On the publishing thread of this process (``Bus.on_publish``): its telemetry, to be
-        written as built. Its durable messages came by ``record`` already (this is their copy
-        for viewers)."""
+        """On the publishing thread of this process (``Bus.on_publish``): its log lines and
+        anything else not the sequencer's (``SEQUENCER_TOPICS`` came by ``record`` already; this
+        is their copy for viewers), written as built."""
         topic = self._topic(key)
-        if topic is not None and topic not in DURABLE_TOPICS:
+        if topic is not None and topic not in SEQUENCER_TOPICS:
             self._enqueue(key, topic, message, payload, False)
 
     def _enqueue(self, key: str, topic: str, message: dict, payload: bytes | None, durable: bool) -> None:
