@@ -773,10 +773,10 @@ class Bus:
     def on_publish(self, callback: Callable[[str, dict[str, Any], bytes], None]) -> LocalSink:
         """Hand ``callback(full key, message, payload)`` every message this process publishes,
         on the publishing thread, right after the put (so it must only enqueue). The in-process
-        recorder takes the process's own messages here, as built and encoded once, instead of
-        back through Zenoh (decoded, parsed and encoded again), and subscribes with
-        ``remote_only`` for what other processes put. ``undeclare()`` of the returned handle
-        ends it; closing the bus does too."""
+        recorder takes here what of its process's messages the sequencer does not hand it itself
+        (the log lines), as built and encoded once, instead of back through Zenoh (decoded,
+        parsed and encoded again), and subscribes with ``remote_only`` for what other processes
+        put. ``undeclare()`` of the returned handle ends it; closing the bus does too."""
         sink = LocalSink(self, callback)
         with self._lock:
             if self._closed:
