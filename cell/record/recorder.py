@@ -305,8 +305,8 @@ class Recorder:
         return None
 
     def _handle(self, key: str, topic: str, message: dict, payload: bytes | None = None) -> None:
-        """On the writer thread: validate (not this process's own telemetry, which comes with its
-        ``payload``), open/close as announced, write, acknowledge."""
+        """On the writer thread: validate (not what this process published, which comes with its
+        ``payload``: the log lines), open/close as announced, write, acknowledge."""
         kind = message.get("kind") if topic == msg.EVENT else None
         failure: dict | None = None
         with self._write_lock:
