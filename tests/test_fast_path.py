@@ -12,13 +12,14 @@ from typing import Iterator
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from cell.campaign import CampaignStore
 from cell.config import CellConfig
 from cell.record import messages as msg
 from cell.record.bus import Bus, BusConfig
 from cell.record.codec import encode_json
-from cell.record.foxglove import frame_transform, link_frames
+from cell.record.foxglove import frame_transform, link_frames, rotation_quaternion
 from cell.record.recorder import Recorder
 from cell.record.segments import list_segments, read_segment
 from cell.runner import start_campaign
@@ -101,14 +102,29 @@ def test_link_frames_are_frame_transforms_of_the_urdf_links(nominal) -> None:
         kept = link_transforms(nominal, q, placements)
         assert [(p, c) for p, c, _ in links] == [(p, c) for p, c, _ in kept]
         assert all(np.array_equal(a, b) for (_, _, a), (_, _, b) in zip(links, kept))
-        from scipy.spatial.transform import Rotation
         expected = [frame_transform(p, c, (m[:3, 3] / 1000.0).tolist(),
                                     Rotation.from_matrix(m[:3, :3]).as_quat().tolist(), 42) for p, c, m in links]
-        assert link_frames(links, 42) == {"transforms": expected}
+        got = link_frames(links, 42)["transforms"]
+        assert [{**t, "rotation": None} for t in got] == [{**t, "rotation": None} for t in expected]
+        assert np.allclose([list(t["rotation"].values()) for t in got],
+                           [list(t["rotation"].values()) for t in expected], rtol=0, atol=1e-15)
     bad = link_transforms(nominal, np.zeros(nominal.n_joints))
     bad[1] = (bad[1][0], bad[1][1], np.full((4, 4), np.nan))
     with pytest.raises(ValueError):
         link_frames(bad, 42)
+
+
+def test_rotation_quaternion_is_scipys() -> None:
+    """The scalar quaternion of ``link_frames`` is scipy's (same branch, same sign) to the last
+    bit or so, on random rotations and on the half turns and ties where the branch changes."""
+    turns = [np.eye(3), np.diag([1.0, -1, -1]), np.diag([-1.0, 1, -1]), np.diag([-1.0, -1, 1])]
+    turns += [Rotation.from_euler(axis, a).as_matrix() for axis in "xyz" for a in np.linspace(-np.pi, np.pi, 25)]
+    matrices = np.concatenate([Rotation.random(2000, random_state=5).as_matrix(), turns])
+    expected = Rotation.from_matrix(matrices).as_quat()
+    got = np.array([rotation_quaternion(m) for m in matrices])
+    assert np.abs(got - expected).max() < 1e-15
+    with pytest.raises(ValueError):
+        rotation_quaternion(np.full((3, 3), np.nan).tolist())
 
 
 def test_the_readings_kept_in_plan_order_are_the_record_sorted() -> None:

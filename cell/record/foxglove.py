@@ -216,29 +216,44 @@ def frame_transforms(transforms: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     return {"transforms": [dict(t) for t in transforms]}
 
 
+def rotation_quaternion(rows: Sequence[Sequence[float]]) -> tuple[float, float, float, float]:
+    """The unit quaternion (x, y, z, w) of a rotation matrix given as three rows (an orthonormal
+    3x3, or the top-left of a 4x4). The branch on the largest of the trace and the diagonal
+    (Shepperd's) as scipy's ``Rotation.from_matrix`` takes it, so the result is scipy's; scalar,
+    because for the dozen links of one message scipy's call costs ten times the arithmetic."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = (row[:3] for row in rows[:3])
+    trace = r00 + r11 + r22
+    if trace > max(r00, r11, r22):      # ties go to the diagonal, as scipy's argmax sends them
+        q = (r21 - r12, r02 - r20, r10 - r01, 1.0 + trace)
+    elif r00 >= r11 and r00 >= r22:
+        q = (1.0 - trace + 2.0 * r00, r10 + r01, r20 + r02, r21 - r12)
+    elif r11 >= r22:
+        q = (r01 + r10, 1.0 - trace + 2.0 * r11, r21 + r12, r02 - r20)
+    else:
+        q = (r02 + r20, r12 + r21, 1.0 - trace + 2.0 * r22, r10 - r01)
+    norm = math.sqrt(sum(v * v for v in q))
+    if not norm > 1e-12:                 # also NaN
+        raise ValueError("not a rotation matrix")
+    x, y, z, w = (v / norm for v in q)
+    return x, y, z, w
+
+
 def link_frames(links: Sequence[tuple[str, str, Any]], timestamp_ns: int) -> dict[str, Any]:
     """A foxglove.FrameTransforms of (parent, child, parent<-child 4x4 in mm) links, such as
     ``solver.urdf.link_transforms`` gives: the robot's URDF tree at one joint reading, so a 3-D
     panel that loads the URDF draws the arm where the cell's model puts it.
 
-    What ``frame_transform`` builds, for all links at once (the cell publishes this at every
-    configuration): finiteness is checked on the whole array, each quaternion is normalised as
-    ``_quat`` does it."""
-    import numpy as np
-    from scipy.spatial.transform import Rotation
-    matrices = np.asarray([m for _, _, m in links], dtype=float)
-    if not np.isfinite(matrices).all():
+    What ``frame_transform`` builds with ``rotation_quaternion``, for all links at once (the cell
+    publishes this at every configuration): finiteness is checked once, on all the numbers."""
+    matrices = [m.tolist() if hasattr(m, "tolist") else m for _, _, m in links]
+    if not all(math.isfinite(v) for m in matrices for row in m[:3] for v in row):
         raise ValueError("link transforms must be finite")
     stamp = foxglove_time(timestamp_ns)
-    quats = Rotation.from_matrix(matrices[:, :3, :3]).as_quat().tolist()
     out = []
-    for (parent, child, _), (x, y, z), q in zip(links, (matrices[:, :3, 3] / 1000.0).tolist(), quats):
-        norm = math.sqrt(sum(v * v for v in q))
-        if norm < 1e-12:
-            raise ValueError("quaternion has zero norm")
-        qx, qy, qz, qw = (v / norm for v in q)
+    for (parent, child, _), m in zip(links, matrices):
+        qx, qy, qz, qw = rotation_quaternion(m)
         out.append({"timestamp": dict(stamp), "parent_frame_id": parent, "child_frame_id": child,
-                    "translation": {"x": x, "y": y, "z": z},
+                    "translation": {"x": m[0][3] / 1000.0, "y": m[1][3] / 1000.0, "z": m[2][3] / 1000.0},
                     "rotation": {"x": qx, "y": qy, "z": qz, "w": qw}})
     return {"transforms": out}
 
@@ -330,5 +345,6 @@ def log_message(level: int | str, text: str, name: str, timestamp_ns: int, *,
 
 __all__ = [
     "FOXGLOVE_SCHEMAS", "LOG_LEVELS", "TRACKER_FRAME", "entity_deletion", "foxglove_time", "frame_transform",
-    "frame_transforms", "log_message", "scene_update", "smr_sphere", "sphere_entity",
+    "frame_transforms", "link_frames", "log_message", "rotation_quaternion", "scene_update", "smr_sphere",
+    "sphere_entity",
 ]
