@@ -168,8 +168,18 @@ def test_buffered_messages_are_flushed_by_count_and_by_time(tmp_path: Path) -> N
     while path.stat().st_size < w.size_bytes and time.monotonic() < deadline:
         time.sleep(0.02)
     assert path.stat().st_size == w.size_bytes    # flushed by the timer, no further write
+    # a batch begun while the timer runs for an earlier one (committed meanwhile by a durable
+    # write) is not announced to it: the timer itself finds it when it runs out
+    w.write("t", {"i": 6}, T0)
+    w.write("t", {"i": 7}, T0, durable=True)
+    w.write("t", {"i": 8}, T0)
+    assert path.stat().st_size < w.size_bytes
+    deadline = time.monotonic() + 3
+    while path.stat().st_size < w.size_bytes and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert path.stat().st_size == w.size_bytes
     w.close()
-    assert [m.message["i"] for m in read_segment(path).messages] == list(range(6))
+    assert [m.message["i"] for m in read_segment(path).messages] == list(range(9))
 
 
 def test_segments_are_numbered_and_never_overwritten(tmp_path: Path) -> None:

@@ -402,6 +402,7 @@ class SegmentWriter:
         self._seal_hash = SEAL_GENESIS
         self._counts: dict[str, int] = {}
         self._pending_since: float | None = None
+        self._flusher_idle = False          # the flusher waits with no deadline: a batch must wake it
         self._durable_bytes = 0
         self._messages_written = 0
         self._failure: LogWriteError | None = None
@@ -550,7 +551,8 @@ class SegmentWriter:
                 self._commit(fsync=False)
             elif self._pending_since is None:
                 self._pending_since = time.monotonic()
-                self._wake.notify_all()
+                if self._flusher_idle:        # waiting for a deadline, it looks again then itself
+                    self._wake.notify_all()
             return index
 
     def add_channel(self, topic: str, schema_name: str,
@@ -809,12 +811,16 @@ class SegmentWriter:
         raise error from cause
 
     def _flush_loop(self) -> None:
-        """Enforce flush_interval_s when no further write would trigger the flush."""
+        """Enforce flush_interval_s when no further write would trigger the flush. Woken by a
+        write only from its idle wait: a wake per batch cost the writer a thread switch, and a
+        durable write (several per configuration) commits the batch anyway."""
         assert self._flush_interval_s is not None
         with self._lock:
             while not self._closed and self._failure is None:
                 if self._pending_since is None:
+                    self._flusher_idle = True
                     self._wake.wait()
+                    self._flusher_idle = False
                     continue
                 wait = self._pending_since + self._flush_interval_s - time.monotonic()
                 if wait > 0:
