@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterator, NoReturn
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from cell.record import messages as msg
+from cell.record.codec import encode_json
 from cell.campaign import CampaignRecord, CampaignStore, measurements_of
 from cell.record.foxglove import beam_entity, link_frames, scene_update, smr_sphere
 from cell.record.recorder import PendingAck, Recorder
@@ -142,6 +142,7 @@ class _Unacked:
 
     topic: str
     message: dict
+    payload: bytes                      # its encoding, once: the record's bytes are the viewers'
     key: str
     pending: PendingAck | None          # the in-process recorder's; None: a separate recorder's
 
@@ -460,23 +461,25 @@ class Sequencer:
 
         Pipelined, inside a configuration: hand it over and go on; ``_collect_acks`` waits.
         The in-process recorder is handed ``typed`` itself: the sequencer's own message, built
-        typed, needs no parse (what comes off the bus is parsed strictly)."""
+        typed, needs no parse (what comes off the bus is parsed strictly). It is encoded once:
+        the bytes recorded are the bytes published."""
         message, key = msg.to_dict(typed), typed.key
+        payload = encode_json(message)
         if self._unacked is not None:
             pending = None
             if self.recorder is not None:
-                pending = self._hand_over_pending(topic, typed)
+                pending = self._hand_over_pending(topic, typed, payload)
             else:
-                self.bus.publish(topic, message)
-            self._unacked.append(_Unacked(topic, message, key, pending))
+                self.bus.publish(topic, message, payload=payload)
+            self._unacked.append(_Unacked(topic, message, payload, key, pending))
             return
         if self.recorder is not None:
-            self._hand_over(topic, typed, durable=True)
-            self.bus.publish(topic, message, lossy=True)     # durable already: viewers' copy
+            self._hand_over(topic, typed, durable=True, payload=payload)
+            self.bus.publish(topic, message, lossy=True, payload=payload)   # durable already: viewers' copy
             return
         assert self._acks is not None
         while True:
-            self.bus.publish(topic, message)
+            self.bus.publish(topic, message, payload=payload)
             if self._acks.wait(key, ACK_TIMEOUT_S):
                 return
             log.warning("no durable ack for %s yet; repeating", key)
@@ -497,7 +500,7 @@ class Sequencer:
                     item.pending.wait()
                 except LogWriteError as err:
                     self._write_failed(err)
-                self.bus.publish(item.topic, item.message, lossy=True)   # durable now: viewers' copy
+                self.bus.publish(item.topic, item.message, lossy=True, payload=item.payload)  # viewers' copy
                 continue
             assert self._acks is not None
             while not self._acks.wait(item.key, ACK_TIMEOUT_S):
@@ -507,7 +510,7 @@ class Sequencer:
                 if self._stop.is_set():
                     self._recorder_silent = True
                     raise CampaignStopped()
-                self.bus.publish(item.topic, item.message)
+                self.bus.publish(item.topic, item.message, payload=item.payload)
 
     def event(self, kind: msg.EventKind, detail: str, **fields) -> bool:
         """Publish a campaign event and log it (a warning for ``WARNING_EVENTS``, else info);
@@ -535,8 +538,10 @@ class Sequencer:
             self._publish_durable(msg.EVENT, event)
         else:
             # a closing event is made durable too: the record must say how the run ended
-            written = self._hand_over(msg.EVENT, event, durable=closing, required=False)
-            self.bus.publish(msg.EVENT, msg.to_dict(event), lossy=self.recorder is not None)
+            message = msg.to_dict(event)
+            payload = encode_json(message)
+            written = self._hand_over(msg.EVENT, event, durable=closing, required=False, payload=payload)
+            self.bus.publish(msg.EVENT, message, lossy=self.recorder is not None, payload=payload)
         if closing:
             if self._acks is None:                   # in-process: written (fsynced) or not, just now
                 return written
@@ -572,11 +577,13 @@ class Sequencer:
                 return False
             self._write_failed(err)
 
-    def _hand_over_pending(self, topic: str, message: msg.MeasurementMessage | msg.EventMessage) -> PendingAck:
-        """Give a durable ``message`` to the in-process recorder without waiting for its fsync."""
+    def _hand_over_pending(self, topic: str, message: msg.MeasurementMessage | msg.EventMessage,
+                           payload: bytes) -> PendingAck:
+        """Give a durable ``message`` (``payload``: its bytes) to the in-process recorder without
+        waiting for its fsync."""
         assert self.recorder is not None
         try:
-            return self.recorder.record_pending(topic, message)
+            return self.recorder.record_pending(topic, message, payload=payload)
         except LogWriteError as err:
             self._write_failed(err)
 

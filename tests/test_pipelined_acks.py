@@ -72,9 +72,9 @@ class SlowRecorder(Recorder):
     writer_class = SlowWriter
     timeline: Timeline
 
-    def record_pending(self, topic: str, message: dict) -> PendingAck:
+    def record_pending(self, topic: str, message: dict, payload: bytes | None = None) -> PendingAck:
         handed = time.perf_counter()
-        pending = super().record_pending(topic, message)
+        pending = super().record_pending(topic, message, payload)
         if topic == msg.MEASUREMENT:
             self.timeline.handed.append((handed, pending.ticket))
         return pending
@@ -208,10 +208,10 @@ def test_a_separate_recorder_acks_after_one_fsync_and_the_robot_waits_for_the_ac
             published: list[float] = []
             real_publish = bus.publish
 
-            def publish(topic: str, message: dict, lossy: bool = False) -> None:
+            def publish(topic: str, message: dict, lossy: bool = False, payload: bytes | None = None) -> bytes:
                 if topic == msg.MEASUREMENT and not lossy:
                     published.append(time.perf_counter())
-                real_publish(topic, message, lossy)
+                return real_publish(topic, message, lossy, payload)
             bus.publish = publish                        # type: ignore[method-assign]
             stop_after(sequencer, CONFIGURATIONS)
             with pytest.raises(CampaignStopped):

@@ -736,9 +736,11 @@ class Bus:
             self._declared.append(entity)
         return entity
 
-    def publish(self, suffix: str, message: dict[str, Any], lossy: bool = False) -> bytes:
+    def publish(self, suffix: str, message: dict[str, Any], lossy: bool = False,
+                payload: bytes | None = None) -> bytes:
         """Put ``message`` as JSON, reliably; returns the bytes put (a caller that also records
-        them encodes once). On a congested link a ``BLOCKING_TOPICS`` message
+        them encodes once: ``payload``, its ``encode_json`` bytes if it has them already). On a
+        congested link a ``BLOCKING_TOPICS`` message
         waits for room (Zenoh closes a link that never drains, so the wait ends); any other, or
         any with ``lossy`` (a copy for viewers of what is already durable), is dropped, so a
         flood or a stalled viewer never holds up the publisher.
@@ -747,7 +749,8 @@ class Bus:
         what must not be lost is acknowledged by its consumer, not assumed.
         """
         key = self.key(suffix)
-        payload = encode_json(message)
+        if payload is None:
+            payload = encode_json(message)
         block = suffix in BLOCKING_TOPICS and not lossy
         with self._lock:
             if self._closed:

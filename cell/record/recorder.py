@@ -174,10 +174,10 @@ class Recorder:
         campaign (a bug of the caller)."""
         return self._take(topic, message, durable, sync=True, payload=payload).path.name
 
-    def record_pending(self, topic: str, message: Any) -> PendingAck:
+    def record_pending(self, topic: str, message: Any, payload: bytes | None = None) -> PendingAck:
         """Write the sequencer's own durable ``message`` and have it fsynced in the background:
         its acknowledgement is ``wait()`` of the returned ``PendingAck``. Raises as ``record``."""
-        writer = self._take(topic, message, True, sync=False)
+        writer = self._take(topic, message, True, sync=False, payload=payload)
         ticket = writer.committed_bytes
         writer.request_sync()
         return PendingAck(writer, ticket)
