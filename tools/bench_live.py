@@ -15,12 +15,13 @@ Measured in the same run:
 * the cell's own time per configuration (``RunResult.overhead_s``), live on against off —
   target: less than 10 % more — pooled over the rounds, and round by round (each live-on run
   against the live-off run just before it, the median over rounds: this machine's load drifts
-  between rounds by more than the difference measured).
+  between rounds by more than the difference measured), with the 95 % bootstrap interval of
+  that median, so a run says how far the drift leaves the ratio open.
 
 ``--client-cpu N`` runs the client on CPU N only and the cell on the others, live off and on
 alike: as near as one machine comes to the viewer on the operator's machine.
 
-    python tools/bench_live.py [--plan plans/irb2600.yaml] [--repeat 2] [--client-cpu N]
+    python tools/bench_live.py [--plan plans/irb2600.yaml] [--repeat 8] [--client-cpu N]
 """
 from __future__ import annotations
 
@@ -98,10 +99,19 @@ def watched(plan: Path, tmp: Path, name: str, node: str,
     return overhead, from_stamp, from_log, fed[0] / len(overhead)
 
 
+def bootstrap_median(rows: np.ndarray, n: int = 4000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """The 2.5 and 97.5 percentiles of the median over rows (rounds) of each column, resampling
+    the rounds with replacement: the interval the round-to-round drift leaves."""
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, len(rows), (n, len(rows)))
+    medians = np.median(rows[picks], axis=1)
+    return np.percentile(medians, 2.5, axis=0), np.percentile(medians, 97.5, axis=0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--plan", type=Path, default=REPO / "plans" / "irb2600.yaml")
-    ap.add_argument("--repeat", type=int, default=2)
+    ap.add_argument("--repeat", type=int, default=8)
     ap.add_argument("--client-cpu", type=int, default=None,
                     help="run the client on this CPU only and the cell on the others, live off "
                          "and on alike: the viewer's machine, as far as one machine can stand in")
@@ -151,9 +161,14 @@ def main() -> None:
                   f"{off_mean * 1e3:.2f} / {off50 * 1e3:.2f} ms", "1.00")
     table.add_row("cell time per configuration, live on, mean / p50", f"{on_mean * 1e3:.2f} / {on50 * 1e3:.2f} ms",
                   f"{on_mean / off_mean:.3f} (mean), {on50 / off50:.3f} (p50); target < 1.10")
-    pair_mean, pair50 = np.median(np.array(paired), axis=0)
+    pairs = np.array(paired)
+    pair_mean, pair50 = np.median(pairs, axis=0)
+    (lo_mean, lo50), (hi_mean, hi50) = bootstrap_median(pairs)
     table.add_row("the same, round by round (each live-on run against the live-off run before it)",
                   f"{pair_mean:.3f} / {pair50:.3f}", "median over rounds of on / off, mean / p50; target < 1.10")
+    table.add_row("  95 % interval of that median (bootstrap over rounds), mean / p50",
+                  f"{lo_mean:.3f}–{hi_mean:.3f} / {lo50:.3f}–{hi50:.3f}",
+                  "how far this machine's drift leaves the ratio open")
     feed_ms = float(np.median(fed)) * 1e3
     table.add_row("live view's own time on the cell's path per configuration (feed)", f"{feed_ms:.3f} ms",
                   f"{feed_ms / (off50 * 1e3):.3f} of the live-off p50; target < 0.10")
