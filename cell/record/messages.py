@@ -148,7 +148,14 @@ MESSAGE_TYPES: dict[str, type] = {JOINTS: JointsMessage, MEASUREMENT: Measuremen
 
 def to_dict(message: Any) -> dict:
     """The payload of a message (fields are plain JSON types, so no deep copy is needed)."""
-    return {f.name: getattr(message, f.name) for f in dataclasses.fields(message)}
+    return {name: getattr(message, name) for name in _field_names(type(message))}
+
+
+@lru_cache(maxsize=None)
+def _field_names(cls: type) -> tuple[str, ...]:
+    """A message class's field names, in order (``dataclasses.fields`` builds its tuple anew at
+    every call: a dozen messages per configuration)."""
+    return tuple(f.name for f in dataclasses.fields(cls))
 
 
 def from_dict(cls: type[T], data: dict) -> T:
