@@ -154,6 +154,58 @@ def test_durable_write_fsyncs_before_returning(tmp_path: Path,
     w.close()
 
 
+class GatedWriter(SegmentWriter):
+    """A segment whose background fsync waits for ``gate`` and fails while ``fail`` is set."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self.gate, self.fail, self.fsyncs = threading.Event(), False, 0
+        self.gate.set()
+        super().__init__(*args, **kwargs)
+
+    def _fsync(self, fd: int) -> None:
+        if threading.current_thread().name.startswith("mcap-sync"):
+            assert self.gate.wait(10)
+        self.fsyncs += 1
+        if self.fail:
+            raise OSError(errno.EIO, "simulated I/O error")
+        super()._fsync(fd)
+
+
+def test_group_commit_writes_on_during_the_fsync_and_a_failed_one_fails_its_waiters(tmp_path: Path) -> None:
+    """``request_sync`` hands the fsync to the syncer thread: writes go on while it is in
+    flight (it holds nothing a write needs), one fsync covers what was committed before it,
+    and an fsync that fails fails everyone waiting and every later write, and close() still ends."""
+    w = GatedWriter(tmp_path / "0001.mcap", flush_interval_s=None)
+    w.gate.clear()                                   # the syncer's fsync hangs until let go
+    w.write("t", {"i": 0}, T0, durable=True, schema_name="m", schema={}, sync=False)
+    first = w.committed_bytes
+    w.request_sync()
+    before = w.fsyncs
+    done = threading.Event()
+    writer = threading.Thread(target=lambda: (w.write("t", {"i": 1}, T0, durable=True, sync=False),
+                                              done.set()))
+    writer.start()
+    assert done.wait(5), "a write waited for the syncer's fsync"
+    assert not w.wait_durable(first, timeout_s=0.05) and w.durable_bytes < first
+    second = w.committed_bytes
+    w.gate.set()
+    assert w.wait_durable(first, timeout_s=5) and w.wait_durable(second, timeout_s=5)
+    assert w.durable_bytes >= second and w.fsyncs - before <= 2
+    w.fail = True
+    w.write("t", {"i": 2}, T0, durable=True, sync=False)
+    third = w.committed_bytes
+    w.request_sync()
+    with pytest.raises(LogWriteError, match="fsync failed"):
+        w.wait_durable(third, timeout_s=5)
+    with pytest.raises(LogWriteError):
+        w.write("t", {"i": 3}, T0)
+    closing = threading.Thread(target=w.close)
+    closing.start()
+    closing.join(5)
+    assert not closing.is_alive()
+    writer.join(1)
+
+
 def test_buffered_messages_are_flushed_by_count_and_by_time(tmp_path: Path) -> None:
     path = tmp_path / "0001.mcap"
     w = SegmentWriter(path, flush_messages=5, flush_interval_s=0.1)

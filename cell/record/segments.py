@@ -387,7 +387,11 @@ class SegmentWriter:
         self._reserve_bytes = 0 if reserve_bytes is None else reserve_bytes
         self._lock = threading.Lock()
         self._wake = threading.Condition(self._lock)
-        self._synced = threading.Condition(self._lock)   # the syncer thread and its waiters
+        # Durability has its own lock, taken after ``_lock`` when both are (never the other way):
+        # the syncer thread never takes ``_lock``, so a write never waits for it (it did, on two
+        # cores, whenever the syncer held the shared lock while it waited for the GIL).
+        self._sync_lock = threading.Lock()
+        self._synced = threading.Condition(self._sync_lock)   # the syncer thread and its waiters
         self._sync_wanted = 0                            # committed bytes someone waits to see fsynced
         self._syncer: threading.Thread | None = None
         self._finished = False                           # close() is done: the fd is gone
@@ -457,7 +461,7 @@ class SegmentWriter:
     @property
     def durable_bytes(self) -> int:
         """Bytes known to be on stable storage (fsynced)."""
-        with self._lock:
+        with self._sync_lock:
             return self._durable_bytes
 
     @property
@@ -586,13 +590,14 @@ class SegmentWriter:
         """Have the syncer thread fsync everything committed so far, soon; returns at once."""
         with self._lock:
             self._check_usable()
-            self._want_sync()
+            with self._sync_lock:
+                self._want_sync()
 
     def wait_durable(self, ticket: int, timeout_s: float | None = None) -> bool:
         """Wait until the first ``ticket`` bytes are fsynced (asking for it if nobody has);
         False on timeout. Raises the writer's LogWriteError if it failed before they were."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
-        with self._lock:
+        with self._sync_lock:
             if (self._durable_bytes < ticket and self._sync_wanted < ticket and not self._closed
                     and self._failure is None):
                 self._want_sync()
@@ -616,16 +621,18 @@ class SegmentWriter:
         with self._lock:
             if self._closed:
                 return
-            self._closed = True
+            self._closed = True           # from now on no waiter starts an fsync of its own
             self._wake.notify_all()
+        with self._sync_lock:
             self._synced.notify_all()
         if self._flusher is not None:
             self._flusher.join()
         if self._syncer is not None:      # its fsync may be in flight: the fd must outlive it
             self._syncer.join()
         with self._lock:
-            while self._syncing:          # ... and a waiter's own
-                self._synced.wait()
+            with self._sync_lock:
+                while self._syncing:      # ... and a waiter's own
+                    self._synced.wait()
             try:
                 if self._failure is None:
                     self._writer.finish()
@@ -637,8 +644,9 @@ class SegmentWriter:
                         pass
             finally:
                 os.close(self._fd)
-                self._finished = True
-                self._synced.notify_all()
+                with self._sync_lock:
+                    self._finished = True
+                    self._synced.notify_all()
 
     def __enter__(self) -> "SegmentWriter":
         return self
@@ -729,11 +737,13 @@ class SegmentWriter:
             except OSError as e:
                 self._fail(LogWriteError(e.errno or errno.EIO, f"fsync failed: {e.strerror}",
                                          self.path, durable_bytes=self._durable_bytes), e)
-            self._durable_bytes = max(self._durable_bytes, sink.offset)
-            self._synced.notify_all()
+            with self._sync_lock:
+                self._durable_bytes = max(self._durable_bytes, sink.offset)
+                self._synced.notify_all()
 
     def _want_sync(self) -> None:
-        """(Lock held.) Ask the syncer thread, started on first use, for everything committed."""
+        """(``_sync_lock`` held.) Ask the syncer thread, started on first use, for everything
+        committed (``_sink.offset`` is read without ``_lock``: an int, only ever set whole)."""
         self._sync_wanted = max(self._sync_wanted, self._sink.offset)
         if self._syncer is None:
             self._syncer = threading.Thread(target=self._sync_loop, daemon=True,
@@ -746,9 +756,9 @@ class SegmentWriter:
         os.fsync(fd)
 
     def _sync_loop(self) -> None:
-        """The syncer thread: fsync what is committed whenever someone waits for it, without
-        the lock (writes go on), then wake the waiters. A failed fsync kills the writer."""
-        with self._lock:
+        """The syncer thread: fsync what is committed whenever someone waits for it, then wake
+        the waiters; it takes only ``_sync_lock``, so writes go on. A failed fsync kills the writer."""
+        with self._sync_lock:
             while True:
                 while ((self._sync_wanted <= self._durable_bytes or self._syncing) and not self._closed
                        and self._failure is None):
@@ -758,24 +768,24 @@ class SegmentWriter:
                 self._sync_unlocked()
 
     def _sync_unlocked(self) -> None:
-        """(Lock held on entry and exit.) fsync everything committed so far with the lock
-        released, so writes go on; then wake the waiters. A failed fsync kills the writer."""
+        """(``_sync_lock`` held on entry and exit.) fsync everything committed so far with it
+        released; then wake the waiters. A failed fsync kills the writer: the next write raises
+        (the flusher finds out at its next look)."""
         self._syncing = True
         target = self._sink.offset                # everything committed before this fsync starts
-        self._lock.release()
+        self._sync_lock.release()
         try:
             self._fsync(self._fd)
             error = None
         except OSError as e:
             error = e
         finally:
-            self._lock.acquire()
+            self._sync_lock.acquire()
             self._syncing = False
         if error is not None:
             self._failure = LogWriteError(error.errno or errno.EIO, f"fsync failed: {error.strerror}",
                                           self.path, durable_bytes=self._durable_bytes)
             self._failure.__cause__ = error
-            self._wake.notify_all()
         else:
             self._durable_bytes = max(self._durable_bytes, target)
         self._synced.notify_all()
@@ -807,7 +817,8 @@ class SegmentWriter:
     def _fail(self, error: LogWriteError, cause: OSError) -> None:
         self._failure = error
         self._wake.notify_all()
-        self._synced.notify_all()         # waiters for a durability that will not come
+        with self._sync_lock:
+            self._synced.notify_all()     # waiters for a durability that will not come
         raise error from cause
 
     def _flush_loop(self) -> None:
