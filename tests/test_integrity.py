@@ -240,6 +240,23 @@ def test_swapped_sealed_records_are_reported_out_of_order(tmp_path: Path) -> Non
     assert any("out of order" in d.problem and d.pose == 1 for d in c.damaged), c.damaged
 
 
+def test_a_changed_channel_encoding_is_damage_not_a_foreign_file(tmp_path: Path) -> None:
+    """One byte of a channel record's encoding ("json" -> "j4on") made the whole segment
+    unreadable (refused as not JSON; the slow random test above found it); its messages are
+    now left out as damage, durable where the channel is sealed, and the rest still reads."""
+    path = tmp_path / "0001.mcap"
+    sealed_segment(path)
+    data = path.read_bytes()
+    for topic, durable, left in ((b"kincell/c/tf", False, 6), (b"kincell/c/tracker/measurement", True, 0)):
+        at = data.index(b"json", data.index(topic))
+        path.write_bytes(data[:at] + b"j4on" + data[at + 4:])
+        c = read_segment(path)
+        damaged = [d for d in c.damaged if "channel record is damaged" in d.problem]
+        assert len(damaged) == 6 and all(d.durable is durable for d in damaged), c.damaged
+        assert sum("pose" in m.message for m in c.messages) == left
+        assert len(c.messages) == 6 and not c.complete
+
+
 def test_recovery_keeps_only_verified_records_and_remembers_the_damage(tmp_path: Path) -> None:
     path = tmp_path / "0001.mcap"
     sealed_segment(path)

@@ -1082,7 +1082,19 @@ class _Walker:
             except ValueError as e:
                 self.damage(pos, f"payload is not a JSON object ({type(e).__name__})", message=message)
                 return
+        elif self._ours():
+            # kincell writes JSON channels only: this one's record was changed (one byte made a
+            # whole segment unreadable when it was refused as a foreign file)
+            self.damage(pos, f"its channel says encoding {channel.message_encoding!r}, not "
+                             f"{MESSAGE_ENCODING!r}: the channel record is damaged", message=message)
+            return
         self._entry(_Entry(message, pos, decoded))
+
+    def _ours(self) -> bool:
+        """Whether kincell wrote this segment (its header says so, or it is sealed): a record
+        that does not fit is then damage, not another tool's file."""
+        header = self.scan.header
+        return self.scan.sealed or (header is not None and header.library.startswith(WRITER_LIBRARY))
 
     def _entry(self, entry: _Entry) -> None:
         if self.pending_seal is not None:
