@@ -318,6 +318,36 @@ def test_archive_solves_and_reports_what_the_cells_did_not(tmp_path: Path, procs
         f.close()
 
 
+ROUTER_ON_CHECK = """
+import os, signal, socket, sys
+from rich.console import Console
+import cell.cli
+printed = Console.print
+def checked(self, *args, **kwargs):
+    if any("kincell router on" in str(a) for a in args):
+        try:
+            socket.create_connection(("127.0.0.1", {port}), timeout=1.0).close()
+            print("listening", flush=True)
+        except OSError:
+            print("refused", flush=True)
+        os.kill(os.getpid(), signal.SIGTERM)
+    return printed(self, *args, **kwargs)
+Console.print = checked
+sys.exit(cell.cli.main(["router", "--config", {config!r}]))
+"""
+
+
+def test_the_router_says_it_is_on_only_once_it_listens(tmp_path: Path) -> None:
+    """``cell router`` printed "kincell router on" before its session was open, and a client
+    that connected on seeing it found nothing listening (the slow fleet tests' setup flake). The
+    router, its console watched: at the moment the line is printed, its port takes a connection."""
+    port = free_port()
+    lab = write_lab(tmp_path, ["A"], PLANS, port)
+    run = subprocess.run([sys.executable, "-c", ROUTER_ON_CHECK.format(port=port, config=str(lab.router))],
+                         cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert run.stdout.split() == ["listening"], (run.stdout, run.stderr[-2000:])
+
+
 def test_fleet_tools_need_a_router_in_their_config(tmp_path: Path) -> None:
     for args in (["fleet", "status"], ["archive", "--root", str(tmp_path / "a")]):
         r = subprocess.run([sys.executable, "-m", "cell.cli", *args], cwd=REPO, capture_output=True,

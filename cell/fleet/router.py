@@ -10,6 +10,7 @@ from __future__ import annotations
 import signal
 import threading
 from pathlib import Path
+from typing import Callable
 
 import zenoh
 
@@ -42,15 +43,16 @@ def open_router(cfg: RouterConfig) -> zenoh.Session:
                              f"{zenoh_reason(exc)}") from None
 
 
-def run_router(cfg: RouterConfig, ready: "threading.Event | None" = None) -> int:
-    """Route until SIGTERM / SIGINT."""
+def run_router(cfg: RouterConfig, on_ready: "Callable[[], None] | None" = None) -> int:
+    """Route until SIGTERM / SIGINT; ``on_ready()`` once it listens (not before: a client that
+    believed an earlier "router on" found nothing listening yet)."""
     done = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: done.set())
     session = open_router(cfg)
     try:
-        if ready is not None:
-            ready.set()
+        if on_ready is not None:
+            on_ready()
         done.wait()
     finally:
         session.close()
