@@ -264,7 +264,7 @@ class Sequencer:
         joints = self._move(pose, target)
         with self._device_time():
             self.clock.wait(self.dwell_s, self._stop)
-        self._telemetry(msg.JOINTS, msg.JointsMessage(
+        self._record_and_publish(msg.JOINTS, msg.JointsMessage(
             self.store.id, pose, [float(v) for v in target], [float(v) for v in joints], time.time_ns()))
         model = self._prediction_model(record, pose)
         self._joints_rad = np.radians(joints)
@@ -538,10 +538,7 @@ class Sequencer:
             self._publish_durable(msg.EVENT, event)
         else:
             # a closing event is made durable too: the record must say how the run ended
-            message = msg.to_dict(event)
-            payload = encode_json(message)
-            written = self._hand_over(msg.EVENT, event, durable=closing, required=False, payload=payload)
-            self.bus.publish(msg.EVENT, message, lossy=self.recorder is not None, payload=payload)
+            written = self._record_and_publish(msg.EVENT, event, durable=closing)
         if closing:
             if self._acks is None:                   # in-process: written (fsynced) or not, just now
                 return written
@@ -551,13 +548,17 @@ class Sequencer:
         log.log(level, "%s: %s", event.kind.value, detail)
         return True
 
-    def _telemetry(self, topic: str, message: msg.JointsMessage | msg.ProgressMessage | dict) -> None:
-        """Publish telemetry (a message dataclass, or a Foxglove message dict) for viewers, and
-        have the in-process recorder write the same bytes, here on this thread (no disk wait:
-        it is not fsynced)."""
-        typed = not isinstance(message, dict)
-        payload = self.bus.publish(topic, msg.to_dict(message) if typed else message)
-        self._hand_over(topic, message, durable=False, payload=payload)
+    def _record_and_publish(self, topic: str, message: msg.EventMessage | msg.JointsMessage
+                            | msg.ProgressMessage | dict, durable: bool = False) -> bool:
+        """A message that needs no ack (telemetry, an event; a message dataclass or a Foxglove
+        message dict), encoded once: the in-process recorder writes it here on this thread
+        (fsynced only when ``durable``), then it is published for viewers, the same bytes.
+        Whether it was written (a failure is logged, not a pause)."""
+        data = message if isinstance(message, dict) else msg.to_dict(message)
+        payload = encode_json(data)
+        written = self._hand_over(topic, message, durable=durable, required=False, payload=payload)
+        self.bus.publish(topic, data, lossy=self.recorder is not None, payload=payload)
+        return written
 
     def _hand_over(self, topic: str, message: msg.MeasurementMessage | msg.EventMessage | msg.JointsMessage
                    | msg.ProgressMessage | dict, durable: bool, required: bool | None = None,
@@ -602,7 +603,7 @@ class Sequencer:
         eta = elapsed / run_done * (total - self.stats.done) if run_done and not final else None
         progress = msg.ProgressMessage(self.store.id, state, self.stats.done, total, self.stats.measured,
                                        self.stats.skipped, self.stats.retries, elapsed, eta, time.time_ns())
-        self._telemetry(msg.PROGRESS, progress)
+        self._record_and_publish(msg.PROGRESS, progress)
         if self.on_progress:
             self.on_progress(progress)
 
@@ -627,7 +628,7 @@ class Sequencer:
             q = q + deflection[0]
         if self._placements is None or self._placements[0] is not model:
             self._placements = (model, chain_placements(model))
-        self._telemetry(msg.TF, link_frames(link_transforms(model, q, self._placements[1]), time.time_ns()))
+        self._record_and_publish(msg.TF, link_frames(link_transforms(model, q, self._placements[1]), time.time_ns()))
 
     def _publish_smr_scene(self, pose: int, spheres: list) -> None:
         """One SceneUpdate per pose: measured and predicted SMRs as spheres in the tracker frame,
@@ -637,4 +638,4 @@ class Sequencer:
                     for smr, measured, predicted in spheres
                     for kind, xyz in (("measured", measured), ("predicted", predicted))]
         entities.append(beam_entity([float(v) for v in spheres[-1][1]], now))   # the beam, as it ends
-        self._telemetry(msg.SCENE, scene_update(entities))
+        self._record_and_publish(msg.SCENE, scene_update(entities))

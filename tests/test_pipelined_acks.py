@@ -208,7 +208,7 @@ def test_a_separate_recorder_acks_after_one_fsync_and_the_robot_waits_for_the_ac
             published: list[float] = []
             real_publish = bus.publish
 
-            def publish(topic: str, message: dict, lossy: bool = False, payload: bytes | None = None) -> bytes:
+            def publish(topic: str, message: dict, lossy: bool = False, payload: bytes | None = None) -> None:
                 if topic == msg.MEASUREMENT and not lossy:
                     published.append(time.perf_counter())
                 return real_publish(topic, message, lossy, payload)

@@ -737,10 +737,9 @@ class Bus:
         return entity
 
     def publish(self, suffix: str, message: dict[str, Any], lossy: bool = False,
-                payload: bytes | None = None) -> bytes:
-        """Put ``message`` as JSON, reliably; returns the bytes put (a caller that also records
-        them encodes once: ``payload``, its ``encode_json`` bytes if it has them already). On a
-        congested link a ``BLOCKING_TOPICS`` message
+                payload: bytes | None = None) -> None:
+        """Put ``message`` as JSON, reliably (``payload``: its ``encode_json`` bytes, when the
+        caller has them: it records the same bytes). On a congested link a ``BLOCKING_TOPICS`` message
         waits for room (Zenoh closes a link that never drains, so the wait ends); any other, or
         any with ``lossy`` (a copy for viewers of what is already durable), is dropped, so a
         flood or a stalled viewer never holds up the publisher.
@@ -771,7 +770,6 @@ class Bus:
                     sink.callback(key, message, payload)
                 except Exception:
                     sink.throttle.warning("sink", "a local sink failed on %s", short(key), exc_info=True)
-        return payload
 
     def on_publish(self, callback: Callable[[str, dict[str, Any], bytes], None]) -> LocalSink:
         """Hand ``callback(full key, message, payload)`` every message this process publishes,
