@@ -134,6 +134,8 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
     steps and their temporaries ran from memory, 40x slower per pose than on 10^4).
     ``full=False`` yields only the flange frame (the other fields are empty)."""
     n_pose, n = q.shape
+    if n_pose == 1 and not full:
+        return _walk_one(model, q)
     chain = CHAINS[model.convention]
     k = n if full else 0
     axes, origins = np.empty((k, len(chain), n_pose, 3)), np.empty((k, len(chain), n_pose, 3))
@@ -175,6 +177,41 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
         flange_R[b] = cols.transpose(1, 2, 0)
         flange_t[b] = t
     return ChainFrames(flange_R, flange_t, axes, origins, joint_origins, joint_axes, pivots, rotations)
+
+
+def _walk_one(model: RobotModel, q: np.ndarray) -> ChainFrames:
+    """``_walk(model, q, full=False)`` for one pose (q (1, n)), in Python floats: the cell aims
+    at every configuration with one pose, where the walk's ~150 numpy calls on (1, 3) arrays
+    cost 300 us and this 40. The same operations in the same order on IEEE doubles, and the
+    same numpy cosines, so the result is the array walk's to the bit (tested)."""
+    chain = CHAINS[model.convention]
+    theta = model.theta[None, :] + q
+    cos_q, sin_q = np.cos(theta)[0].tolist(), np.sin(theta)[0].tolist()
+    base = model.base.tolist()
+    cols = [[base[0][c], base[1][c], base[2][c]] for c in range(3)]   # the running rotation's columns
+    t = [base[0][3], base[1][3], base[2][3]]
+    for i in range(q.shape[1]):
+        for key, kind, ax in chain:
+            if key == "theta":
+                c, s = cos_q[i], sin_q[i]
+            else:
+                value = float(getattr(model, key)[i])
+                if value == 0.0:
+                    continue            # exactly the identity, as in the array walk
+                if kind == "T":
+                    col = cols[ax]
+                    t = [t[0] + col[0] * value, t[1] + col[1] * value, t[2] + col[2] * value]
+                    continue
+                c, s = float(np.cos(value)), float(np.sin(value))
+            a, b = ((1, 2), (2, 0), (0, 1))[ax]        # c R_a + s R_b, c R_b - s R_a
+            ca, cb = cols[a], cols[b]
+            cols[a] = [ca[0] * c + cb[0] * s, ca[1] * c + cb[1] * s, ca[2] * c + cb[2] * s]
+            cols[b] = [cb[0] * c - ca[0] * s, cb[1] * c - ca[1] * s, cb[2] * c - ca[2] * s]
+    flange_R = np.ascontiguousarray(np.array(cols).T)[None]   # C order, as the array walk's: einsum
+    # over a transposed view sums in another order (1e-14 mm off)
+    empty = np.empty((0, len(chain), 1, 3))
+    return ChainFrames(flange_R, np.array([t]), empty, empty.copy(), np.empty((1, 1, 3)),
+                       np.empty((1, 0, 3)), np.empty((1, 0, 3)), np.empty((1, 0, 3, 3)))
 
 
 def _flange(model: RobotModel, q: np.ndarray, approach: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@ import scipy.linalg
 from solver import kinematics
 from solver.compliance import compliance_for
 from solver.identifiability import RESOLVABLE_PIVOT, TIE_BREAK, analyse
-from solver.kinematics import chain_frames, flange_poses, identification_jacobian
+from solver.kinematics import chain_frames, flange_poses, identification_jacobian, smr_positions
 from solver.model import RobotModel, se3_exp
 
 
@@ -54,6 +54,23 @@ def test_blocks_change_no_bit(model: RobotModel, monkeypatch: pytest.MonkeyPatch
     (p_grid, J_grid), (p_off, J_off) = whole[1]
     assert np.array_equal(p_off, p_grid[keep]) and np.array_equal(J_off, J_grid[keep])
     assert np.array_equal(flange_poses(model, q)[:, :3, 3], whole[0].flange_t)
+
+
+@pytest.mark.parametrize("convention", ["dh", "mdh"])
+def test_one_pose_walk_is_the_array_walk_to_the_bit(model: RobotModel, convention: str) -> None:
+    """The cell's one-pose prediction (``_walk_one``, Python floats) equals that pose's row of
+    the walk over many poses, bit for bit, rigid and with compliance (walked at the deflected
+    readings), in both conventions."""
+    model = replace(model, convention=convention)
+    q = np.random.default_rng(3).uniform(-3.0, 3.0, (200, model.n_joints))
+    many = chain_frames(model, q, full=False)
+    for i in range(len(q)):
+        one = chain_frames(model, q[i:i + 1], full=False)
+        assert np.array_equal(one.flange_R, many.flange_R[i:i + 1]), i
+        assert np.array_equal(one.flange_t, many.flange_t[i:i + 1]), i
+        assert one.flange_R.flags.c_contiguous        # or what is computed from it differs
+    singles = np.concatenate([smr_positions(model, q[i:i + 1]) for i in range(len(q))])
+    assert np.array_equal(singles, smr_positions(model, q))
 
 
 def test_jacobian_is_built_in_place(nominal: RobotModel) -> None:
