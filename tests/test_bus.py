@@ -587,6 +587,38 @@ def test_bus_and_segments_share_one_json_encoding(router: tuple[Bus, str], tmp_p
     assert stored == [inbox.items[0][1]] == [{"pose": 7, "xyz_mm": [1.5, -2.0, 3.25], "ok": True, "x": "é"}]
 
 
+def test_the_fast_encoding_says_what_the_reference_says() -> None:
+    """orjson's fast path and the stdlib reference decode to the same message, with the numbers
+    that differ in spelling (1e-05 / 0.00001), non-ASCII text, nulls, numpy and non-string keys;
+    a NaN or infinity is refused wherever it sits, even beside a legitimate null (orjson alone
+    would have written it as null)."""
+    import numpy as np
+    from hypothesis import given, settings, strategies as st
+    from cell.record.codec import encode_json
+
+    def reference(message: dict) -> Any:
+        return json.loads(json.dumps(message, allow_nan=False, default=lambda o: o.tolist()))
+
+    finite = st.floats(allow_nan=False, allow_infinity=False)
+    leaves = st.none() | st.booleans() | st.integers(-2 ** 70, 2 ** 70) | finite | st.text(max_size=8)
+    values = st.recursive(leaves, lambda inner: st.lists(inner, max_size=4)
+                          | st.dictionaries(st.text(max_size=6), inner, max_size=4), max_leaves=20)
+
+    @settings(max_examples=300, deadline=None)
+    @given(st.dictionaries(st.text(max_size=6), values, max_size=6))
+    def same(message: dict) -> None:
+        data = encode_json(message)
+        assert data.isascii()
+        assert json.loads(data) == reference(message)
+    same()
+    tiny = {"x": [1e-05, 1e-7, 2.5e-300, 1e16, -0.0], "k": {1: np.float64(0.1)}, "a": np.arange(3),
+            "t": "\u00b5m", "eta": None}
+    assert json.loads(encode_json(tiny)) == reference(tiny)
+    for bad in ({"eta": None, "q": [float("nan")]}, {"q": [[np.float64("inf")]]}, {"q": -float("inf")}):
+        with pytest.raises(ValueError, match="not valid JSON"):
+            encode_json(bad)
+
+
 def test_callbacks_know_they_run_on_a_bus_thread(router: tuple[Bus, str]) -> None:
     bus, _ = router
     seen: list[bool] = []

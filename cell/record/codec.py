@@ -4,11 +4,23 @@ Encoding is compact, ASCII-only and NaN-free, so every JSON reader (Foxglove's i
 it; numpy scalars and arrays (anything with ``tolist``) become plain JSON values, because
 messages are often built from numpy results. Decoding accepts a JSON object only: every cell
 message is one.
+
+orjson encodes (the stdlib's C encoder spent 60 us on a scene update, a fifth of the cell's
+time per configuration); the stdlib's ``json`` is the reference for what orjson would say
+otherwise or cannot tell: non-ASCII text (orjson writes UTF-8, not escapes), and anything with a
+``null`` (orjson writes NaN and infinity as null, where the reference refuses them), a key that
+is not a string, an integer beyond 64 bits. Either way a float is its shortest round-trip
+spelling, so a decoded message holds the same values whichever encoded it.
 """
 from __future__ import annotations
 
 import json
 from typing import Any, Mapping
+
+import orjson
+
+# dataclasses and datetimes go to ``_plain`` (refused), as the reference has them
+_ORJSON = orjson.OPT_PASSTHROUGH_DATACLASS | orjson.OPT_PASSTHROUGH_DATETIME
 
 
 def _plain(obj: Any) -> Any:
@@ -22,6 +34,12 @@ def _plain(obj: Any) -> Any:
 def encode_json(message: Mapping[str, Any]) -> bytes:
     """``message`` as compact ASCII JSON. ValueError for NaN or infinity (no JSON reader has
     to accept them), TypeError for a value JSON cannot hold."""
+    try:
+        data = orjson.dumps(message, default=_plain, option=_ORJSON)
+    except orjson.JSONEncodeError:              # the reference says what is wrong, or copes
+        data = b"null"
+    if b"null" not in data and data.isascii():
+        return data
     try:
         return json.dumps(message, separators=(",", ":"), allow_nan=False, default=_plain).encode("ascii")
     except ValueError as err:
