@@ -28,6 +28,7 @@ import threading
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from itertools import islice
 from typing import Callable, Iterator, NoReturn
 
 import numpy as np
@@ -437,7 +438,8 @@ class Sequencer:
         """The keys (pose, SMR) of ``record``'s readings in plan order, then SMR order. Kept
         between configurations and only the readings added since merged in (readings are only
         ever added, and a dict keeps their order of arrival), so the per-configuration cost is
-        not a sort of the whole record."""
+        not a sort of the whole record: the new ones are sorted and appended, and only when one
+        belongs before the last kept (a deferred configuration came back) are the two runs merged."""
         readings = record.readings
         kept = self._ordered
         if kept is None or kept[0] is not readings or kept[1] > len(readings):
@@ -445,9 +447,14 @@ class Sequencer:
         _, seen, ordered = kept
         if seen < len(readings):
             index = self._plan_index
-            fresh = list(readings)[seen:]
+
+            def order(k: tuple[int, int]) -> tuple[int, int]:
+                return index.get(k[0], 0), k[1]
+            fresh = sorted(islice(readings, seen, None), key=order)
+            merge = bool(ordered) and order(fresh[0]) < order(ordered[-1])
             ordered.extend(fresh)
-            ordered.sort(key=lambda k: (index.get(k[0], 0), k[1]))    # stable, mostly sorted: linear
+            if merge:
+                ordered.sort(key=order)          # two sorted runs: linear
             self._ordered = (readings, len(readings), ordered)
         return ordered
 

@@ -15,6 +15,10 @@ measurement; ``tools/bench_fleet.py`` calls it too.
     python tools/bench_cell.py [--plan plans/irb2600.yaml] [--repeat 3] [--dir DIR]
 
 ``--dir``: where the campaigns are written (default: a temporary directory), to compare disks.
+
+The absolute figures follow the machine's speed at the time, which on a shared VM drifts by a
+factor of two within minutes; so the run also times a fixed pure-Python loop before and after
+(``machine_probe_s``: 0.10–0.12 s on this VM at its quickest), to say how fast the machine was.
 """
 from __future__ import annotations
 
@@ -37,6 +41,14 @@ from solver.kinematics import smr_positions
 
 REPO = Path(__file__).resolve().parent.parent
 TARGET_P50_S = 0.003          # the factory issue's target for the cell's own time per configuration
+
+
+def machine_probe_s() -> float:
+    """Seconds for a fixed pure-Python loop (2 million multiply-adds): the machine's speed now."""
+    t0, total = time.perf_counter(), 0
+    for i in range(2_000_000):
+        total += i * i
+    return time.perf_counter() - t0
 
 
 @dataclass
@@ -91,12 +103,14 @@ def main() -> None:
     walls: dict[bool, list[float]] = {True: [], False: []}
     overheads: dict[bool, list[float]] = {True: [], False: []}
     baseline: list[float] = []
+    probe_before = machine_probe_s()
     for i in range(args.repeat):
         baseline += bare_drivers(args.plan)
         for pipelined in ((True, False) if i % 2 == 0 else (False, True)):    # interleaved: same load
             run = cell_overhead(args.plan, pipelined, args.dir)
             walls[pipelined].append(run.wall_s)
             overheads[pipelined] += run.overhead_s
+    probe_after = machine_probe_s()
     p50, p90 = (np.percentile(overheads[True], [50, 90]))
     s50, s90 = (np.percentile(overheads[False], [50, 90]))
     base50 = float(np.median(baseline))
@@ -119,6 +133,8 @@ def main() -> None:
     table.add_row("bare driver calls per configuration, p50", f"{base50 * 1e3:.2f} ms", "")
     table.add_row("cell (pipelined) / bare drivers, p50", f"{p50 / base50:.1f}x",
                   "bus + durable MCAP + acks + predictions on top of the drivers")
+    table.add_row("machine probe (fixed Python loop), before / after", f"{probe_before:.3f} / {probe_after:.3f} s",
+                  "how fast the machine was: the figures above scale with it")
     Console().print(table)
 
 
