@@ -28,7 +28,6 @@ Foxglove's own SDK (``foxglove-sdk``; no protocol code of ours), plus the robot 
 from __future__ import annotations
 
 import logging
-import queue
 import threading
 import time
 from collections import deque
@@ -88,7 +87,12 @@ class LiveServer:
         self._channels = {self._prefix + topic: self._channel(topic) for topic in LIVE_TOPICS}
         self._topic_of = {key: key[len(self._prefix):] for key in self._channels}
         self._reset()
-        self._queue: queue.Queue[tuple[str, str, dict, int, bytes | None] | None] = queue.Queue()
+        # fed and not yet served: a message, a marker of ``wait_served``, or None (close); a deque,
+        # not a queue.Queue, whose lock and condition cost each of the cell's ~9 messages per
+        # configuration more than the rest of ``feed``; the event wakes the thread only when idle
+        self._fed: deque[tuple[str, str, dict, int, bytes | None] | threading.Event | None] = deque()
+        self._wake = threading.Event()
+        self._idle = False
         self._worker = threading.Thread(target=self._serve_fed, name="kincell-live", daemon=True)
         self._worker.start()
         services = [] if handler is None else [self._service(name, handler) for name in msg.COMMANDS]
@@ -103,7 +107,8 @@ class LiveServer:
         log.info("live view on ws://%s%s", LiveAddress(address.host, self.port), exposure)
 
     def close(self) -> None:
-        self._queue.put(None)                 # what was fed before is still served
+        self._fed.append(None)                # what was fed before is still served
+        self._wake.set()
         self._worker.join(timeout=5.0)
         for subscription in self._following:
             try:
@@ -126,29 +131,41 @@ class LiveServer:
         the server's thread does the rest; the SDK queues per client, dropping the oldest data
         for a client that cannot keep up."""
         if key in self._channels:             # else another cell's key: not ours to serve
-            self._queue.put((key, topic, message, log_time_ns, data))
+            self._fed.append((key, topic, message, log_time_ns, data))
+            if self._idle:                    # else the thread looks again after its pause
+                self._wake.set()
 
     def _serve_fed(self) -> None:
+        """The server's thread: serve what was fed, in order, then pause ``SERVE_EVERY_S``; wait
+        for the next feed only when nothing is left. (``_idle`` is set before the deque is found
+        empty, and ``feed`` appends before it reads ``_idle``: no feed is left unseen.)"""
+        fed = self._fed
         while True:
-            batch = [self._queue.get()]
-            while not self._queue.empty():
-                batch.append(self._queue.get_nowait())
-            for item in batch:
+            self._idle = True
+            if not fed:
+                self._wake.wait()
+            self._idle = False
+            self._wake.clear()
+            while fed:
+                item = fed.popleft()
                 if item is None:
-                    self._queue.task_done()
                     return
+                if isinstance(item, threading.Event):
+                    item.set()                # a wait_served: everything before it is served
+                    continue
                 try:
                     self._serve(*item)
                 except Exception:             # a viewer's trouble is never the cell's
                     self._throttle.warning("serve", "the live view failed on a message on %s", item[1],
                                            exc_info=True)
-                finally:
-                    self._queue.task_done()
             time.sleep(SERVE_EVERY_S)
 
     def wait_served(self) -> None:
         """Return once everything fed so far is served (and remembered for newcomers)."""
-        self._queue.join()
+        served = threading.Event()
+        self._fed.append(served)
+        self._wake.set()
+        served.wait()
 
     def _serve(self, key: str, topic: str, message: dict, log_time_ns: int, data: bytes | None) -> None:
         channel = self._channels[key]

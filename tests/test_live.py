@@ -416,3 +416,34 @@ def test_a_long_campaign_is_replayed_whole(tmp_path: Path) -> None:
                         "--seconds", "4")
         client.wait()
     assert [lt for _, lt, _, _ in client.messages()] == list(range(1, n + 1))
+
+
+def test_what_two_threads_feed_is_all_served_in_their_order(tmp_path: Path) -> None:
+    """``feed`` only appends (no lock): fed by two threads at once, with the server's thread
+    idle before, pausing and waking in between, every message is served and remembered, each
+    thread's in the order it fed them; ``wait_served`` returns once they are."""
+    import threading
+
+    from cell.config import LiveAddress
+    from cell.live import SERVE_EVERY_S, LiveServer
+    from cell.record import messages as msg
+    n = 3000
+    with LiveServer(CELL, LiveAddress("127.0.0.1", 0)) as live:
+        time.sleep(3 * SERVE_EVERY_S)          # idle: a feed must wake it
+        live.feed(TOPICS[1], msg.SCENE, {"t": -1}, 1, b'{"t":-1}')
+        assert wait_for(lambda: len(live._cache[msg.SCENE]) == 1, 1.0)
+
+        def feed(thread: int) -> None:
+            for k in range(n):
+                live.feed(TOPICS[1], msg.SCENE, {"t": thread, "k": k}, 1 + k, b'{"t":%d,"k":%d}' % (thread, k))
+                if k % 500 == 0:
+                    time.sleep(2 * SERVE_EVERY_S)   # the thread goes idle again meanwhile
+        feeders = [threading.Thread(target=feed, args=(t,)) for t in (0, 1)]
+        for f in feeders:
+            f.start()
+        for f in feeders:
+            f.join()
+        live.wait_served()
+        served = [json.loads(data) for data, _ in live._cache[msg.SCENE]][1:]
+    for thread in (0, 1):
+        assert [m["k"] for m in served if m["t"] == thread] == list(range(n))
