@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Live-view benchmark: a 100-configuration campaign watched by a Foxglove WebSocket client.
 
-Each round runs the same campaign (embedded simulated cell, time scale 0, dwell 0, no solve)
+Each round runs the same campaign (embedded simulated cell, time scale 0 unless ``--time-scale``, dwell 0, no solve)
 twice: with no live server (the baseline) and with ``cell.live.LiveServer`` fed by the recorder
 and Foxglove's TypeScript client (``tests/live_client``, node) subscribed to every channel. The
 client stands in for a Foxglove app on the operator's machine: it receives and decodes every
@@ -21,7 +21,13 @@ Measured in the same run:
 ``--client-cpu N`` runs the client on CPU N only and the cell on the others, live off and on
 alike: as near as one machine comes to the viewer on the operator's machine.
 
-    python tools/bench_live.py [--plan plans/irb2600.yaml] [--repeat 8] [--client-cpu N]
+``--time-scale S`` paces the simulated devices at S of real time. At 0 a configuration's
+messages come about 300 times a second, a thousand times a real cell's pace, and the client and
+the SDK's sending threads compete with the cell for the two cores; at 0.01 (a 30-minute
+campaign in 18 s, still a hundred times a real cell) they do their work while the devices move
+and measure, as they would on a real cell.
+
+    python tools/bench_live.py [--plan plans/irb2600.yaml] [--repeat 8] [--client-cpu N] [--time-scale S]
 """
 from __future__ import annotations
 
@@ -49,18 +55,19 @@ CLIENT = REPO / "tests" / "live_client"
 OPTIONS = RunOptions(dwell_s=0.0, time_scale=0.0, solve=False)
 
 
-def campaign(plan: Path, tmp: Path, name: str, hooks: RunHooks | None = None) -> list[float]:
+def campaign(plan: Path, tmp: Path, name: str, hooks: RunHooks | None = None,
+             options: RunOptions = OPTIONS) -> list[float]:
     """The cell's own time per configuration of one run of ``plan``."""
     config = default_config()
     store = start_campaign(plan, tmp / name, config)
     try:
-        return run_campaign(store, config, OPTIONS, resumed=False, hooks=hooks).overhead_s
+        return run_campaign(store, config, options, resumed=False, hooks=hooks).overhead_s
     finally:
         store.release()
 
 
 def watched(plan: Path, tmp: Path, name: str, node: str,
-            client_cpus: set[int] | None = None) -> tuple[list[float], list[float], list[float], float]:
+            client_cpus: set[int] | None = None, options: RunOptions = OPTIONS) -> tuple[list[float], list[float], list[float], float]:
     """One run with the live server and a client: (overhead per configuration, latency from the
     reading's timestamp, latency from its log time, seconds; the time spent in ``feed`` on the
     recorder's path per configuration)."""
@@ -84,7 +91,7 @@ def watched(plan: Path, tmp: Path, name: str, node: str,
                 live.feed(*args)  # type: ignore[arg-type]
                 fed[0] += time.perf_counter() - t0
             hooks = RunHooks(on_record=feed, on_start=lambda s, _e: live.set_robot(s.plan.robot))
-            overhead = campaign(plan, tmp, name, hooks)
+            overhead = campaign(plan, tmp, name, hooks, options)
             time.sleep(0.5)                       # the last messages reach the client
         finally:
             client.kill()
@@ -115,7 +122,12 @@ def main() -> None:
     ap.add_argument("--client-cpu", type=int, default=None,
                     help="run the client on this CPU only and the cell on the others, live off "
                          "and on alike: the viewer's machine, as far as one machine can stand in")
+    ap.add_argument("--time-scale", type=float, default=0.0,
+                    help="the simulated devices' pace (0: no device time; 0.01: a hundred times a real cell)")
     args = ap.parse_args()
+    if not args.time_scale >= 0.0:
+        raise SystemExit("--time-scale must be >= 0")
+    options = RunOptions(dwell_s=0.0, time_scale=args.time_scale, solve=False)
     client_cpus = None
     if args.client_cpu is not None:
         cpus = os.sched_getaffinity(0)
@@ -131,12 +143,13 @@ def main() -> None:
     paired: list[tuple[float, float]] = []    # per round: on / off, mean and p50 (same load)
     with tempfile.TemporaryDirectory() as tmp, Progress(console=Console(stderr=True)) as progress:
         task = progress.add_task("campaigns (off, on alternately)", total=2 * args.repeat)
-        campaign(args.plan, Path(tmp), "warm-up")  # imports and first-call costs, counted nowhere
+        campaign(args.plan, Path(tmp), "warm-up", options=options)  # imports and first-call costs, counted nowhere
         for i in range(args.repeat):              # alternated, so load drifts hit both alike
-            off_run = campaign(args.plan, Path(tmp), f"off{i}")
+            off_run = campaign(args.plan, Path(tmp), f"off{i}", options=options)
             off += off_run
             progress.advance(task)
-            overhead, from_stamp, from_log, fed_s = watched(args.plan, Path(tmp), f"on{i}", node, client_cpus)
+            overhead, from_stamp, from_log, fed_s = watched(args.plan, Path(tmp), f"on{i}", node, client_cpus,
+                                                            options)
             on += overhead
             paired.append((np.mean(overhead) / np.mean(off_run), np.median(overhead) / np.median(off_run)))
             fed.append(fed_s)
@@ -150,7 +163,7 @@ def main() -> None:
     off_mean, on_mean = float(np.mean(off)), float(np.mean(on))
     off50, on50 = float(np.median(off)), float(np.median(on))
     table = Table(title=f"kincell live view ({args.plan.name}, {len(off) // args.repeat} configurations, "
-                        f"time scale 0, dwell 0, {args.repeat} rounds)")
+                        f"time scale {args.time_scale:g}, dwell 0, {args.repeat} rounds)")
     for col in ("measure", "value", "ratio / note"):
         table.add_column(col)
     table.add_row("readings received by the client", str(len(stamp)), "Foxglove's TypeScript client, all channels")
