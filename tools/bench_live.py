@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Live-view benchmark: a 100-configuration campaign watched by a Foxglove WebSocket client.
 
-Each round runs the same campaign (embedded simulated cell, time scale 0 unless ``--time-scale``, dwell 0, no solve)
+Each round runs the same campaign (embedded simulated cell, time scale 0.01, dwell 0, no solve)
 twice: with no live server (the baseline) and with ``cell.live.LiveServer`` fed by the recorder
 and Foxglove's TypeScript client (``tests/live_client``, node) subscribed to every channel. The
 client stands in for a Foxglove app on the operator's machine: it receives and decodes every
@@ -21,11 +21,13 @@ Measured in the same run:
 ``--client-cpu N`` runs the client on CPU N only and the cell on the others, live off and on
 alike: as near as one machine comes to the viewer on the operator's machine.
 
-``--time-scale S`` paces the simulated devices at S of real time. At 0 a configuration's
-messages come about 300 times a second, a thousand times a real cell's pace, and the client and
-the SDK's sending threads compete with the cell for the two cores; at 0.01 (a 30-minute
-campaign in 18 s, still a hundred times a real cell) they do their work while the devices move
-and measure, as they would on a real cell.
+``--time-scale S`` paces the simulated devices at S of real time. The default, 0.01, runs the
+plan's ten minutes of motion and measurement in six seconds, a hundred times a real cell's
+pace: the client and the SDK's
+sending threads do their work while the devices move and measure, as they do on a real cell,
+and the overhead target is judged there. At 0 (the flood) a configuration's messages come about
+300 times a second, a thousand times a real cell's pace, and the client competes with the cell
+for this machine's two cores: that measures the machine's core count more than the live view.
 
     python tools/bench_live.py [--plan plans/irb2600.yaml] [--repeat 8] [--client-cpu N] [--time-scale S]
 """
@@ -52,7 +54,8 @@ from cell.runner import RunHooks, RunOptions, run_campaign, start_campaign
 
 REPO = Path(__file__).resolve().parent.parent
 CLIENT = REPO / "tests" / "live_client"
-OPTIONS = RunOptions(dwell_s=0.0, time_scale=0.0, solve=False)
+TIME_SCALE = 0.01           # the devices' pace the overhead target is judged at (see above)
+OPTIONS = RunOptions(dwell_s=0.0, time_scale=TIME_SCALE, solve=False)
 
 
 def campaign(plan: Path, tmp: Path, name: str, hooks: RunHooks | None = None,
@@ -122,8 +125,9 @@ def main() -> None:
     ap.add_argument("--client-cpu", type=int, default=None,
                     help="run the client on this CPU only and the cell on the others, live off "
                          "and on alike: the viewer's machine, as far as one machine can stand in")
-    ap.add_argument("--time-scale", type=float, default=0.0,
-                    help="the simulated devices' pace (0: no device time; 0.01: a hundred times a real cell)")
+    ap.add_argument("--time-scale", type=float, default=TIME_SCALE,
+                    help="the simulated devices' pace (0.01, the default: a hundred times a real cell; "
+                         "0: no device time, the flood)")
     args = ap.parse_args()
     if not args.time_scale >= 0.0:
         raise SystemExit("--time-scale must be >= 0")
