@@ -182,7 +182,7 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
 def _walk_one(model: RobotModel, q: np.ndarray) -> ChainFrames:
     """``_walk(model, q, full=False)`` for one pose (q (1, n)), in Python floats: the cell aims
     at every configuration with one pose, where the walk's ~150 numpy calls on (1, 3) arrays
-    cost 300 us and this 40. The same operations in the same order on IEEE doubles, and the
+    cost 300 us and this 27. The same operations in the same order on IEEE doubles, and the
     same numpy cosines, so the result is the array walk's to the bit (tested)."""
     chain = CHAINS[model.convention]
     theta = model.theta[None, :] + q

@@ -5,12 +5,13 @@ it; numpy scalars and arrays (anything with ``tolist``) become plain JSON values
 messages are often built from numpy results. Decoding accepts a JSON object only: every cell
 message is one.
 
-orjson encodes (the stdlib's C encoder spent 60 us on a scene update, a fifth of the cell's
-time per configuration); the stdlib's ``json`` is the reference for what orjson would say
-otherwise or cannot tell: non-ASCII text (orjson writes UTF-8, not escapes), and anything with a
-``null`` (orjson writes NaN and infinity as null, where the reference refuses them), a key that
-is not a string, an integer beyond 64 bits. Either way a float is its shortest round-trip
-spelling, so a decoded message holds the same values whichever encoded it.
+orjson encodes: with the stdlib's C encoder a scene update took 60-200 us, and the eight
+encodes of a configuration a fifth of the cell's time on it. The stdlib's ``json`` stays the
+reference for what orjson would say otherwise or cannot tell: non-ASCII text (orjson writes
+UTF-8, not escapes); anything with a ``null`` (orjson writes NaN and infinity as null, where the
+reference refuses them); a key that is not a string; an integer beyond 64 bits. Either way a
+float is its shortest round-trip spelling, so a decoded message holds the same values whichever
+encoded it.
 """
 from __future__ import annotations
 
