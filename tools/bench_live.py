@@ -21,13 +21,13 @@ Measured in the same run:
 ``--client-cpu N`` runs the client on CPU N only and the cell on the others, live off and on
 alike: as near as one machine comes to the viewer on the operator's machine.
 
-``--time-scale S`` paces the simulated devices at S of real time. The default, 0.01, runs the
-plan's ten minutes of motion and measurement in six seconds, a hundred times a real cell's
-pace: the client and the SDK's
-sending threads do their work while the devices move and measure, as they do on a real cell,
-and the overhead target is judged there. At 0 (the flood) a configuration's messages come about
-300 times a second, a thousand times a real cell's pace, and the client competes with the cell
-for this machine's two cores: that measures the machine's core count more than the live view.
+``--time-scale S`` paces the simulated devices at S of real time. The default, 0.01, is a
+hundred times a real cell's pace (the simulated motion and measurement of the 100-configuration
+plan in about six seconds): the client and the SDK's sending threads do their work while the
+devices move and measure, as they do on a real cell, and the overhead target is judged there.
+At 0 (the flood) a configuration's messages come about 300 times a second, a thousand times a
+real cell's pace, and the client competes with the cell for this machine's two cores: that
+measures the machine's core count more than the live view.
 
     python tools/bench_live.py [--plan plans/irb2600.yaml] [--repeat 8] [--client-cpu N] [--time-scale S]
 """
