@@ -36,10 +36,10 @@ def encode_json(message: Mapping[str, Any]) -> bytes:
     """``message`` as compact ASCII JSON. ValueError for NaN or infinity (no JSON reader has
     to accept them), TypeError for a value JSON cannot hold."""
     try:
-        data = orjson.dumps(message, default=_plain, option=_ORJSON)
+        data: bytes | None = orjson.dumps(message, default=_plain, option=_ORJSON)
     except orjson.JSONEncodeError:              # the reference says what is wrong, or copes
-        data = b"null"
-    if b"null" not in data and data.isascii():
+        data = None
+    if data is not None and b"null" not in data and data.isascii():
         return data
     try:
         return json.dumps(message, separators=(",", ":"), allow_nan=False, default=_plain).encode("ascii")
