@@ -520,8 +520,9 @@ class Sequencer:
                 self.bus.publish(item.topic, item.message, payload=item.payload)
 
     def event(self, kind: msg.EventKind, detail: str, **fields) -> bool:
-        """Publish a campaign event and log it (a warning for ``WARNING_EVENTS``, else info);
-        also for events from outside the loop (paused, solved, finished, ...).
+        """Publish a campaign event and log it (a warning for ``WARNING_EVENTS``, debug for
+        ``ROUTINE_EVENTS``, else info); also for events from outside the loop (paused, solved,
+        finished, ...).
 
         ``DURABLE_EVENTS`` wait for the recorder's ack as readings do. A closing event (the
         recorder closes its segment on it, and ``cell run`` its recorder right after) waits for
@@ -537,7 +538,8 @@ class Sequencer:
             self.on_event(event)
         if event.kind in CLOSING_STATES:             # progress says how it ended, with no ETA
             self._progress(CLOSING_STATES[event.kind], final=True)
-        level = logging.WARNING if event.kind in msg.WARNING_EVENTS else logging.INFO
+        level = (logging.WARNING if event.kind in msg.WARNING_EVENTS
+                 else logging.DEBUG if event.kind in msg.ROUTINE_EVENTS else logging.INFO)
         closing = event.kind in msg.CLOSING_EVENTS
         if closing:
             log.log(level, "%s: %s", event.kind.value, detail)

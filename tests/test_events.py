@@ -52,7 +52,8 @@ def test_an_unknown_kind_is_refused() -> None:
 
 
 def test_the_kind_sets_live_with_the_enum() -> None:
-    for kinds in (msg.DURABLE_EVENTS, msg.WARNING_EVENTS, msg.OPENING_EVENTS, msg.CLOSING_EVENTS):
+    for kinds in (msg.DURABLE_EVENTS, msg.WARNING_EVENTS, msg.ROUTINE_EVENTS, msg.OPENING_EVENTS,
+                  msg.CLOSING_EVENTS):
         assert kinds and all(isinstance(k, msg.EventKind) for k in kinds)
     assert "announce" in msg.OPENING_EVENTS and "paused" in msg.CLOSING_EVENTS    # raw payload strings match
     assert not msg.OPENING_EVENTS & msg.CLOSING_EVENTS
@@ -78,6 +79,21 @@ def test_a_campaign_exports_the_readings_it_recorded(tmp_path: Path) -> None:
              if m.topic.endswith("/" + msg.EVENT)}
     assert kinds and kinds <= set(KINDS)
     assert measured_holdout(plan, data) == list(plan.spec.holdout)
+
+
+def test_the_log_carries_every_event_but_the_routine_ones(tmp_path: Path) -> None:
+    """The event topic holds every event; the log topic a line for each, except the one per
+    configuration (``ROUTINE_EVENTS``: pose_done), which progress and the event say already."""
+    config = default_config()
+    store = start_campaign(QUICK, tmp_path / "campaign", config)
+    assert run_campaign(store, config, RunOptions(solve=False), resumed=False).state == "finished"
+    recorded = [m for p in list_segments(store.log_dir) for m in read_segment(p).messages]
+    events = [m.message["kind"] for m in recorded if m.topic.endswith("/" + msg.EVENT)]
+    lines = [m.message["message"] for m in recorded if m.topic.endswith("/log")]
+    assert events.count("pose_done") == len(load_plan(QUICK).ids)
+    assert not [line for line in lines if line.startswith("pose_done:")]
+    for kind in ("started", "finished"):
+        assert kind in events and [line for line in lines if line.startswith(kind + ":")]
 
 
 def test_holdout_is_what_was_measured_in_plan_order() -> None:

@@ -99,6 +99,10 @@ class EventKind(str, enum.Enum):
 DURABLE_EVENTS = frozenset({EventKind.SMR_SKIPPED})          # written and fsynced before the ack
 WARNING_EVENTS = frozenset({EventKind.SMR_FAILED, EventKind.SMR_SKIPPED, EventKind.POSE_SKIPPED,
                             EventKind.ROBOT_FAULT, EventKind.PAUSED})     # logged as warnings
+# one per configuration, and said by the progress topic too: logged at DEBUG, so the log topic
+# (and Foxglove's Log panel) carries what a person acts on, and the cell is not paying a tenth of
+# its time per configuration for a line that repeats the event next to it
+ROUTINE_EVENTS = frozenset({EventKind.POSE_DONE})
 OPENING_EVENTS = frozenset({EventKind.STARTED, EventKind.RESUMED, EventKind.ANNOUNCE})  # say where
 CLOSING_EVENTS = frozenset({EventKind.FINISHED, EventKind.ABORTED, EventKind.STOPPED,
                             EventKind.PAUSED})                   # the recorder closes its segment
