@@ -108,6 +108,23 @@ def test_publish_subscribe_between_sessions(router: tuple[Bus, str]) -> None:
         assert b.key("robot/joints") == f"kincell/{CELL}/robot/joints"
 
 
+def test_a_bad_suffix_is_refused_on_every_publish_and_a_good_one_declared_once(router: tuple[Bus, str]) -> None:
+    """A publisher is declared on a suffix's first publish and kept by suffix (its key built and
+    checked then, not at every put); a malformed suffix is refused each time, never kept."""
+    bus, _ = router
+    own: list[str] = []
+    bus.on_publish(lambda key, m, payload: own.append(key))
+    for bad in ("/robot/joints", "robot/joints/", "robot//joints", "", "robot/$*"):
+        for _ in range(2):
+            with pytest.raises(ValueError):
+                bus.publish(bad, {"i": 0})
+    declared = len(bus._publishers)
+    for i in range(3):
+        bus.publish("robot/joints", {"i": i})
+    assert len(bus._publishers) == declared + 1
+    assert own == [f"kincell/{CELL}/robot/joints"] * 3
+
+
 def test_own_messages_reach_local_sinks_and_not_remote_only_subscribers(router: tuple[Bus, str]) -> None:
     """What the in-process recorder stands on: this process's own publishes come to an
     ``on_publish`` sink as built and as encoded (never decoded again), a ``remote_only``

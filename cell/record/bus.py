@@ -687,7 +687,8 @@ class Bus:
         except zenoh.ZError as exc:
             raise BusUnreachable(f"cannot join the Zenoh bus of cell {cell!r}: {zenoh_reason(exc)}") from None
         self._lock = threading.Lock()
-        self._publishers: dict[tuple[str, bool], zenoh.Publisher] = {}    # by (key, blocking)
+        # (key, publisher) by (suffix, blocking): the key is built and checked once, on declaring
+        self._publishers: dict[tuple[str, bool], tuple[str, zenoh.Publisher]] = {}
         self._declared: list[Any] = []      # subscribers, queryables, tokens: alive until close
         self._sinks: tuple[LocalSink, ...] = ()   # on_publish's: this process's own messages
         self._closed = False
@@ -704,7 +705,7 @@ class Bus:
             if self._closed:
                 return
             self._closed = True
-            entities = [*self._declared, *self._publishers.values()]
+            entities = [*self._declared, *(publisher for _, publisher in self._publishers.values())]
             self._declared.clear()
             self._sinks = ()
             self._publishers.clear()
@@ -747,19 +748,19 @@ class Bus:
         A subscriber that is unreachable at this instant does not get it (Zenoh keeps no queue):
         what must not be lost is acknowledged by its consumer, not assumed.
         """
-        key = self.key(suffix)
         if payload is None:
             payload = encode_json(message)
         block = suffix in BLOCKING_TOPICS and not lossy
         with self._lock:
             if self._closed:
                 raise BusError("the bus is closed")
-            publisher = self._publishers.get((key, block))
-            if publisher is None:
-                publisher = self._session.declare_publisher(
+            declared = self._publishers.get((suffix, block))
+            if declared is None:
+                key = self.key(suffix)
+                declared = self._publishers[(suffix, block)] = (key, self._session.declare_publisher(
                     key, encoding=JSON, congestion_control=zenoh.CongestionControl.BLOCK
-                    if block else zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE)
-                self._publishers[(key, block)] = publisher
+                    if block else zenoh.CongestionControl.DROP, reliability=zenoh.Reliability.RELIABLE))
+        key, publisher = declared
         try:
             publisher.put(payload)
         except zenoh.ZError as exc:
