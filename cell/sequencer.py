@@ -475,13 +475,13 @@ class Sequencer:
         if self._unacked is not None:
             pending = None
             if self.recorder is not None:
-                pending = self._hand_over_pending(topic, typed, payload)
+                pending = self._hand_over_pending(topic, typed, payload, message)
             else:
                 self.bus.publish(topic, message, payload=payload)
             self._unacked.append(_Unacked(topic, message, payload, key, pending))
             return
         if self.recorder is not None:
-            self._hand_over(topic, typed, durable=True, payload=payload)
+            self._hand_over(topic, typed, durable=True, payload=payload, data=message)
             self.bus.publish(topic, message, lossy=True, payload=payload)   # durable already: viewers' copy
             return
         assert self._acks is not None
@@ -565,21 +565,21 @@ class Sequencer:
         Whether it was written (a failure is logged, not a pause)."""
         data = message if isinstance(message, dict) else msg.to_dict(message)
         payload = encode_json(data)
-        written = self._hand_over(topic, message, durable=durable, required=False, payload=payload)
+        written = self._hand_over(topic, message, durable=durable, required=False, payload=payload, data=data)
         self.bus.publish(topic, data, lossy=self.recorder is not None, payload=payload)
         return written
 
     def _hand_over(self, topic: str, message: msg.MeasurementMessage | msg.EventMessage | msg.JointsMessage
                    | msg.ProgressMessage | dict, durable: bool, required: bool | None = None,
-                   payload: bytes | None = None) -> bool:
+                   payload: bytes | None = None, data: dict | None = None) -> bool:
         """Give ``message`` to the in-process recorder (nothing without one); whether it was
         written. A ``required`` one (default: the durable ones) that cannot be written pauses the
         campaign; another failure is only logged (the pause that follows a failure is itself an
-        event the disk will not take). ``payload``: its bytes, when already encoded."""
+        event the disk will not take). ``payload``, ``data``: its bytes and dict, when made already."""
         if self.recorder is None:
             return True
         try:
-            self.recorder.record(topic, message, durable, payload=payload)
+            self.recorder.record(topic, message, durable, payload=payload, data=data)
             return True
         except LogWriteError as err:
             if not (durable if required is None else required):
@@ -588,12 +588,12 @@ class Sequencer:
             self._write_failed(err)
 
     def _hand_over_pending(self, topic: str, message: msg.MeasurementMessage | msg.EventMessage,
-                           payload: bytes) -> PendingAck:
-        """Give a durable ``message`` (``payload``: its bytes) to the in-process recorder without
-        waiting for its fsync."""
+                           payload: bytes, data: dict) -> PendingAck:
+        """Give a durable ``message`` (``payload``, ``data``: its bytes and dict) to the
+        in-process recorder without waiting for its fsync."""
         assert self.recorder is not None
         try:
-            return self.recorder.record_pending(topic, message, payload=payload)
+            return self.recorder.record_pending(topic, message, payload=payload, data=data)
         except LogWriteError as err:
             self._write_failed(err)
 

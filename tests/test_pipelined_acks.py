@@ -72,16 +72,18 @@ class SlowRecorder(Recorder):
     writer_class = SlowWriter
     timeline: Timeline
 
-    def record_pending(self, topic: str, message: dict, payload: bytes | None = None) -> PendingAck:
+    def record_pending(self, topic: str, message: Any, payload: bytes | None = None,
+                       data: dict | None = None) -> PendingAck:
         handed = time.perf_counter()
-        pending = super().record_pending(topic, message, payload)
+        pending = super().record_pending(topic, message, payload, data)
         if topic == msg.MEASUREMENT:
             self.timeline.handed.append((handed, pending.ticket))
         return pending
 
-    def record(self, topic: str, message: dict, durable: bool, payload: bytes | None = None) -> str:
+    def record(self, topic: str, message: Any, durable: bool, payload: bytes | None = None,
+               data: dict | None = None) -> str:
         handed = time.perf_counter()
-        name = super().record(topic, message, durable, payload)
+        name = super().record(topic, message, durable, payload, data)
         if topic == msg.MEASUREMENT:                  # returned: fsynced, the ack
             self.timeline.acked.append((handed, time.perf_counter()))
         return name

@@ -164,32 +164,35 @@ class Recorder:
             self._close_segment()
 
     # ------------------------------------------------------------------------ the sequencer's path
-    def record(self, topic: str, message: Any, durable: bool, payload: bytes | None = None) -> str:
+    def record(self, topic: str, message: Any, durable: bool, payload: bytes | None = None,
+               data: dict | None = None) -> str:
         """Write the sequencer's own ``message`` on ``topic`` (fsynced first when ``durable``) and
         return the segment's name: the acknowledgement. ``message``: the topic's dataclass, as
         the sequencer built it (typed: not parsed again), a payload dict (parsed strictly), or
         a Foxglove message (tf, scene: the viewer's shape, not checked); ``payload``: its
-        ``encode_json`` bytes, if the caller has them. Raises ``LogWriteError`` when the disk
-        refuses (the campaign must pause) and ``messages.Refused`` for a message outside the
-        campaign (a bug of the caller)."""
-        return self._take(topic, message, durable, sync=True, payload=payload).path.name
+        ``encode_json`` bytes and ``data`` a typed message's ``to_dict``, if the caller has
+        them (it publishes them too). Raises ``LogWriteError`` when the disk refuses (the
+        campaign must pause) and ``messages.Refused`` for a message outside the campaign (a bug
+        of the caller)."""
+        return self._take(topic, message, durable, sync=True, payload=payload, data=data).path.name
 
-    def record_pending(self, topic: str, message: Any, payload: bytes | None = None) -> PendingAck:
+    def record_pending(self, topic: str, message: Any, payload: bytes | None = None,
+                       data: dict | None = None) -> PendingAck:
         """Write the sequencer's own durable ``message`` and have it fsynced in the background:
         its acknowledgement is ``wait()`` of the returned ``PendingAck``. Raises as ``record``."""
-        writer = self._take(topic, message, True, sync=False, payload=payload)
+        writer = self._take(topic, message, True, sync=False, payload=payload, data=data)
         ticket = writer.committed_bytes
         writer.request_sync()
         return PendingAck(writer, ticket)
 
     def _take(self, topic: str, message: Any, durable: bool, sync: bool,
-              payload: bytes | None = None) -> SegmentWriter:
+              payload: bytes | None = None, data: dict | None = None) -> SegmentWriter:
         """Validate and write one of the sequencer's messages; the writer it went to. A typed
         one is only checked against the campaign (it was built, not received); a dict is parsed."""
         assert self._scope is not None, "record() is the in-process recorder's"
         if topic not in FOXGLOVE_TOPICS:
             if isinstance(message, msg.MESSAGE_TYPES[topic]):
-                parsed, message = message, msg.to_dict(message)
+                parsed, message = message, msg.to_dict(message) if data is None else data
             else:
                 parsed = msg.parse_strict(topic, message)
             self._scope.check(parsed)
