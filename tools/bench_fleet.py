@@ -8,8 +8,9 @@ size: campaign wall time (ratio to one cell) and the part until every configurat
 one observer and copied by the archive, how long ``cell fleet status`` takes mid-run, how long the archive trails the last cell, the router's
 and archive's CPU (seconds and share of one core) and peak memory, and the record per campaign.
 Then the cell's orchestration overhead per configuration, pipelined against one-at-a-time
-acknowledgements on the same disk in the same run (``tools/bench_cell.cell_overhead`` where it
-exists; else the cell as it is, one mode).
+acknowledgements on the same disk in the same run (``tools/bench_cell.cell_overhead``), with the
+fixed Python loop of ``bench_cell.machine_probe_s`` timed before and after, to say how fast the
+machine was (its speed drifts by a factor of two within minutes).
 
     python tools/bench_fleet.py [--cells 1,4,8] [--plan plans/irb2600.yaml] [--dir DIR] [--json]
 """
@@ -165,16 +166,18 @@ def run_fleet(n: int, plan: str, root: Path) -> dict:
                 p.kill()
 
 
-def overheads(plan: Path, root: Path, repeat: int) -> dict:
+def overheads(plan: Path, root: Path, repeat: int) -> tuple[dict, tuple[float, float]]:
     """Orchestration per configuration, pipelined against one-at-a-time acks on the same disk,
-    interleaved (``tools/bench_cell.cell_overhead``, the cell benchmark's own measurement)."""
-    from bench_cell import cell_overhead         # tools/ is this script's directory
+    interleaved (``tools/bench_cell.cell_overhead``, the cell benchmark's own measurement), and
+    the machine's speed before and after (``bench_cell.machine_probe_s``)."""
+    from bench_cell import cell_overhead, machine_probe_s    # tools/ is this script's directory
     out: dict[str, list[float]] = {}
+    before = machine_probe_s()
     for i in range(repeat):
         for pipelined in ((True, False) if i % 2 == 0 else (False, True)):
             run = cell_overhead(plan, pipelined, root, solve=False)
             out.setdefault("pipelined" if pipelined else "one-at-a-time", []).extend(run.overhead_s)
-    return out
+    return out, (before, machine_probe_s())
 
 
 def main() -> None:
@@ -188,13 +191,14 @@ def main() -> None:
     base = Path(tempfile.mkdtemp(prefix="bench-fleet-", dir=args.dir))
     try:
         fleets = [run_fleet(int(n), args.plan.name, base / f"fleet-{n}") for n in args.cells.split(",")]
-        modes = overheads(args.plan, base, args.repeat)
+        modes, probe = overheads(args.plan, base, args.repeat)
     finally:
         shutil.rmtree(base, ignore_errors=True)
     p50 = {mode: float(np.percentile(v, 50)) * 1e3 for mode, v in modes.items()}
     p90 = {mode: float(np.percentile(v, 90)) * 1e3 for mode, v in modes.items()}
     if args.json:
-        print(json.dumps({"fleets": fleets, "overhead_p50_ms": p50, "overhead_p90_ms": p90}, indent=2))
+        print(json.dumps({"fleets": fleets, "overhead_p50_ms": p50, "overhead_p90_ms": p90,
+                          "machine_probe_s": list(probe)}, indent=2))
         return
     one = fleets[0]["wall_s"]
     table = Table(title=f"kincell fleet benchmark ({args.plan.name}, time scale 0, one router, loopback)")
@@ -212,7 +216,8 @@ def main() -> None:
                       f"({f['campaign_kb']:.0f} kB all)")
     console = Console(width=max(Console().width, 170))
     console.print(table)
-    t2 = Table(title="cell orchestration per configuration (same disk, same run)")
+    t2 = Table(title="cell orchestration per configuration (same disk, same run; machine probe, a fixed "
+                     f"Python loop, {probe[0]:.3f} s before / {probe[1]:.3f} s after)")
     for col in ("acks", "p50 ms", "p90 ms", "note"):
         t2.add_column(col)
     first = next(iter(p50.values()))
