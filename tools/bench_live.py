@@ -130,7 +130,7 @@ def main() -> None:
                          "0: no device time, the flood)")
     args = ap.parse_args()
     if not args.time_scale >= 0.0:
-        raise SystemExit("--time-scale must be >= 0")
+        ap.error(f"--time-scale must be >= 0, got {args.time_scale}")     # exit code 2, as any bad argument
     options = RunOptions(dwell_s=0.0, time_scale=args.time_scale, solve=False)
     client_cpus = None
     if args.client_cpu is not None:
