@@ -9,7 +9,9 @@ import numpy as np
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
-from solver.residual import AMPLITUDE_BOUNDS_MM2, LENGTH_BOUNDS_RAD, NOISE_BOUNDS_MM2, _negative_log_likelihood, find_hyperparameters
+from solver.residual import (AMPLITUDE_BOUNDS_MM2, LENGTH_BOUNDS_RAD, NOISE_BOUNDS_MM2, LengthScaleBasis,
+                             _negative_log_likelihood, _scale_negative_log_likelihood, find_hyperparameters,
+                             subset_rows)
 
 
 def smooth_sample(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -46,3 +48,28 @@ def test_the_fit_reaches_scikit_learns_optimum() -> None:
     np.testing.assert_allclose(ours.amplitude_mm2, theirs.k1.k1.constant_value, rtol=1e-3)
     np.testing.assert_allclose(ours.noise_mm2, theirs.k2.noise_level, rtol=1e-3)
     np.testing.assert_allclose(ours.length_scales_rad, theirs.k1.k2.length_scale, rtol=1e-3)
+
+
+def test_the_length_scale_basis_is_the_same_objective_in_amplitude_and_noise() -> None:
+    """``LengthScaleBasis`` (the folds' other residual candidates): with the length scales fixed,
+    its objective is ``_negative_log_likelihood`` to rounding, and its fit is the optimum of
+    that objective over amplitude and noise (scikit-learn's, its length scales held fixed)."""
+    q, y = smooth_sample(150, 3)
+    lengths = find_hyperparameters(q, y).length_scales_rad
+    basis = LengthScaleBasis.of(q, lengths, subset=100, seed=4)
+    rows = subset_rows(q.shape[0], 100, 4)
+    z2 = ((basis.vectors.T @ y[rows]) ** 2).sum(axis=1)
+    for amplitude, noise in ((1e-3, 1e-4), (0.05, 2e-5), (2.0, 0.3)):
+        full, full_grad = _negative_log_likelihood(np.log([amplitude, *lengths, noise]), q[rows], y[rows])
+        ours, our_grad = _scale_negative_log_likelihood(np.log([amplitude, noise]), basis.values, z2, 3)
+        np.testing.assert_allclose(ours, full, rtol=1e-9)
+        np.testing.assert_allclose(our_grad, full_grad[[0, -1]], rtol=1e-6, atol=1e-8 * np.abs(full_grad).max())
+    fitted = basis.fit(0.5 * y)            # another residual of the same poses
+    fixed = RBF(lengths, "fixed")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        theirs = GaussianProcessRegressor(ConstantKernel(1e-3, AMPLITUDE_BOUNDS_MM2) * fixed
+                                          + WhiteKernel(1e-3, NOISE_BOUNDS_MM2)).fit(q[rows], 0.5 * y[rows]).kernel_
+    np.testing.assert_allclose(fitted.length_scales_rad, lengths)
+    np.testing.assert_allclose(fitted.amplitude_mm2, theirs.k1.k1.constant_value, rtol=1e-3)
+    np.testing.assert_allclose(fitted.noise_mm2, theirs.k2.noise_level, rtol=1e-3)

@@ -48,6 +48,7 @@ class Recorder:
         self.hyper: list[tuple[object, frozenset[int]]] = []        # (result, poses it was fitted on)
         self.residual: list[tuple[object, frozenset[int]]] = []     # (hyperparameters used, poses)
         self.calibrate: list[frozenset[int]] = []                   # poses fitted (data less holdout)
+        self.basis_fits = 0
         find, fit, calibrate = selection.find_hyperparameters, selection.fit_residual, selection.calibrate
 
         def find_spy(q, residual_mm, *args, **kwargs):
@@ -65,7 +66,18 @@ class Recorder:
             self.calibrate.append(frozenset(int(p) for p in data.pose) - held)
             return calibrate(nominal, data, *args, **kwargs)
 
+        basis_fit = selection.LengthScaleBasis.fit
+
+        def basis_spy(basis, residual_mm, *args, **kwargs):
+            # a fold's other residual candidates: the fold's kernel length scales (a fit above),
+            # amplitude and noise fitted on the basis's poses
+            out = basis_fit(basis, residual_mm, *args, **kwargs)
+            self.hyper.append((out, self.poses_of_joints(basis.q)))
+            self.basis_fits += 1
+            return out
+
         monkeypatch.setattr(selection, "find_hyperparameters", find_spy)
+        monkeypatch.setattr(selection.LengthScaleBasis, "fit", basis_spy)
         monkeypatch.setattr(selection, "fit_residual", fit_spy)
         monkeypatch.setattr(selection, "calibrate", calibrate_spy)
 
@@ -77,7 +89,9 @@ def test_every_residual_a_fold_scores_has_hyperparameters_fitted_on_its_own_trai
         ur5: RobotModel, world: SimWorld, monkeypatch: pytest.MonkeyPatch) -> None:
     data = smooth_readings(world, 60, 3, 0.15)
     rec = Recorder(monkeypatch, data)
-    result = selection.calibrate_combined(ur5, data, "auto", method="sum", candidates=CANDIDATES)
+    # residual candidates only: every fold scores both (none is left out for a physical score),
+    # the second by the fold's shared length scales
+    result = selection.calibrate_combined(ur5, data, "auto", method="sum", candidates=CANDIDATES[2:])
     assert result.selection is not None
     folds = selection.fold_pose_ids(data.pose_ids(), selection.FOLDS)
     everything = frozenset(int(p) for p in data.pose_ids())
@@ -92,6 +106,7 @@ def test_every_residual_a_fold_scores_has_hyperparameters_fitted_on_its_own_trai
         assert hyper is not None and id(hyper) in source, "a fold's hyperparameters come from a fit"
         leaked = source[id(hyper)] - poses
         assert not leaked, f"hyperparameters of a fold were fitted on {len(leaked)} of its test poses"
+    assert rec.basis_fits, "the folds' shared length-scale basis was exercised"
 
 
 def test_held_out_poses_take_part_in_neither_selection_nor_fitting(
