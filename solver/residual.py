@@ -57,16 +57,7 @@ from solver.model import RobotModel
 KERNEL = "rbf-ard"                 # k(q, q') = s^2 exp(-1/2 sum_j ((q_j - q'_j) / l_j)^2)
 HYPER_SUBSET = 400                 # poses the hyperparameters are fitted on (see the docstring)
 HYPER_SEED = 0                     # the subset is random but reproducible
-HYPER_FTOL = 2.220446049250313e-09  # L-BFGS-B's default: the final model's fit
-# The folds' cold fits: the same. A looser stop (1e-7, ~40 % fewer evaluations) measured on UR5 ended
-# two folds' geometric residual in the likelihood's white maximum instead of its smooth one
-FOLD_HYPER_FTOL = HYPER_FTOL
-# A fold's warm fits (started from a simpler candidate's on the same training poses, near the
-# smooth maximum): at most this many L-BFGS-B iterations (uncapped they took 15-60 evaluations;
-# capped ~13, the whole UR5 auto run 1,085 -> 622). Measured on UR5, subset seeds 0-3: the same
-# choice, held-out RMSE the same or better, fold RMSEs moved by up to 7.5e-4 mm (docs/solver.md).
-# A looser ftol instead (1e-6: 784 evaluations) moved them as much (up to 8e-4 mm, seed 1)
-WARM_HYPER_MAXITER = 10
+HYPER_FTOL = 2.220446049250313e-09  # L-BFGS-B's default, every fit's
 
 LENGTH_BOUNDS_RAD = (1e-2, 1e2)    # 0.6 deg .. far beyond a joint's travel (irrelevant joint)
 NOISE_BOUNDS_MM2 = (1e-8, 1.0)
@@ -223,17 +214,14 @@ def pose_residuals(model: RobotModel, data: Measurements) -> tuple[np.ndarray, n
 
 
 def find_hyperparameters(q: np.ndarray, residual_mm: np.ndarray, subset: int = HYPER_SUBSET,
-                         seed: int = HYPER_SEED, start: Hyperparameters | None = None,
-                         ftol: float = HYPER_FTOL, maxiter: int = 15000) -> Hyperparameters:
+                         seed: int = HYPER_SEED, start: Hyperparameters | None = None) -> Hyperparameters:
     """Maximum marginal likelihood hyperparameters for ``residual_mm`` (P, 3) at ``q`` (P, n), on a
     seeded random subset of at most ``subset`` poses (see the module docstring for why). The
     optimiser starts from ``start`` (clipped into the bounds) when given, e.g. a fit on the same
-    poses of a similar residual, else from half the residual's variance each and unit lengths.
-    ``maxiter`` caps the optimiser's iterations (15,000: scipy's default)."""
+    poses of a similar residual, else from half the residual's variance each and unit lengths."""
     q_all = q = np.asarray(q, dtype=float)
-    if q.shape[0] > subset:
-        rows = np.random.default_rng(seed).choice(q.shape[0], subset, replace=False)
-        q, residual_mm = q[rows], residual_mm[rows]
+    rows = subset_rows(q.shape[0], subset, seed)
+    q, residual_mm = q[rows], residual_mm[rows]
     var = float(np.mean(residual_mm ** 2)) or 1e-6
     amplitude, lengths, noise = var / 2, np.ones(q.shape[1]), var / 2
     # a start found white (amplitude at its floor) would hold the optimiser there: start afresh
@@ -246,7 +234,7 @@ def find_hyperparameters(q: np.ndarray, residual_mm: np.ndarray, subset: int = H
     y = np.asarray(residual_mm, dtype=float)
     from scipy.optimize import minimize
     out = minimize(_negative_log_likelihood, theta0, args=(q, y), method="L-BFGS-B", jac=True, bounds=bounds,
-                   options={"ftol": ftol, "maxiter": maxiter})
+                   options={"ftol": HYPER_FTOL})
     theta = out.x
     # a hyperparameter at its bound (an irrelevant joint's length scale) is an answer here
     hyper = Hyperparameters(amplitude_mm2=float(np.exp(theta[0])), length_scales_rad=np.exp(theta[1:-1]),
@@ -255,6 +243,80 @@ def find_hyperparameters(q: np.ndarray, residual_mm: np.ndarray, subset: int = H
         hyper = Hyperparameters(amplitude_mm2=AMPLITUDE_BOUNDS_MM2[0], length_scales_rad=hyper.length_scales_rad,
                                 noise_mm2=hyper.noise_mm2 + hyper.amplitude_mm2)
     return hyper
+
+
+def subset_rows(n_poses: int, subset: int = HYPER_SUBSET, seed: int = HYPER_SEED) -> np.ndarray:
+    """The rows of ``n_poses`` poses a hyperparameter fit uses: all of them, or a seeded random
+    ``subset`` (the same rows for every residual of the same poses)."""
+    if n_poses <= subset:
+        return np.arange(n_poses)
+    return np.random.default_rng(seed).choice(n_poses, subset, replace=False)
+
+
+@dataclass(frozen=True, eq=False)
+class LengthScaleBasis:
+    """Given length scales on given poses, the eigendecomposition of the unit-amplitude kernel on
+    a hyperparameter subset: with it the likelihood of any residual of those poses in the other
+    two hyperparameters (amplitude, noise) costs O(P) per evaluation instead of a Cholesky
+    factorisation, since s^2 K_1 + s_n^2 I = V diag(s^2 lambda + s_n^2) V^T.
+
+    What ``--model auto``'s folds use (``solver.selection``): within a fold every residual
+    candidate keeps the length scales of the fold's geometric residual (where in joint space the
+    arm's unmodelled error varies; a physical part changes how much of it is left) and gets its
+    own maximum-likelihood amplitude and noise, exactly, for the price of one decomposition per
+    fold."""
+
+    lengths: np.ndarray                # (n,) rad
+    n_poses: int                       # poses the residuals given to ``fit`` have
+    rows: np.ndarray                   # the subset's rows among them
+    q: np.ndarray                      # (P, n) all the poses (the white rule looks at them)
+    values: np.ndarray                 # (S,) eigenvalues of the unit kernel on the subset, >= 0
+    vectors: np.ndarray                # (S, S) its eigenvectors
+
+    @classmethod
+    def of(cls, q: np.ndarray, lengths: np.ndarray, subset: int = HYPER_SUBSET,
+           seed: int = HYPER_SEED) -> "LengthScaleBasis":
+        q = np.asarray(q, dtype=float)
+        rows = subset_rows(q.shape[0], subset, seed)
+        x = q[rows] / lengths
+        sq = (x * x).sum(1)
+        unit = np.exp(-0.5 * np.maximum(sq[:, None] + sq[None, :] - 2.0 * x @ x.T, 0.0))
+        values, vectors = np.linalg.eigh(unit)
+        return cls(np.asarray(lengths, dtype=float), q.shape[0], rows, q, np.maximum(values, 0.0), vectors)
+
+    def fit(self, residual_mm: np.ndarray, start: Hyperparameters | None = None) -> Hyperparameters:
+        """Maximum-likelihood amplitude and noise for ``residual_mm`` (P, 3) of the basis's poses,
+        with its length scales (the same objective as ``find_hyperparameters``, restricted), and
+        the white rule."""
+        y = np.asarray(residual_mm, dtype=float)
+        if y.shape[0] != self.n_poses:
+            raise ValueError(f"the basis is of {self.n_poses} poses, the residual has {y.shape[0]}")
+        z2 = ((self.vectors.T @ y[self.rows]) ** 2).sum(axis=1)          # (S,) energy per eigenvector
+        var = float(np.mean(y[self.rows] ** 2)) or 1e-6
+        theta0 = np.log([var / 2, var / 2])
+        if start is not None:
+            theta0 = np.log([np.clip(start.amplitude_mm2, *AMPLITUDE_BOUNDS_MM2),
+                             np.clip(start.noise_mm2, *NOISE_BOUNDS_MM2)])
+        from scipy.optimize import minimize
+        out = minimize(_scale_negative_log_likelihood, theta0, args=(self.values, z2, y.shape[1]),
+                       method="L-BFGS-B", jac=True, bounds=np.log([AMPLITUDE_BOUNDS_MM2, NOISE_BOUNDS_MM2]),
+                       options={"ftol": HYPER_FTOL})
+        amplitude, noise = (float(v) for v in np.exp(out.x))
+        if neighbour_correlation(Hyperparameters(amplitude, self.lengths, noise), self.q) < WHITE_BELOW:
+            amplitude, noise = AMPLITUDE_BOUNDS_MM2[0], noise + amplitude
+        return Hyperparameters(amplitude_mm2=amplitude, length_scales_rad=self.lengths, noise_mm2=noise)
+
+
+def _scale_negative_log_likelihood(theta: np.ndarray, values: np.ndarray, z2: np.ndarray,
+                                   m: int) -> tuple[float, np.ndarray]:
+    """``_negative_log_likelihood`` in log(amplitude, noise) alone, from the unit kernel's
+    eigenvalues ``values`` and the residual's energy ``z2`` along each eigenvector (``m`` axes)."""
+    s2, sn2 = np.exp(theta)
+    d = s2 * values + sn2 + 1e-10
+    inv = 1.0 / d
+    nll = 0.5 * float(z2 @ inv) + 0.5 * m * float(np.log(d).sum()) + 0.5 * values.size * m * np.log(2 * np.pi)
+    g = 0.5 * (m * inv - z2 * inv * inv)        # d nll / d d_i
+    return nll, np.array([s2 * float(g @ values), sn2 * float(g.sum())])
 
 
 def _negative_log_likelihood(theta: np.ndarray, q: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:

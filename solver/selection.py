@@ -9,12 +9,14 @@ Honest folds: everything a fold's score depends on is fitted on that fold's trai
 the residual's hyperparameters included (nested cross-validation): hyperparameters found once on
 all calibration poses and reused by the folds had seen every fold's test poses, and on a small
 smooth error (0.02-0.03 mm) that made ``+residual`` win where fold-clean scores keep
-``geometric``. Within a fold, the hyperparameter fit of a residual candidate starts from that of
-a simpler residual candidate of the same fold (same training poses, nearly the same residual),
-the chain's head being a cold fit to the fold's geometric residual (the most smooth signal, so
-the likelihood's smooth maximum rather than its white one): what the folds can share without a
-test pose leaking in. The final fit on all calibration poses
-comes after the folds are scored; its hyperparameter fit starts from the last fold's.
+``geometric``. Within a fold, the residual candidates share one kernel shape: its hyperparameters
+are fitted cold to the fold's geometric residual (the most smooth signal, so the likelihood's
+smooth maximum rather than its white one), and every other residual candidate of the fold keeps
+those length scales (where in joint space the arm's unmodelled error varies) with its own
+maximum-likelihood amplitude and noise, exact and nearly free from one eigendecomposition of the
+fold's kernel (``solver.residual.LengthScaleBasis``): what the folds can share without a test pose
+leaking in. The final fit on all calibration poses comes after the folds are scored, every
+hyperparameter free, started from the chosen candidate's last fold.
 
 The search (least-squares methods, ``sum`` and one-SMR ``minimax``, whose answer is the sum's,
 with the ``outlier`` or ``linear`` loss; other methods and losses score every candidate on every
@@ -52,9 +54,11 @@ stays; a real smooth error shows as a difference many standard errors wide.
 """
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field, replace
-from typing import Callable, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import scipy.linalg
@@ -68,7 +72,7 @@ from solver.methods import (AUTO, AUTO_CANDIDATES, DEFAULT_LOSS, GEOMETRIC, PERI
                             parse_model, split_model)
 from solver.metrics import evaluate
 from solver.model import RobotModel
-from solver.residual import (FOLD_HYPER_FTOL, HYPER_SEED, WARM_HYPER_MAXITER, Hyperparameters, ResidualModel,
+from solver.residual import (AMPLITUDE_BOUNDS_MM2, HYPER_SEED, Hyperparameters, LengthScaleBasis, ResidualModel,
                              corrected_positions, corrected_readings, find_hyperparameters, fit_residual,
                              pose_residuals)
 from solver.robust import CHI3_MEDIAN, loss_weights
@@ -82,6 +86,10 @@ CHORD_STEPS = 6           # Gauss-Newton steps with the fold's fixed factor, at 
 EXACT_STEPS = 1           # then Gauss-Newton steps with the Jacobian at the point, at most
 CHORD_TOL = 1e-4          # scaled step (mm ~ mrad): a tenth of a micrometre, converged
 SEARCHES = ("fast", "exact")
+# Threads the fast search's folds run on: the folds are independent, their work is mostly LAPACK
+# and numpy (which release the GIL) with one BLAS thread each; two is what the cells' two-core
+# machines have, and a thread per core is the most that helps
+WORKERS = 2
 
 
 def fold_pose_ids(pose_ids: np.ndarray, folds: int, seed: int = FOLD_SEED) -> list[np.ndarray]:
@@ -176,21 +184,24 @@ def calibrate_combined(nominal: RobotModel, data: Measurements, model: str, *, m
                        distance_tol_mm: float | None = None, loss: str = DEFAULT_LOSS,
                        folds: int = FOLDS, candidates: Sequence[str] = AUTO_CANDIDATES,
                        on_step: Callable[[str], None] | None = None,
-                       hyper_seed: int = HYPER_SEED, search: str = "fast") -> CalibrationResult:
+                       hyper_seed: int = HYPER_SEED, search: str = "fast",
+                       workers: int | None = None) -> CalibrationResult:
     """``model`` = ``<physical>+residual``, or ``auto``: cross-validate ``candidates`` on the
     calibration poses (``data`` less the ``holdout`` pose ids) and return the chosen one, fitted
     on all of them, with the ``Selection``. ``on_step`` is told each step as it starts;
     ``hyper_seed`` draws the residual's hyperparameter subset (``solver.residual``). ``search``:
     ``fast`` (the module docstring's search, where the method and loss allow it) or ``exact``
     (every candidate on every fold by ``solver.calibrate``: the reference the fast one is
-    measured against)."""
+    measured against). ``workers``: threads the fast search's folds run on (default ``WORKERS``,
+    at most the machine's cores); the result does not depend on it."""
     if search not in SEARCHES:
         raise ValueError(f"unknown search {search!r}; expected one of {', '.join(SEARCHES)}")
     # one BLAS thread, as in solver.calibrate: the kernel matrices are small (<= 1,000 square) and
     # on a busy two-core machine threaded BLAS measured 2-3x slower for the hyperparameter fit
     with threadpool_limits(limits=1, user_api="blas"):
         return _combined(nominal, data, model, method, holdout, qp, distance_tol_mm, loss, folds, tuple(candidates),
-                         on_step or (lambda _: None), hyper_seed, search)
+                         on_step or (lambda _: None), hyper_seed, search,
+                         workers or max(1, min(WORKERS, os.cpu_count() or 1)))
 
 
 @dataclass
@@ -224,7 +235,7 @@ class _Scores:
 
 def _combined(nominal: RobotModel, data: Measurements, model: str, method: str, holdout: np.ndarray | None,
               qp: str, distance_tol_mm: float | None, loss: str, folds: int, candidates: tuple[str, ...],
-              step: Callable[[str], None], hyper_seed: int, search: str) -> CalibrationResult:
+              step: Callable[[str], None], hyper_seed: int, search: str, workers: int) -> CalibrationResult:
     held = np.asarray([] if holdout is None else holdout, dtype=int)
     fit = data.select(~np.isin(data.pose, held))
     started = time.perf_counter()
@@ -238,7 +249,7 @@ def _combined(nominal: RobotModel, data: Measurements, model: str, method: str, 
     fold_ids = fold_pose_ids(fit.pose_ids(), folds)
     fits = dict(method=method, qp=qp, distance_tol_mm=distance_tol_mm, loss=loss)
     if search == "fast" and _linearisable(method, loss, nominal):
-        scores = _fast_scores(nominal, fit, fold_ids, candidates, fits, step, hyper_seed)
+        scores = _fast_scores(nominal, fit, fold_ids, candidates, fits, step, hyper_seed, workers)
     else:
         scores = _exact_scores(nominal, fit, fold_ids, candidates, fits, step, hyper_seed)
     table = scores.table(candidates)
@@ -267,7 +278,8 @@ def _linearisable(method: str, loss: str, nominal: RobotModel) -> bool:
 def _exact_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarray], candidates: tuple[str, ...],
                   fits: dict, step: Callable[[str], None], hyper_seed: int) -> _Scores:
     """Every candidate on every fold, each physical part fitted by ``solver.calibrate`` once per
-    fold (its ``+residual`` candidate reuses that fit)."""
+    fold (its ``+residual`` candidate reuses that fit, with the fold's kernel as the fast search
+    has it)."""
     parts = {name: split_model(name) for name in candidates}
     physicals = list(dict.fromkeys(p for p, _ in parts.values()))
     needs_residual = {p for p, r in parts.values() if r}
@@ -275,23 +287,25 @@ def _exact_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndar
     for f, ids in enumerate(fold_ids):
         inside = np.isin(fit.pose, ids)
         train, test = fit.select(~inside), fit.select(inside)
-        start: Hyperparameters | None = None      # shared within the fold only (module docstring)
         step(f"fold {f + 1} of {len(fold_ids)}: every candidate")
-        for p in physicals:
+        mine: dict[str, _PhysicalFit] = {}
+        for p in dict.fromkeys([GEOMETRIC, *physicals] if needs_residual else physicals):
             t0 = time.perf_counter()
             r = calibrate(nominal, train, fits["method"], holdout=0, qp=fits["qp"],
                           distance_tol_mm=fits["distance_tol_mm"], loss=fits["loss"], model=p)
+            mine[p] = _PhysicalFit(r.model, len(r.identified), _trusted(r, train), time.perf_counter() - t0)
+        kernel = _FoldKernel.of(mine[GEOMETRIC], hyper_seed) if needs_residual else None
+        for p in physicals:
             residual = None
-            if p in needs_residual:
-                trusted = _trusted(r, train)
-                start = find_hyperparameters(*pose_residuals(r.model, trusted), seed=hyper_seed, start=start)
-                residual = fit_residual(r.model, trusted, start)
-            t_fit = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            if kernel is not None and p in needs_residual:
+                residual = fit_residual(mine[p].model, mine[p].trusted, kernel.hyper(mine[p], hyper_seed))
+            t_fit = mine[p].seconds + time.perf_counter() - t0
             for name, (q, with_res) in parts.items():
                 if q == p:
                     t1 = time.perf_counter()
-                    rmse = _rmse(r.model, residual if with_res else None, test)
-                    scores.add(name, rmse, len(r.identified), t_fit + time.perf_counter() - t1,
+                    rmse = _rmse(mine[p].model, residual if with_res else None, test)
+                    scores.add(name, rmse, mine[p].identified, t_fit + time.perf_counter() - t1,
                                residual if with_res else None)
         step(f"fold {f + 1} of {len(fold_ids)}: done")
     return scores
@@ -406,56 +420,108 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
 
 
 def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarray], candidates: tuple[str, ...],
-                 fits: dict, step: Callable[[str], None], hyper_seed: int) -> _Scores:
+                 fits: dict, step: Callable[[str], None], hyper_seed: int, workers: int) -> _Scores:
     """The module docstring's search: every physical candidate on every fold from the fold's
-    factor, then the residual where it can matter, fold by fold, stopping what cannot win."""
+    factor (and the fold's residual kernel), then the residual where it can matter, fold by
+    fold, stopping what cannot win. Folds run on ``workers`` threads (``WORKERS``)."""
     parts = {name: split_model(name) for name in candidates}
     physicals = list(dict.fromkeys(p for p, _ in parts.values()))
     terms = tuple(dict.fromkeys(t for p in physicals for t in _term_parts(p)))
+    any_residual = any(r for _, r in parts.values())
+    n = len(fold_ids)
+    folds: list[_Fold] = [None] * n            # type: ignore[list-item]
+    physical_fits: list[dict[str, _PhysicalFit]] = [{} for _ in range(n)]
+    kernels: list[_FoldKernel | None] = [None] * n
+
+    def physical_part(f: int) -> dict[str, _PhysicalFit]:
+        return {p: _physical_fit(nominal, folds[f], p, fits) for p in physicals if p != GEOMETRIC}
+
+    def kernel_part(f: int) -> _FoldKernel:
+        head = _physical_fit(nominal, folds[f], GEOMETRIC, fits)
+        return _FoldKernel.of(head, hyper_seed) if any_residual else _FoldKernel(head, None, None)
+
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        def linearise(f: int) -> _Fold:
+            inside = np.isin(fit.pose, fold_ids[f])
+            return _linearise(nominal, fit.select(~inside), fit.select(inside), terms, fits)
+        # a fold's two halves (its physical candidates, its residual kernel) run as two tasks, so
+        # two threads share five folds' work evenly; each task is deterministic, so the result
+        # does not depend on the number of threads or their timing
+        pending: dict[Future[Any], tuple[str, int]] = {pool.submit(linearise, f): ("fold", f) for f in range(n)}
+        left = [2] * n
+        while pending:
+            done, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for future in done:
+                kind, f = pending.pop(future)
+                if kind == "fold":
+                    folds[f] = future.result()
+                    pending[pool.submit(physical_part, f)] = ("physical", f)
+                    pending[pool.submit(kernel_part, f)] = ("kernel", f)
+                    continue
+                if kind == "physical":
+                    physical_fits[f].update(future.result())
+                else:
+                    kernel = kernels[f] = future.result()
+                    physical_fits[f][GEOMETRIC] = kernel.head
+                left[f] -= 1
+                if not left[f]:
+                    step(f"fold {f + 1} of {n}: physical candidates")
     scores = _Scores()
-    folds: list[_Fold] = []
-    physical_fits: list[dict[str, _PhysicalFit]] = []
-    for f, ids in enumerate(fold_ids):
-        step(f"fold {f + 1} of {len(fold_ids)}: physical candidates")
-        inside = np.isin(fit.pose, ids)
-        fold = _linearise(nominal, fit.select(~inside), fit.select(inside), terms, fits)
-        folds.append(fold)
-        mine = {p: _physical_fit(nominal, fold, p, fits) for p in physicals}
-        physical_fits.append(mine)
+    for f in range(n):
         for name, (p, with_res) in parts.items():
             if not with_res:
                 t1 = time.perf_counter()
-                scores.add(name, _rmse(mine[p].model, None, fold.test), mine[p].identified,
-                           mine[p].seconds + time.perf_counter() - t1)
-    plain = [n for n in candidates if not parts[n][1]]
+                mine = physical_fits[f][p]
+                scores.add(name, _rmse(mine.model, None, folds[f].test), mine.identified,
+                           mine.seconds + time.perf_counter() - t1)
+    plain = [c for c in candidates if not parts[c][1]]
     alive = _residual_shortlist(candidates, parts, scores.table(plain)) if plain else \
-        [n for n in candidates if parts[n][1]]
+        [c for c in candidates if parts[c][1]]
     for f, fold in enumerate(folds):
         if not alive:
             break
-        step(f"fold {f + 1} of {len(folds)}: residual candidates")
-        done: list[tuple[str, Hyperparameters]] = []       # this fold's, for the next start
+        step(f"fold {f + 1} of {n}: residual candidates")
+        kernel = kernels[f]
+        assert kernel is not None
         for name in alive:
-            p = parts[name][0]
-            physical = physical_fits[f][p]
+            physical = physical_fits[f][parts[name][0]]
             t0 = time.perf_counter()
-            start = next((h for q, h in reversed(done) if _nested(q, p)), None)
-            if start is None and p != GEOMETRIC:
-                # the chain's head: the geometric residual's, fitted cold (it has the most smooth
-                # signal, so its fit finds the smooth maximum a later part's cold start may miss)
-                head = physical_fits[f].get(GEOMETRIC) or _physical_fit(nominal, fold, GEOMETRIC, fits)
-                start = find_hyperparameters(*pose_residuals(head.model, head.trusted), seed=hyper_seed)
-                done.append((GEOMETRIC, start))
-            hyper = find_hyperparameters(*pose_residuals(physical.model, physical.trusted), seed=hyper_seed,
-                                         start=start, ftol=FOLD_HYPER_FTOL,
-                                         maxiter=15000 if start is None else WARM_HYPER_MAXITER)
-            done.append((p, hyper))
-            residual = fit_residual(physical.model, physical.trusted, hyper)
+            residual = fit_residual(physical.model, physical.trusted, kernel.hyper(physical, hyper_seed))
             scores.add(name, _rmse(physical.model, residual, fold.test), physical.identified,
                        physical.seconds + time.perf_counter() - t0, residual)
-        if f + 1 >= STOP_AFTER and f + 1 < len(folds):
-            alive = [n for n in alive if not _cannot_win(n, candidates, scores, f + 1)]
+        if f + 1 >= STOP_AFTER and f + 1 < n:
+            alive = [c for c in alive if not _cannot_win(c, candidates, scores, f + 1)]
     return scores
+
+
+@dataclass(frozen=True)
+class _FoldKernel:
+    """A fold's residual kernel (module docstring, 2): hyperparameters fitted cold on the fold's
+    geometric residual, and the length-scale basis every other residual candidate of the fold
+    gets its amplitude and noise from (None when that fit found no smooth signal: its length
+    scales say nothing, and each candidate is fitted cold)."""
+
+    head: _PhysicalFit
+    geometric: Hyperparameters | None     # None: no residual candidate needs it
+    basis: LengthScaleBasis | None
+
+    @classmethod
+    def of(cls, head: _PhysicalFit, hyper_seed: int) -> "_FoldKernel":
+        q, r = pose_residuals(head.model, head.trusted)
+        hyper = find_hyperparameters(q, r, seed=hyper_seed)
+        smooth = hyper.amplitude_mm2 > 10 * AMPLITUDE_BOUNDS_MM2[0]
+        return cls(head, hyper, LengthScaleBasis.of(q, hyper.length_scales_rad, seed=hyper_seed) if smooth else None)
+
+    def hyper(self, physical: _PhysicalFit, hyper_seed: int) -> Hyperparameters:
+        """``physical``'s residual hyperparameters on this fold's training poses."""
+        assert self.geometric is not None, "the fold's kernel was not fitted"
+        if physical is self.head:
+            return self.geometric
+        q, r = pose_residuals(physical.model, physical.trusted)
+        if self.basis is not None and q.shape[0] == self.basis.n_poses and np.array_equal(q, self.basis.q):
+            return self.basis.fit(r, start=self.geometric)
+        # another set of trusted poses (its own robust fit), or no smooth length scales to share
+        return find_hyperparameters(q, r, seed=hyper_seed, start=self.geometric)
 
 
 def _residual_shortlist(candidates: tuple[str, ...], parts: dict[str, tuple[str, bool]],
