@@ -1267,8 +1267,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     # made per run: rich fixes colour and width when built; no emoji, so "plan.yaml:100:" is not 💯
     console = Console(stderr=True, emoji=False)
     args = _parser().parse_args(argv)
+    from threadpoolctl import threadpool_limits
     try:
-        with _terminal_logging(console, logging.INFO if args.command == "daemon" else logging.WARNING):
+        # one BLAS thread for every command: the cell's matrices are small (kernels <= 1,000 square,
+        # Jacobians a few columns wide), and threaded OpenBLAS on a busy two-core machine measured
+        # 90x slower for an 800-square inverse (1,090 ms against 12 ms at load 4)
+        with _terminal_logging(console, logging.INFO if args.command == "daemon" else logging.WARNING), \
+                threadpool_limits(limits=1, user_api="blas"):
             return COMMANDS[args.command](args, console)
     except InputError as err:
         # soft_wrap: never break "file:line: field:" across lines (rich wraps at 80 columns off a tty)

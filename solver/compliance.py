@@ -137,11 +137,11 @@ class Compliance:
                 torque += self.link_mass_kg[j] * np.einsum("na,na->n", lever_m, g_x_z)
             return torque
         out = np.zeros((n_pose, n, 4))
-        for j in range(i, n):
-            # d(tau_i)/d(w) = R_j^T (g x z_i); d(tau_i)/d(mu) = (o_j - o_i) . (g x z_i), metres
-            out[:, j, :3] = np.einsum("nba,nb->na", frames.joint_R[:, j], g_x_z)
-            lever_m = (frames.joint_origins[:, j + 1] - pivot) / 1000.0
-            out[:, j, 3] = np.einsum("na,na->n", lever_m, g_x_z)
+        # for every body j >= i at once: d(tau_i)/d(w_j) = R_j^T (g x z_i) and
+        # d(tau_i)/d(mu_j) = (o_j - o_i) . (g x z_i), metres
+        out[:, i:, :3] = np.einsum("njba,nb->nja", frames.joint_R[:, i:n], g_x_z)
+        lever_m = (frames.joint_origins[:, i + 1:n + 1] - pivot[:, None, :]) / 1000.0
+        out[:, i:, 3] = np.einsum("nja,na->nj", lever_m, g_x_z)
         return out
 
     def joint_design(self, model: RobotModel, frames: ChainFrames | None, q: np.ndarray,

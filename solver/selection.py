@@ -82,7 +82,8 @@ FOLD_SEED = 0
 STOP_AFTER = 2            # folds every residual candidate is scored on before it may be stopped
 STOP_Z = 3.0              # standard errors of the paired fold difference a stop needs
 PAIRED_FLOOR = 0.2        # the paired difference's spread is taken as at least this of the fold RMSEs'
-CHORD_STEPS = 6           # Gauss-Newton steps with the fold's fixed factor, at most
+CHORD_STEPS = 2           # Gauss-Newton steps with the fold's fixed factor, at most (on the UR5 folds 2
+#                           and 6 give CV RMSEs within 1e-6 relative: the exact step closes the rest)
 EXACT_STEPS = 1           # then Gauss-Newton steps with the Jacobian at the point, at most
 CHORD_TOL = 1e-4          # scaled step (mm ~ mrad): a tenth of a micrometre, converged
 SEARCHES = ("fast", "exact")

@@ -82,3 +82,22 @@ def test_the_first_harmonic_alone_is_a_model_and_a_robot_file_keeps_it(tmp_path)
     with pytest.raises(ValueError, match="periodic term twice"):
         parse_model("periodic+periodic1")
     assert replace(result.model).layout is result.model.layout
+
+
+def test_the_search_does_not_depend_on_its_threads() -> None:
+    """The fast search's folds run as tasks on threads (solver.selection.WORKERS): one thread and
+    three give the same fold RMSEs, the same choice and the same model, bit for bit."""
+    ur5 = load_robot(UR5)
+    world = make_world(ur5, seed=8, faults=JointFaults(periodic_deg=((0.01, 30, 0.004, -40), (0.015, 80, 0, 0),
+                                                                     (0, 0, 0, 0), (0, 0, 0, 0), (0, 0, 0, 0),
+                                                                     (0, 0, 0, 0))))
+    data, _ = world.dataset(80, 8)
+    candidates = ("geometric", "periodic", "geometric+residual", "periodic+residual")
+    one, three = (calibrate_combined(ur5, data, "auto", method="sum", candidates=candidates, workers=w)
+                  for w in (1, 3))
+    assert one.selection is not None and three.selection is not None
+    assert [c.model for c in one.selection.candidates] == [c.model for c in three.selection.candidates]
+    for a, b in zip(one.selection.candidates, three.selection.candidates):
+        np.testing.assert_array_equal(a.fold_rmse_mm, b.fold_rmse_mm, err_msg=a.model)
+    assert one.model_name == three.model_name
+    np.testing.assert_array_equal(one.model.parameter_vector(), three.model.parameter_vector())
