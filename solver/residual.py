@@ -122,16 +122,23 @@ class ResidualModel:
 
     def _k(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         """Kernel matrix (len(a), len(b)) without noise."""
-        h = self.hyper
-        x, y = a / h.length_scales_rad, b / h.length_scales_rad
-        d2 = (x * x).sum(1)[:, None] + (y * y).sum(1)[None, :] - 2.0 * x @ y.T
-        return h.amplitude_mm2 * np.exp(-0.5 * np.maximum(d2, 0.0))
+        return self.hyper.amplitude_mm2 * unit_kernel(a, b, self.hyper.length_scales_rad)
 
     @cached_property
     def _factor(self) -> tuple[np.ndarray, bool]:
-        K = self._k(self.inputs_rad, self.inputs_rad)
+        return self._factor_of(unit_kernel(self.inputs_rad, self.inputs_rad, self.hyper.length_scales_rad))
+
+    def _factor_of(self, unit: np.ndarray) -> tuple[np.ndarray, bool]:
+        K = self.hyper.amplitude_mm2 * unit
         K[np.diag_indices_from(K)] += self.hyper.noise_mm2
-        return cho_factor(K, lower=True)
+        return cho_factor(K, lower=True, overwrite_a=True)
+
+    def factored_with(self, unit: np.ndarray) -> "ResidualModel":
+        """This model, its kernel matrix factored from ``unit``, ``unit_kernel`` of its inputs at its
+        length scales (the same result, bit for bit): residuals of one fold share inputs and length
+        scales (``solver.selection``), so their unit kernel is built once."""
+        self.__dict__["_factor"] = self._factor_of(unit)
+        return self
 
     def check(self) -> None:
         """Factor the kernel matrix now (what loading needs anyway): ``ValueError`` with the reason
@@ -243,6 +250,14 @@ def find_hyperparameters(q: np.ndarray, residual_mm: np.ndarray, subset: int = H
         hyper = Hyperparameters(amplitude_mm2=AMPLITUDE_BOUNDS_MM2[0], length_scales_rad=hyper.length_scales_rad,
                                 noise_mm2=hyper.noise_mm2 + hyper.amplitude_mm2)
     return hyper
+
+
+def unit_kernel(a: np.ndarray, b: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """The unit-amplitude kernel (len(a), len(b)) between joint configurations ``a`` and ``b``
+    with ``lengths`` (rad)."""
+    x, y = a / lengths, b / lengths
+    d2 = (x * x).sum(1)[:, None] + (y * y).sum(1)[None, :] - 2.0 * x @ y.T
+    return np.exp(-0.5 * np.maximum(d2, 0.0))
 
 
 def subset_rows(n_poses: int, subset: int = HYPER_SUBSET, seed: int = HYPER_SEED) -> np.ndarray:

@@ -74,7 +74,7 @@ from solver.metrics import evaluate
 from solver.model import RobotModel
 from solver.residual import (AMPLITUDE_BOUNDS_MM2, HYPER_SEED, Hyperparameters, LengthScaleBasis, ResidualModel,
                              corrected_positions, corrected_readings, find_hyperparameters, fit_residual,
-                             pose_residuals)
+                             pose_residuals, unit_kernel)
 from solver.robust import CHI3_MEDIAN, loss_weights
 
 FOLDS = 5
@@ -300,7 +300,7 @@ def _exact_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndar
             residual = None
             t0 = time.perf_counter()
             if kernel is not None and p in needs_residual:
-                residual = fit_residual(mine[p].model, mine[p].trusted, kernel.hyper(mine[p], hyper_seed))
+                residual = kernel.residual(mine[p], hyper_seed)
             t_fit = mine[p].seconds + time.perf_counter() - t0
             for name, (q, with_res) in parts.items():
                 if q == p:
@@ -487,7 +487,7 @@ def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarr
         for name in alive:
             physical = physical_fits[f][parts[name][0]]
             t0 = time.perf_counter()
-            residual = fit_residual(physical.model, physical.trusted, kernel.hyper(physical, hyper_seed))
+            residual = kernel.residual(physical, hyper_seed)
             scores.add(name, _rmse(physical.model, residual, fold.test), physical.identified,
                        physical.seconds + time.perf_counter() - t0, residual)
         if f + 1 >= STOP_AFTER and f + 1 < n:
@@ -505,6 +505,7 @@ class _FoldKernel:
     head: _PhysicalFit
     geometric: Hyperparameters | None     # None: no residual candidate needs it
     basis: LengthScaleBasis | None
+    _unit: tuple[np.ndarray, np.ndarray] | None = None     # (inputs, their unit kernel), once made
 
     @classmethod
     def of(cls, head: _PhysicalFit, hyper_seed: int) -> "_FoldKernel":
@@ -523,6 +524,19 @@ class _FoldKernel:
             return self.basis.fit(r, start=self.geometric)
         # another set of trusted poses (its own robust fit), or no smooth length scales to share
         return find_hyperparameters(q, r, seed=hyper_seed, start=self.geometric)
+
+    def residual(self, physical: _PhysicalFit, hyper_seed: int) -> ResidualModel:
+        """``physical``'s residual on this fold's training poses; those that share the fold's
+        length scales and inputs share its unit kernel matrix too."""
+        residual = fit_residual(physical.model, physical.trusted, self.hyper(physical, hyper_seed))
+        if self.geometric is None or not np.array_equal(residual.hyper.length_scales_rad,
+                                                        self.geometric.length_scales_rad):
+            return residual
+        if self._unit is None or not np.array_equal(self._unit[0], residual.inputs_rad):
+            unit = unit_kernel(residual.inputs_rad, residual.inputs_rad, self.geometric.length_scales_rad)
+            object.__setattr__(self, "_unit", (residual.inputs_rad, unit))
+        assert self._unit is not None
+        return residual.factored_with(self._unit[1])
 
 
 def _residual_shortlist(candidates: tuple[str, ...], parts: dict[str, tuple[str, bool]],

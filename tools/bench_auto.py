@@ -15,7 +15,9 @@ Cases: the public UR5 set (``--ur5 DIR``, its 1,000 grid poses; there also the w
 a bare ``python -c "import numpy, scipy.linalg"``), and simulated UR5 arms with periodic joint
 errors and a smooth unmodelled error, one SMR, of ``--poses`` sizes (default 1,000 and 10,000).
 
-    python tools/bench_auto.py [--ur5 DIR] [--poses 1000 10000] [--exact] [--method sum]
+    python tools/bench_auto.py [--ur5 DIR] [--poses 1000 10000] [--exact] [--threads] [--method sum]
+
+``--threads``: also the fast search on one thread (``workers=1``), beside the default's ``WORKERS``.
 
 Exit code 2 with a one-line message for bad arguments or an unusable DIR.
 """
@@ -39,7 +41,7 @@ from solver.errors import InputError
 from solver.measurements import Measurements, measurements_csv, read_deviation_csv
 from solver.model import RobotModel
 from solver.robotfile import load_robot
-from solver.selection import calibrate_combined, solve
+from solver.selection import WORKERS, calibrate_combined, solve
 
 REPO = Path(__file__).resolve().parent.parent
 UR5 = REPO / "plans" / "robots" / "ur5.yaml"
@@ -73,13 +75,18 @@ def row(label: str, result: CalibrationResult | None, wall: float, cpu: float, l
     return (f"  {label:<34} {wall:8.2f} {cpu:8.2f} {wall / unit:9.1f}x {load:6.1f}  {chosen}")
 
 
-def bench(name: str, nominal: RobotModel, data: Measurements, method: str, exact: bool) -> None:
+def bench(name: str, nominal: RobotModel, data: Measurements, method: str, exact: bool,
+          threads: bool = False) -> None:
     print(f"{name}: {len(data.pose_ids())} poses, {len(data)} readings, method {method}")
     print(f"  {'':<34} {'wall s':>8} {'CPU s':>8} {'/ geometric':>10} {'load':>6}  chosen")
     geo, g_wall, g_cpu, g_load = timed(lambda: solve(nominal, data, method, model="geometric"))
     print(row("geometric (one solve)", geo, g_wall, g_cpu, g_load, g_wall))
     auto, wall, cpu, load = timed(lambda: solve(nominal, data, method, model="auto"))
-    print(row("auto (fast search)", auto, wall, cpu, load, g_wall))
+    print(row(f"auto (fast search, {WORKERS} threads)", auto, wall, cpu, load, g_wall))
+    if threads:
+        one, o_wall, o_cpu, o_load = timed(lambda: calibrate_combined(nominal, data, "auto", method=method, workers=1))
+        print(row("auto (fast search, 1 thread)", one, o_wall, o_cpu, o_load, g_wall))
+        print(f"  {WORKERS} threads / 1: wall {wall / o_wall:.2f}")
     sel = auto.selection
     assert sel is not None, "model auto returns its selection"
     stopped = sum(c.fold_rmse_mm.size < sel.folds for c in sel.candidates)
@@ -127,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--poses", type=int, nargs="*", default=[1000, 10000], help="simulated sizes")
     ap.add_argument("--exact", action="store_true", help="also time the exact search (slow at 10,000 poses)")
     ap.add_argument("--method", choices=("sum", "minimax"), default="sum")
+    ap.add_argument("--threads", action="store_true", help="also time the fast search on one thread")
     args = ap.parse_args(argv)
     if any(not 40 <= n <= 100_000 for n in args.poses):
         print("error: --poses must each be 40 to 100000", file=sys.stderr)
@@ -139,11 +147,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {err}", file=sys.stderr)
             return 2
     if grid is not None:
-        bench("UR5 data set (grid)", load_robot(UR5), grid, args.method, args.exact)
+        bench("UR5 data set (grid)", load_robot(UR5), grid, args.method, args.exact, args.threads)
         whole_command(grid, args.method)
     for n in args.poses:
         nominal, data = simulated(n)
-        bench("simulated UR5, periodic errors + smooth error", nominal, data, args.method, args.exact)
+        bench("simulated UR5, periodic errors + smooth error", nominal, data, args.method, args.exact, args.threads)
     return 0
 
 
