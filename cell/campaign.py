@@ -239,23 +239,27 @@ def measurements_of(readings: Sequence[msg.MeasurementMessage]) -> Measurements:
     """The solver's ``Measurements`` of ``readings``, in their order (SMRs 0-based, joints in
     radians): what the sequencer refits on and what measurements.csv is exported from.
 
-    The approach is the recorded one; a reading recorded without it (an older record) is taken
-    to be in measurement order (``in_order_approach``). A pose whose SMRs were read in two
+    The approach is the recorded one (the joints the sequencer read where the arm stood before
+    the move: ``Sequencer._approach``); a reading recorded without it (an older record) is taken
+    to be in measurement order (``in_order_approach``), and then the data's approach is inferred,
+    not recorded (``Measurements.approach_recorded``). A pose whose SMRs were read in two
     sessions (a resumed campaign, a reading measured again) keeps the approach of its earliest
     reading; the sequencer approaches a configuration the same way each time (``Sequencer``)."""
     pose = np.array([r.pose for r in readings], dtype=int)
     q = np.radians(np.array([r.joints_deg for r in readings], dtype=float))
     approach = in_order_approach(pose, q)
-    recorded = [i for i, r in enumerate(readings) if r.approach_deg is not None]
-    if recorded:
-        approach[recorded] = np.radians([r.approach_deg for r in readings if r.approach_deg is not None])
+    has = np.array([r.approach_deg is not None for r in readings], dtype=bool)
+    if has.any():
+        approach[has] = np.radians([r.approach_deg for r in readings if r.approach_deg is not None])
     if len(pose):
         by_time = np.lexsort((np.array([r.timestamp_ns for r in readings], dtype=np.int64), pose))
         ids, first = np.unique(pose[by_time], return_index=True)
         # each distinct pose's earliest reading, then every reading of it takes that approach
         approach = approach[by_time[first]][np.searchsorted(ids, pose)]
+        has = has[by_time[first]]
     return Measurements(pose=pose, smr=np.array([r.smr - 1 for r in readings], dtype=int), q=q,
-                        xyz=np.array([r.xyz_mm for r in readings], dtype=float), approach=approach)
+                        xyz=np.array([r.xyz_mm for r in readings], dtype=float), approach=approach,
+                        approach_recorded=bool(has.all()))
 
 
 def measured_holdout(plan: Plan, data: Measurements) -> list[int]:

@@ -3,8 +3,9 @@
 CSV: one row per SMR reading, ``pose,smr,q1..qN,x,y,z[,from_q1..from_qN]``; smr is 1-based, joints
 in degrees, x y z in mm in the tracker frame. ``from_q1..from_qN`` (degrees, optional, all or
 none): the joint values the robot came from to reach the pose (its approach, which backlash
-depends on). Without them the file is taken to be in measurement order: each pose approached
-from the pose of the row before it, the first from itself (no backlash information). Extra
+depends on), recorded. Without them the file is taken to be in measurement order: each pose
+approached from the pose of the row before it, the first from itself (no backlash information);
+that approach is inferred, not recorded, and ``--model auto`` fits no backlash to it. Extra
 columns are allowed and ignored. In memory joints are radians and smr is 0-based, as everywhere
 inside the solver.
 
@@ -45,6 +46,12 @@ class Measurements:
 
     ``approach`` not given: the readings are in measurement order (``in_order_approach``); it is
     fixed at construction, so a selection keeps each pose's approach.
+
+    ``approach_recorded``: whether the approach is a record of where the robot came from (the
+    CSV's from_q columns, a campaign's readings, a simulation) rather than inferred from the row
+    order. An inferred approach is a guess (a raster grid confounds it with position, a cleaned
+    file's removed rows break it), so ``--model auto`` fits no backlash to it
+    (``solver.selection``). None: recorded exactly when ``approach`` is given.
     """
 
     pose: np.ndarray   # (N,) int, pose id as in the CSV
@@ -52,8 +59,13 @@ class Measurements:
     q: np.ndarray      # (N, n) rad, joint readings
     xyz: np.ndarray    # (N, 3) mm, tracker frame
     approach: np.ndarray = None   # type: ignore[assignment]  # (N, n) rad, came from; None: in order
+    approach_recorded: bool = None   # type: ignore[assignment]  # None: whether approach is given
 
     def __post_init__(self) -> None:
+        if self.approach_recorded is None:
+            object.__setattr__(self, "approach_recorded", self.approach is not None)
+        else:
+            object.__setattr__(self, "approach_recorded", bool(self.approach_recorded))
         if self.approach is None:
             object.__setattr__(self, "approach", in_order_approach(self.pose, self.q))
         elif np.shape(self.approach) != np.shape(self.q):
@@ -84,7 +96,8 @@ class Measurements:
 
     def select(self, rows: np.ndarray) -> "Measurements":
         """The readings at boolean mask or indices ``rows``."""
-        return Measurements(self.pose[rows], self.smr[rows], self.q[rows], self.xyz[rows], self.approach[rows])
+        return Measurements(self.pose[rows], self.smr[rows], self.q[rows], self.xyz[rows], self.approach[rows],
+                            self.approach_recorded)
 
     def of_poses(self, pose_ids: np.ndarray) -> "Measurements":
         return self.select(np.isin(self.pose, pose_ids))
@@ -192,10 +205,10 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
     if not poses:
         raise InputError(path, "no readings after the header", line=2)
     _check_geometry(path, np.asarray(poses), np.asarray(smrs), np.asarray(xyzs, dtype=float), np.asarray(lines))
-    return Measurements(np.asarray(poses, dtype=np.int64), np.asarray(smrs, dtype=int),
-                        np.radians(np.asarray(qs, dtype=float)), np.asarray(xyzs, dtype=float),
-                        np.radians(np.asarray(froms, dtype=float)) if given
-                        else in_order_approach(np.asarray(poses), np.radians(np.asarray(qs, dtype=float))))
+    columns = (np.asarray(poses, dtype=np.int64), np.asarray(smrs, dtype=int),
+               np.radians(np.asarray(qs, dtype=float)), np.asarray(xyzs, dtype=float))
+    # from_q given: the approach recorded; else the row order's, inferred (``in_order_approach``)
+    return Measurements(*columns, np.radians(np.asarray(froms, dtype=float))) if given else Measurements(*columns)
 
 
 def _check_geometry(path: Path, pose: np.ndarray, smr: np.ndarray, xyz: np.ndarray, lines: np.ndarray) -> None:
@@ -237,15 +250,15 @@ def _integer(path: Path, line: int, field: str, text: str) -> int:
 def measurements_csv(data: Measurements, xyz: np.ndarray | None = None,
                      extra: dict[str, np.ndarray] | None = None) -> str:
     """CSV text of ``data``; ``xyz`` replaces the positions (predictions), ``extra`` adds columns.
-    The approach columns ``from_q*`` are written when they say more than the row order does
-    (``in_order_approach``), so a file in measurement order keeps the plain layout and either
-    form reads back to the same approach."""
+    The approach columns ``from_q*`` are written when the approach was recorded
+    (``Measurements.approach_recorded``), even where they equal the row order's, so a recorded
+    approach reads back as recorded; an inferred one keeps the plain layout."""
     xyz = data.xyz if xyz is None else xyz
     extra = extra or {}
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
     n = data.n_joints
-    with_approach = not np.array_equal(data.approach, in_order_approach(data.pose, data.q))
+    with_approach = data.approach_recorded
     writer.writerow(["pose", "smr", *[f"q{i + 1}" for i in range(n)], "x", "y", "z",
                      *([f"from_q{i + 1}" for i in range(n)] if with_approach else []), *extra])
     q_deg, from_deg = np.degrees(data.q), np.degrees(data.approach)
@@ -292,5 +305,6 @@ def read_deviation_csv(path: str | Path) -> Measurements:
         qs.append([parse_real(path, line, c, row[col[c]], MAX_JOINT_DEG, "deg") for c in joints])
     if not poses:
         raise InputError(path, "no readings after the header", line=2)
+    # the format has no approach: the row order's (``in_order_approach``) is inferred, not recorded
     return Measurements(np.asarray(poses, dtype=np.int64), np.zeros(len(poses), dtype=int),
                         np.radians(np.asarray(qs, dtype=float)), np.asarray(xyzs, dtype=float))
