@@ -339,7 +339,8 @@ def _load_data(args: argparse.Namespace) -> tuple[RobotModel, Measurements, Path
     return robot, data, out_dir, holdout
 
 
-def _summary(result: CalibrationResult, out: Path, console: Console) -> None:
+def _summary(result: CalibrationResult, data: Measurements, out: Path, console: Console) -> None:
+    from solver.selection import inferred_approach_warning
     table = Table(title=f"{result.model.name}: method {result.method}")
     table.add_column("data set")
     for col in ("poses", "RMSE mm", "max mm", "RMSE(phi) mm", "orient RMS mrad"):
@@ -348,6 +349,9 @@ def _summary(result: CalibrationResult, out: Path, console: Console) -> None:
         orient = "–" if m.orient_rms_rad is None else f"{m.orient_rms_rad * 1e3:.3f}"
         table.add_row(name, str(m.n_poses), f"{m.rmse_mm:.4f}", f"{m.max_mm:.4f}", f"{m.rmse_phi_mm:.4f}", orient)
     console.print(table)
+    warning = inferred_approach_warning(result.model_name, data)
+    if warning:
+        console.print(f"[yellow]warning:[/yellow] {escape(warning)}", soft_wrap=True)
     robust, minimax = result.solver.robust, result.solver.minimax
     if robust is not None:
         console.print(f"{robust.loss} loss: {len(robust.downweighted)} reading(s) down-weighted "
@@ -389,7 +393,7 @@ def cmd_solve(args: argparse.Namespace, console: Console) -> int:
     out = args.out or out_dir / "calibration.yaml"
     write_result(result, out)
     _write_urdf(args, result, console)
-    _summary(result, out, console)
+    _summary(result, data, out, console)
     return 0
 
 
@@ -408,7 +412,7 @@ def _solve_campaign(args: argparse.Namespace, console: Console) -> int:
         solved = solve_campaign(args.dir, args.method, args.loss, args.model, qp=args.qp, on_step=on_step,
                                 out=args.out, holdout_count=args.holdout)
     _write_urdf(args, solved.result, console)
-    _summary(solved.result, solved.calibration, console)
+    _summary(solved.result, solved.campaign.data, solved.calibration, console)
     console.print(f"wrote {solved.comparison}" if solved.comparison else solved.note, soft_wrap=True)
     return 0
 

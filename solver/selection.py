@@ -197,12 +197,45 @@ def calibrate_combined(nominal: RobotModel, data: Measurements, model: str, *, m
     at most the machine's cores); the result does not depend on it."""
     if search not in SEARCHES:
         raise ValueError(f"unknown search {search!r}; expected one of {', '.join(SEARCHES)}")
+    candidates, left_out = auto_candidates(tuple(candidates), data) if model == AUTO else (tuple(candidates), "")
     # one BLAS thread, as in solver.calibrate: the kernel matrices are small (<= 1,000 square) and
     # on a busy two-core machine threaded BLAS measured 2-3x slower for the hyperparameter fit
     with threadpool_limits(limits=1, user_api="blas"):
-        return _combined(nominal, data, model, method, holdout, qp, distance_tol_mm, loss, folds, tuple(candidates),
-                         on_step or (lambda _: None), hyper_seed, search,
-                         workers or max(1, min(WORKERS, os.cpu_count() or 1)))
+        result = _combined(nominal, data, model, method, holdout, qp, distance_tol_mm, loss, folds, candidates,
+                           on_step or (lambda _: None), hyper_seed, search,
+                           workers or max(1, min(WORKERS, os.cpu_count() or 1)))
+    if left_out and result.selection is not None:
+        result = replace(result, selection=replace(result.selection, reason=f"{result.selection.reason}; {left_out}"))
+    return result
+
+
+def auto_candidates(candidates: tuple[str, ...], data: Measurements) -> tuple[tuple[str, ...], str]:
+    """The ``candidates`` ``auto`` may score on ``data``, and why it leaves any out ("" when it
+    keeps them all). Backlash is a function of where each configuration was approached from; on
+    readings that do not record it (``Measurements.approach_recorded``) the approach is inferred
+    from the row order, which on a raster grid goes with position and after each removed row is
+    wrong, so a backlash term fitted to it is fitted to the order, not to the arm: the folds,
+    drawn from the same order, may keep it where new poses gain nothing (the UR5 set)."""
+    if data.approach_recorded:
+        return candidates, ""
+    kept = tuple(c for c in candidates if "backlash" not in parse_model(c))
+    if kept == candidates:
+        return candidates, ""
+    if not kept:
+        raise ValueError("every candidate has backlash, and these readings do not record their approach")
+    left = [c for c in candidates if c not in kept]
+    return kept, (f"the backlash candidates ({', '.join(left)}) were left out: these readings do not record where "
+                  "each configuration was approached from (the CSV's from_q columns), and backlash fitted to the approach "
+                  "inferred from the row order would model the order, not the arm")
+
+
+def inferred_approach_warning(model: str, data: Measurements) -> str:
+    """The warning for a backlash model the user names on readings whose approach is inferred
+    (``auto_candidates``' reason; "" when there is nothing to warn of): it is fitted as asked."""
+    if model == AUTO or data.approach_recorded or "backlash" not in parse_model(model):
+        return ""
+    return (f"{model} fits backlash to an approach inferred from the row order (these readings have no from_q "
+            "columns): each configuration is taken to be approached from the row before it")
 
 
 @dataclass
