@@ -148,8 +148,10 @@ def prior(campaign: Path, solved: dict[str, Path]) -> bytes:
 
 def test_missing_column(campaign: Path, capsys: pytest.CaptureFixture[str]) -> None:
     csv_path = campaign / "measurements.csv"
-    write_rows(csv_path, [row[:-1] for row in read_rows(csv_path)])   # drop z
-    assert read_rows(csv_path)[0][-1] == "y"
+    rows = read_rows(csv_path)
+    z = rows[0].index("z")
+    write_rows(csv_path, [row[:z] + row[z + 1:] for row in rows])     # drop z
+    assert "z" not in read_rows(csv_path)[0]
     msg = expect_bad_input(capsys, ["solve", campaign], where(csv_path, 1, "z"), [campaign],
                            never=[campaign / "calibration.yaml"])
     assert "missing column 'z'" in msg
@@ -473,7 +475,8 @@ def test_predict_writes_the_models_positions(solved: dict[str, Path], dataset: P
 
     rows, xyz = predicted_xyz(out)
     given = read_rows(csv_path)
-    assert given[0] == ["pose", "smr", "q1", "q2", "q3", "q4", "q5", "q6", "x", "y", "z"]
+    assert given[0] == ["pose", "smr", "q1", "q2", "q3", "q4", "q5", "q6", "x", "y", "z",
+                        *[f"from_q{i}" for i in range(1, 7)]]     # a simulation records its approach
     assert rows[0] == given[0] + ["sigma_mm"]          # a reading's 1-sigma about the prediction
     assert len(rows) == len(given)
     for mine, theirs in zip(rows[1:], given[1:]):

@@ -112,7 +112,8 @@ def test_one_smr_read_twice(csv_path: Path, capsys) -> None:
     lines = csv_path.read_text(encoding="utf-8").splitlines()
     first = lines[1].split(",")
     second = lines[2].split(",")
-    second[-3:] = first[-3:]                           # SMR 2 of pose 1 where SMR 1 is
+    for c in (lines[0].split(",").index(a) for a in "xyz"):
+        second[c] = first[c]                           # SMR 2 of pose 1 where SMR 1 is
     lines[2] = ",".join(second)
     csv_path.write_text("\n".join(lines) + "\n", encoding="utf-8")
     msg = solve_refuses(capsys, csv_path, f"{csv_path}:3: x: ")

@@ -224,6 +224,7 @@ def test_a_campaign_records_where_each_configuration_was_approached_from(finishe
     assert header[:14] == ["pose", "smr", *[f"q{i}" for i in range(1, 7)], "x", "y", "z",
                            "from_q1", "from_q2", "from_q3"]
     data = read_measurements(campaign / "measurements.csv")
+    assert data.approach_recorded          # from_q read back: the record's, not the row order's guess
     store = CampaignStore(campaign)
     plan = store.plan()
     readings = store.record(plan).readings
