@@ -224,9 +224,9 @@ def auto_candidates(candidates: tuple[str, ...], data: Measurements) -> tuple[tu
     if not kept:
         raise ValueError("every candidate has backlash, and these readings do not record their approach")
     left = [c for c in candidates if c not in kept]
-    return kept, (f"the backlash candidates ({', '.join(left)}) were left out: these readings do not record where "
-                  "each configuration was approached from (the CSV's from_q columns), and backlash fitted to the approach "
-                  "inferred from the row order would model the order, not the arm")
+    return kept, (f"the backlash candidates ({', '.join(left)}) were left out: these readings do not record "
+                  "where each configuration was approached from (the CSV's from_q columns), and backlash fitted "
+                  "to the approach inferred from the row order would model the order, not the arm")
 
 
 def inferred_approach_warning(model: str, data: Measurements) -> str:
@@ -234,8 +234,8 @@ def inferred_approach_warning(model: str, data: Measurements) -> str:
     (``auto_candidates``' reason; "" when there is nothing to warn of): it is fitted as asked."""
     if model == AUTO or data.approach_recorded or "backlash" not in parse_model(model):
         return ""
-    return (f"{model} fits backlash to an approach inferred from the row order (these readings have no from_q "
-            "columns): each configuration is taken to be approached from the row before it")
+    return (f"{model} fits backlash to an approach inferred from the row order (these readings do not record it, "
+            "as a CSV's from_q columns would): each configuration is taken to be approached from the row before it")
 
 
 @dataclass
