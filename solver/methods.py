@@ -31,7 +31,7 @@ AUTO = "auto"
 AUTO_CANDIDATES: tuple[str, ...] = (
     "geometric", "backlash", "periodic1", "compliance", "periodic", "periodic1+backlash", "periodic+backlash",
     "compliance+periodic1", "compliance+periodic", "compliance+periodic1+backlash", "compliance+periodic+backlash",
-    "geometric+residual", "backlash+residual", "compliance+residual", "periodic1+residual", "periodic+residual",
+    "geometric+residual", "backlash+residual", "periodic1+residual", "compliance+residual", "periodic+residual",
     "compliance+periodic1+residual", "compliance+periodic+residual", "compliance+periodic1+backlash+residual",
     "compliance+periodic+backlash+residual")
 # The named choices (tools list and test every one): each candidate, then auto.

@@ -60,6 +60,7 @@ HYPER_SEED = 0                     # the subset is random but reproducible
 HYPER_FTOL = 2.220446049250313e-09  # L-BFGS-B's default, every fit's
 
 LENGTH_BOUNDS_RAD = (1e-2, 1e2)    # 0.6 deg .. far beyond a joint's travel (irrelevant joint)
+START_LENGTHS_RAD = (0.1, 0.3, 1.0, 3.0)   # a cold fit starts from the best of these (``cold_start``)
 NOISE_BOUNDS_MM2 = (1e-8, 1.0)
 AMPLITUDE_BOUNDS_MM2 = (1e-8, 1e2)
 # A "signal" whose length scales are so short that most training poses correlate with no other
@@ -225,20 +226,20 @@ def find_hyperparameters(q: np.ndarray, residual_mm: np.ndarray, subset: int = H
     """Maximum marginal likelihood hyperparameters for ``residual_mm`` (P, 3) at ``q`` (P, n), on a
     seeded random subset of at most ``subset`` poses (see the module docstring for why). The
     optimiser starts from ``start`` (clipped into the bounds) when given, e.g. a fit on the same
-    poses of a similar residual, else from half the residual's variance each and unit lengths."""
+    poses of a similar residual, else from ``cold_start``'s."""
     q_all = q = np.asarray(q, dtype=float)
     rows = subset_rows(q.shape[0], subset, seed)
     q, residual_mm = q[rows], residual_mm[rows]
     var = float(np.mean(residual_mm ** 2)) or 1e-6
-    amplitude, lengths, noise = var / 2, np.ones(q.shape[1]), var / 2
-    # a start found white (amplitude at its floor) would hold the optimiser there: start afresh
-    if start is not None and start.length_scales_rad.shape == lengths.shape and start.amplitude_mm2 > 10 * AMPLITUDE_BOUNDS_MM2[0]:
-        amplitude = float(np.clip(start.amplitude_mm2, *AMPLITUDE_BOUNDS_MM2))
-        lengths = np.clip(start.length_scales_rad, *LENGTH_BOUNDS_RAD)
-        noise = float(np.clip(start.noise_mm2, *NOISE_BOUNDS_MM2))
-    theta0 = np.log(np.concatenate([[amplitude], lengths, [noise]]))
-    bounds = np.log([AMPLITUDE_BOUNDS_MM2, *[LENGTH_BOUNDS_RAD] * q.shape[1], NOISE_BOUNDS_MM2])
     y = np.asarray(residual_mm, dtype=float)
+    bounds = np.log([AMPLITUDE_BOUNDS_MM2, *[LENGTH_BOUNDS_RAD] * q.shape[1], NOISE_BOUNDS_MM2])
+    # a start found white (amplitude at its floor) would hold the optimiser there: start afresh
+    if start is not None and start.length_scales_rad.shape == (q.shape[1],) and start.amplitude_mm2 > 10 * AMPLITUDE_BOUNDS_MM2[0]:
+        theta0 = np.log(np.concatenate([[np.clip(start.amplitude_mm2, *AMPLITUDE_BOUNDS_MM2)],
+                                        np.clip(start.length_scales_rad, *LENGTH_BOUNDS_RAD),
+                                        [np.clip(start.noise_mm2, *NOISE_BOUNDS_MM2)]]))
+    else:
+        theta0 = cold_start(q, y, var)
     from scipy.optimize import minimize
     out = minimize(_negative_log_likelihood, theta0, args=(q, y), method="L-BFGS-B", jac=True, bounds=bounds,
                    options={"ftol": HYPER_FTOL})
@@ -258,6 +259,22 @@ def unit_kernel(a: np.ndarray, b: np.ndarray, lengths: np.ndarray) -> np.ndarray
     x, y = a / lengths, b / lengths
     d2 = (x * x).sum(1)[:, None] + (y * y).sum(1)[None, :] - 2.0 * x @ y.T
     return np.exp(-0.5 * np.maximum(d2, 0.0))
+
+
+def cold_start(q: np.ndarray, y: np.ndarray, var: float) -> np.ndarray:
+    """The cold fit's start, log(amplitude, lengths, noise): half the residual's variance each and
+    the one of ``START_LENGTHS_RAD`` (the same for every joint) with the best likelihood. The
+    likelihood has several maxima (a white one, smooth ones with a joint's scale short or long),
+    and where L-BFGS-B ends depends on the start: on the UR5 folds (4 subset seeds x 5 folds) a
+    start at 1 rad ended 23-82 nats below the best maximum in 2 of 20 fits and 3 rad in 5, while
+    0.1 and 0.3 rad reached it in all 20, 0.3 in the fewest evaluations (34 on average against 47
+    from 1 rad); the screen picked 0.3 rad in all 20. Four evaluations choose it, so an arm whose
+    errors vary on another scale is not held to UR5's. A screen is no guarantee (a restart from
+    a second start would double the fit): on a simulated short-scale error it found a maximum
+    339 nats better than unit lengths, and with another noise draw 231 nats worse."""
+    n = q.shape[1]
+    starts = [np.log(np.concatenate([[var / 2], np.full(n, length), [var / 2]])) for length in START_LENGTHS_RAD]
+    return min(starts, key=lambda theta: _negative_log_likelihood(theta, q, y)[0])
 
 
 def subset_rows(n_poses: int, subset: int = HYPER_SUBSET, seed: int = HYPER_SEED) -> np.ndarray:

@@ -36,18 +36,16 @@ fold by ``solver.calibrate``, as before):
    than the geometric one did is made by ``solver.calibrate`` instead.
 2. The residual is scored only where it can matter: on the physical choice, on those within
    one standard error of the best physical candidate (tied with it), and on the physical
-   candidates nested in one of these (what the residual may stand in for). Their folds run one
-   at a time for every such candidate (successive halving): after ``STOP_AFTER`` folds, a candidate that the rule could only choose were its paired
-   difference to the current best (or chosen) candidate ``STOP_Z`` standard errors off what the
-   folds so far show is stopped (``_cannot_win``). The assumption: a candidate's fold RMSE minus
-   another's on the same fold scatters over the remaining folds as over those seen (folds are
-   exchangeable draws; its spread taken as at least ``PAIRED_FLOOR`` of the fold RMSEs' own).
-   Stopped candidates keep the folds they have in the table and are not chosen.
+   candidates nested in one of these (what the residual may stand in for), on every fold. With
+   the fold's kernel shared, such a candidate costs one Cholesky factorisation per fold, so none
+   is stopped early: successive halving (stopping after 2 folds what the folds so far said could
+   not win) saved ~0.15 s on the UR5 set and, on one subset seed, stopped the candidate that
+   would have been chosen.
 3. The chosen candidate alone is fitted on all calibration poses, by ``solver.calibrate``.
 
 The choice rule, the one-standard-error rule (Hastie, Tibshirani & Friedman, ESL 7.10): the first
 candidate, in the candidate list's order (simplest first), whose mean CV RMSE is within one
-standard error of the best mean, among the candidates scored on every fold. A more complex model
+standard error of the best mean. A more complex model
 must beat a simpler one by more than the folds' own scatter: when geometry is the truth, the
 residual has nothing to find and its CV RMSE differs from geometric's by noise, so geometric
 stays; a real smooth error shows as a difference many standard errors wide.
@@ -79,9 +77,6 @@ from solver.robust import CHI3_MEDIAN, loss_weights
 
 FOLDS = 5
 FOLD_SEED = 0
-STOP_AFTER = 2            # folds every residual candidate is scored on before it may be stopped
-STOP_Z = 3.0              # standard errors of the paired fold difference a stop needs
-PAIRED_FLOOR = 0.2        # the paired difference's spread is taken as at least this of the fold RMSEs'
 CHORD_STEPS = 2           # Gauss-Newton steps with the fold's fixed factor, at most (on the UR5 folds 2
 #                           and 6 give CV RMSEs within 1e-6 relative: the exact step closes the rest)
 EXACT_STEPS = 1           # then Gauss-Newton steps with the Jacobian at the point, at most
@@ -102,15 +97,13 @@ def fold_pose_ids(pose_ids: np.ndarray, folds: int, seed: int = FOLD_SEED) -> li
 
 
 def choose(candidates: Sequence[CandidateScore]) -> tuple[str, str]:
-    """The one-standard-error rule (module docstring) among the candidates scored on every fold:
-    the chosen model and why, in words."""
-    folds = max(c.fold_rmse_mm.size for c in candidates)
-    complete = [c for c in candidates if c.fold_rmse_mm.size == folds]
-    best = min(complete, key=lambda c: c.mean_mm)
+    """The one-standard-error rule (module docstring) among ``candidates``, each scored on the same
+    folds: the chosen model and why, in words."""
+    best = min(candidates, key=lambda c: c.mean_mm)
     limit = best.mean_mm + best.se_mm
-    chosen = next(c for c in complete if c.mean_mm <= limit)
+    chosen = next(c for c in candidates if c.mean_mm <= limit)
     if chosen is best:
-        simpler = [c.model for c in complete[:complete.index(best)]]
+        simpler = [c.model for c in candidates[:list(candidates).index(best)]]
         why = (f"{best.model} has the smallest CV RMSE ({best.mean_mm:.4f} mm)"
                + (f"; every simpler candidate ({', '.join(simpler)}) is more than one standard error "
                   f"({best.se_mm:.4f} mm) above it" if simpler else ", and it is the simplest candidate"))
@@ -118,10 +111,6 @@ def choose(candidates: Sequence[CandidateScore]) -> tuple[str, str]:
         why = (f"{chosen.model}'s CV RMSE ({chosen.mean_mm:.4f} mm) is within one standard error "
                f"({best.se_mm:.4f} mm) of the smallest ({best.model}, {best.mean_mm:.4f} mm), and it is "
                f"simpler: the better score is within the folds' scatter")
-    stopped = [c.model for c in candidates if c.fold_rmse_mm.size < folds]
-    if stopped:
-        why += (f"; stopped early, as they could not be chosen: "
-                + ", ".join(f"{c.model} ({c.fold_rmse_mm.size} folds)" for c in candidates if c.model in stopped))
     return chosen.model, why
 
 
@@ -456,8 +445,8 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
 def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarray], candidates: tuple[str, ...],
                  fits: dict, step: Callable[[str], None], hyper_seed: int, workers: int) -> _Scores:
     """The module docstring's search: every physical candidate on every fold from the fold's
-    factor (and the fold's residual kernel), then the residual where it can matter, fold by
-    fold, stopping what cannot win. Folds run on ``workers`` threads (``WORKERS``)."""
+    factor (and the fold's residual kernel), then the residual where it can matter. Folds run
+    on ``workers`` threads (``WORKERS``)."""
     parts = {name: split_model(name) for name in candidates}
     physicals = list(dict.fromkeys(p for p, _ in parts.values()))
     terms = tuple(dict.fromkeys(t for p in physicals for t in _term_parts(p)))
@@ -500,31 +489,35 @@ def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarr
                 left[f] -= 1
                 if not left[f]:
                     step(f"fold {f + 1} of {n}: physical candidates")
-    scores = _Scores()
-    for f in range(n):
-        for name, (p, with_res) in parts.items():
-            if not with_res:
-                t1 = time.perf_counter()
-                mine = physical_fits[f][p]
-                scores.add(name, _rmse(mine.model, None, folds[f].test), mine.identified,
-                           mine.seconds + time.perf_counter() - t1)
-    plain = [c for c in candidates if not parts[c][1]]
-    alive = _residual_shortlist(candidates, parts, scores.table(plain)) if plain else \
-        [c for c in candidates if parts[c][1]]
-    for f, fold in enumerate(folds):
-        if not alive:
-            break
-        step(f"fold {f + 1} of {n}: residual candidates")
-        kernel = kernels[f]
-        assert kernel is not None
-        for name in alive:
-            physical = physical_fits[f][parts[name][0]]
-            t0 = time.perf_counter()
-            residual = kernel.residual(physical, hyper_seed)
-            scores.add(name, _rmse(physical.model, residual, fold.test), physical.identified,
-                       physical.seconds + time.perf_counter() - t0, residual)
-        if f + 1 >= STOP_AFTER and f + 1 < n:
-            alive = [c for c in alive if not _cannot_win(c, candidates, scores, f + 1)]
+        scores = _Scores()
+        for f in range(n):
+            for name, (p, with_res) in parts.items():
+                if not with_res:
+                    t1 = time.perf_counter()
+                    mine = physical_fits[f][p]
+                    scores.add(name, _rmse(mine.model, None, folds[f].test), mine.identified,
+                               mine.seconds + time.perf_counter() - t1)
+        plain = [c for c in candidates if not parts[c][1]]
+        shortlist = _residual_shortlist(candidates, parts, scores.table(plain)) if plain else \
+            [c for c in candidates if parts[c][1]]
+
+        def residual_part(f: int) -> list[tuple[str, float, int, float, ResidualModel]]:
+            kernel = kernels[f]
+            assert kernel is not None
+            out = []
+            for name in shortlist:
+                physical = physical_fits[f][parts[name][0]]
+                t0 = time.perf_counter()
+                residual = kernel.residual(physical, hyper_seed)
+                out.append((name, _rmse(physical.model, residual, folds[f].test), physical.identified,
+                            physical.seconds + time.perf_counter() - t0, residual))
+            return out
+
+        if shortlist:
+            for f, scored in enumerate(pool.map(residual_part, range(n))):
+                step(f"fold {f + 1} of {n}: residual candidates")
+                for name, rmse, identified, seconds, residual in scored:
+                    scores.add(name, rmse, identified, seconds, residual)
     return scores
 
 
@@ -581,25 +574,3 @@ def _residual_shortlist(candidates: tuple[str, ...], parts: dict[str, tuple[str,
     best = min(physical, key=lambda c: c.mean_mm)
     tops = {chosen} | {c.model for c in physical if c.mean_mm <= best.mean_mm + best.se_mm}
     return [n for n in candidates if parts[n][1] and any(_nested(parts[n][0], top) for top in tops)]
-
-
-def _cannot_win(name: str, candidates: tuple[str, ...], scores: _Scores, m: int) -> bool:
-    """Whether the one-standard-error rule could choose ``name``, or be moved by it, only if its
-    paired fold difference to the reference changed by more than ``STOP_Z`` standard errors over
-    the remaining folds (module docstring, 2): on the first ``m`` folds, B the best and S the
-    chosen; a candidate before S matters only within one SE of B, one after S only if it beats S
-    by more than one SE."""
-    names = [n for n in candidates if n in scores.rmse and len(scores.rmse[n]) >= m]
-    first = {n: np.asarray(scores.rmse[n][:m]) for n in names}
-    mean = {n: float(v.mean()) for n, v in first.items()}
-    se = {n: float(v.std(ddof=1)) / np.sqrt(v.size) for n, v in first.items()}
-    best = min(names, key=lambda n: mean[n])
-    chosen = next(n for n in names if mean[n] <= mean[best] + se[best])
-    if name in (best, chosen):
-        return False
-    before = names.index(name) < names.index(chosen)
-    ref = best if before else chosen
-    diff = first[name] - first[ref]
-    spread = max(float(diff.std(ddof=1)), PAIRED_FLOOR * float(first[name].std(ddof=1)))
-    low = float(diff.mean()) - STOP_Z * spread / np.sqrt(m)
-    return low > se[best] if before else low > -se[chosen]

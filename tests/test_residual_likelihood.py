@@ -9,9 +9,10 @@ import numpy as np
 from sklearn.gaussian_process import GaussianProcessRegressor
 from sklearn.gaussian_process.kernels import RBF, ConstantKernel, WhiteKernel
 
-from solver.residual import (AMPLITUDE_BOUNDS_MM2, LENGTH_BOUNDS_RAD, NOISE_BOUNDS_MM2, LengthScaleBasis,
-                             _negative_log_likelihood, _scale_negative_log_likelihood, find_hyperparameters,
-                             subset_rows)
+from solver.residual import (AMPLITUDE_BOUNDS_MM2, LENGTH_BOUNDS_RAD, NOISE_BOUNDS_MM2, START_LENGTHS_RAD, Hyperparameters,
+                             LengthScaleBasis,
+                             _negative_log_likelihood, _scale_negative_log_likelihood, cold_start,
+                             find_hyperparameters, subset_rows)
 
 
 def smooth_sample(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -41,9 +42,10 @@ def test_the_objective_and_its_gradient_are_scikit_learns() -> None:
 def test_the_fit_reaches_scikit_learns_optimum() -> None:
     q, y = smooth_sample(150, 2)
     ours = find_hyperparameters(q, y)
+    start = np.exp(cold_start(q, y, float(np.mean(y ** 2))))          # scikit-learn from the same start
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        theirs = GaussianProcessRegressor(kernel(float(np.mean(y ** 2)) / 2, np.ones(6), float(np.mean(y ** 2)) / 2),
+        theirs = GaussianProcessRegressor(kernel(start[0], start[1:-1], start[-1]),
                                           n_restarts_optimizer=0).fit(q, y).kernel_
     np.testing.assert_allclose(ours.amplitude_mm2, theirs.k1.k1.constant_value, rtol=1e-3)
     np.testing.assert_allclose(ours.noise_mm2, theirs.k2.noise_level, rtol=1e-3)
@@ -73,3 +75,23 @@ def test_the_length_scale_basis_is_the_same_objective_in_amplitude_and_noise() -
     np.testing.assert_allclose(fitted.length_scales_rad, lengths)
     np.testing.assert_allclose(fitted.amplitude_mm2, theirs.k1.k1.constant_value, rtol=1e-3)
     np.testing.assert_allclose(fitted.noise_mm2, theirs.k2.noise_level, rtol=1e-3)
+
+
+def test_a_cold_fit_starts_where_the_likelihood_is_best_among_the_screened_lengths() -> None:
+    """``cold_start`` takes the best of ``START_LENGTHS_RAD``; on a residual whose error varies on
+    a short scale (0.15 rad) the fit from it reaches a far better maximum than from unit lengths
+    (a screen is no guarantee: with another noise draw, seed 10, unit lengths end higher)."""
+    rng = np.random.default_rng(5)
+    q = rng.uniform(-1.5, 1.5, (200, 6))
+    y = 0.05 * np.stack([np.sin(q[:, 0] / 0.15), np.cos(q[:, 1] / 0.2), np.sin(q[:, 0] / 0.15 + q[:, 2])], axis=1)
+    y += rng.normal(0, 0.005, y.shape)
+    var = float(np.mean(y ** 2))
+    screened = {length: _negative_log_likelihood(np.log([var / 2, *np.full(6, length), var / 2]), q, y)[0]
+                for length in START_LENGTHS_RAD}
+    start = cold_start(q, y, var)
+    np.testing.assert_allclose(np.exp(start[1:-1]), min(screened, key=screened.get))
+    ours = find_hyperparameters(q, y)
+    theta = np.log([ours.amplitude_mm2, *ours.length_scales_rad, ours.noise_mm2])
+    unit = find_hyperparameters(q, y, start=Hyperparameters(var / 2, np.ones(6), var / 2))
+    theta_unit = np.log([unit.amplitude_mm2, *unit.length_scales_rad, unit.noise_mm2])
+    assert _negative_log_likelihood(theta, q, y)[0] < _negative_log_likelihood(theta_unit, q, y)[0] - 100.0

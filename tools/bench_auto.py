@@ -89,8 +89,7 @@ def bench(name: str, nominal: RobotModel, data: Measurements, method: str, exact
         print(f"  {WORKERS} threads / 1: wall {wall / o_wall:.2f}")
     sel = auto.selection
     assert sel is not None, "model auto returns its selection"
-    stopped = sum(c.fold_rmse_mm.size < sel.folds for c in sel.candidates)
-    print(f"  {len(sel.candidates)} candidates scored, {stopped} of them stopped early")
+    print(f"  {len(sel.candidates)} candidates scored on every fold")
     if exact and len(data.pose_ids()) <= EXACT_MAX_POSES:
         old, e_wall, e_cpu, e_load = timed(lambda: calibrate_combined(nominal, data, "auto", method=method,
                                                                      search="exact"))
