@@ -316,6 +316,12 @@ class LengthScaleBasis:
         values, vectors = np.linalg.eigh(unit)
         return cls(np.asarray(lengths, dtype=float), q.shape[0], rows, q, np.maximum(values, 0.0), vectors)
 
+    @cached_property
+    def neighbour_correlation(self) -> float:
+        """``neighbour_correlation`` of these length scales on these poses (the white rule's test,
+        the same for every residual of them)."""
+        return neighbour_correlation(Hyperparameters(1.0, self.lengths, 0.0), self.q)
+
     def fit(self, residual_mm: np.ndarray, start: Hyperparameters | None = None) -> Hyperparameters:
         """Maximum-likelihood amplitude and noise for ``residual_mm`` (P, 3) of the basis's poses,
         with its length scales (the same objective as ``find_hyperparameters``, restricted), and
@@ -334,7 +340,7 @@ class LengthScaleBasis:
                        method="L-BFGS-B", jac=True, bounds=np.log([AMPLITUDE_BOUNDS_MM2, NOISE_BOUNDS_MM2]),
                        options={"ftol": HYPER_FTOL})
         amplitude, noise = (float(v) for v in np.exp(out.x))
-        if neighbour_correlation(Hyperparameters(amplitude, self.lengths, noise), self.q) < WHITE_BELOW:
+        if self.neighbour_correlation < WHITE_BELOW:
             amplitude, noise = AMPLITUDE_BOUNDS_MM2[0], noise + amplitude
         return Hyperparameters(amplitude_mm2=amplitude, length_scales_rad=self.lengths, noise_mm2=noise)
 
@@ -402,11 +408,12 @@ def neighbour_correlation(hyper: Hyperparameters, q: np.ndarray) -> float:
     return float(np.median(np.exp(-0.5 * np.maximum(d2.min(axis=1), 0.0))))
 
 
-def fit_residual(model: RobotModel, data: Measurements,
-                 hyper: Hyperparameters | None = None) -> ResidualModel:
+def fit_residual(model: RobotModel, data: Measurements, hyper: Hyperparameters | None = None,
+                 residuals: tuple[np.ndarray, np.ndarray] | None = None) -> ResidualModel:
     """The residual of the physical ``model`` on ``data`` (its fit readings), with ``hyper`` or
-    hyperparameters found on it."""
-    q, r = pose_residuals(model, data)
+    hyperparameters found on it; ``residuals``: ``pose_residuals(model, data)``, where the caller
+    has them already."""
+    q, r = pose_residuals(model, data) if residuals is None else residuals
     if hyper is None:
         hyper = find_hyperparameters(q, r)
     if q.shape[0] > MAX_TRAINING_POSES:

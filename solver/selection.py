@@ -56,6 +56,7 @@ import os
 import time
 from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -394,6 +395,11 @@ class _PhysicalFit:
     trusted: Measurements             # the training readings the fit trusts (the residual's)
     seconds: float
 
+    @cached_property
+    def residuals(self) -> tuple[np.ndarray, np.ndarray]:
+        """``pose_residuals`` of the fit on its trusted readings (the residual's training data)."""
+        return pose_residuals(self.model, self.trusted)
+
 
 def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -> _PhysicalFit:
     """``physical``'s least-squares fit on the fold's training poses, from the fold's factor
@@ -535,7 +541,7 @@ class _FoldKernel:
 
     @classmethod
     def of(cls, head: _PhysicalFit, hyper_seed: int) -> "_FoldKernel":
-        q, r = pose_residuals(head.model, head.trusted)
+        q, r = head.residuals
         hyper = find_hyperparameters(q, r, seed=hyper_seed)
         smooth = hyper.amplitude_mm2 > 10 * AMPLITUDE_BOUNDS_MM2[0]
         return cls(head, hyper, LengthScaleBasis.of(q, hyper.length_scales_rad, seed=hyper_seed) if smooth else None)
@@ -545,7 +551,7 @@ class _FoldKernel:
         assert self.geometric is not None, "the fold's kernel was not fitted"
         if physical is self.head:
             return self.geometric
-        q, r = pose_residuals(physical.model, physical.trusted)
+        q, r = physical.residuals
         if self.basis is not None and q.shape[0] == self.basis.n_poses and np.array_equal(q, self.basis.q):
             return self.basis.fit(r, start=self.geometric)
         # another set of trusted poses (its own robust fit), or no smooth length scales to share
@@ -554,7 +560,7 @@ class _FoldKernel:
     def residual(self, physical: _PhysicalFit, hyper_seed: int) -> ResidualModel:
         """``physical``'s residual on this fold's training poses; those that share the fold's
         length scales and inputs share its unit kernel matrix too."""
-        residual = fit_residual(physical.model, physical.trusted, self.hyper(physical, hyper_seed))
+        residual = fit_residual(physical.model, physical.trusted, self.hyper(physical, hyper_seed), physical.residuals)
         if self.geometric is None or not np.array_equal(residual.hyper.length_scales_rad,
                                                         self.geometric.length_scales_rad):
             return residual

@@ -56,9 +56,11 @@ class Recorder:
             self.hyper.append((out, self.poses_of_joints(q)))
             return out
 
-        def fit_spy(model, data, hyper=None):
+        def fit_spy(model, data, hyper=None, residuals=None):
             self.residual.append((hyper, frozenset(int(p) for p in data.pose)))
-            return fit(model, data, hyper)
+            if residuals is not None:      # the caller's pose residuals are those of these readings
+                np.testing.assert_array_equal(residuals[0], data.joints_by_pose()[0])
+            return fit(model, data, hyper, residuals)
 
         def calibrate_spy(nominal, data, *args, **kwargs):
             holdout = kwargs.get("holdout", 0)
