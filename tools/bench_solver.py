@@ -227,22 +227,33 @@ BARE = "import numpy, scipy.linalg"
 
 
 def command_row(table: Table, rounds: int, console: Console) -> None:
-    """``cell solve --method sum`` on 100 poses, process wall time, beside the bare import."""
+    """``cell solve --method sum`` on 100 poses, process wall time, beside the bare import.
+
+    Both run as an installed program does, from compiled bytecode: under PYTHONDONTWRITEBYTECODE
+    (set on our shared machines) the checkout's modules would be compiled from source in every
+    process while numpy's and scipy's come compiled from their wheels, a cost no user waits for.
+    The children write their bytecode under the temporary directory (PYTHONPYCACHEPREFIX, nothing
+    in the checkout) in a first round that is not counted."""
     with tempfile.TemporaryDirectory() as tmp:
         data = Path(tmp) / "data"
         cell = [sys.executable, "-m", "cell.cli"]
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        env["PYTHONPYCACHEPREFIX"] = str(Path(tmp) / "pycache")
         subprocess.run([*cell, "simulate", str(ROBOT), "--out", str(data), "--poses", "100", "--seed", "1"],
-                       cwd=tmp, check=True, capture_output=True)
+                       cwd=tmp, check=True, capture_output=True, env=env)
         out = Path(tmp) / "calibration.yaml"
         bare: list[float] = []
         solve: list[float] = []
         cpu: dict[int, list[float]] = {id(bare): [], id(solve): []}      # user + system of the child
-        console.log(f"cell solve --method sum, 100 poses, against `python -c \"{BARE}\"`: {rounds} rounds")
-        for _ in range(rounds):
+        console.log(f"cell solve --method sum, 100 poses, against `python -c \"{BARE}\"`: {rounds} rounds "
+                    "(and one to compile)")
+        for counted in (False, *[True] * rounds):
             for argv, times in (([sys.executable, "-c", BARE], bare),
                                 ([*cell, "solve", "--method", "sum", str(data), "--out", str(out)], solve)):
                 began, used = time.perf_counter(), resource.getrusage(resource.RUSAGE_CHILDREN)
-                subprocess.run(argv, cwd=tmp, check=True, capture_output=True)
+                subprocess.run(argv, cwd=tmp, check=True, capture_output=True, env=env)
+                if not counted:
+                    continue
                 times.append(time.perf_counter() - began)
                 after = resource.getrusage(resource.RUSAGE_CHILDREN)
                 cpu[id(times)].append(after.ru_utime + after.ru_stime - used.ru_utime - used.ru_stime)
