@@ -14,14 +14,13 @@ import os
 import sys
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator, Sequence
+from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence, cast
 
 from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
 from cell.exits import ExitCode, summary as exit_summary
-from cell.record.messages import COMMANDS as CTL_ACTIONS
 from cell.states import CampaignState
 from solver.errors import InputError
 from solver.methods import DEFAULT_LOSS, DEFAULT_METHOD, DEFAULT_MODEL, LOSSES, METHODS, MODEL_PARTS, QP_SOLVER_NAMES, canonical_model
@@ -43,9 +42,29 @@ class Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
 
-def _parser() -> argparse.ArgumentParser:
+class _Skipped:
+    """The stand-in for the sub-command parsers a run does not need: everything added to it is
+    dropped (argparse's parsers and arguments cost ~10 ms over all the commands, about what the
+    solver takes on 100 poses)."""
+
+    def __getattr__(self, name: str) -> Callable[..., "_Skipped"]:
+        return lambda *args, **kwargs: self
+
+
+SKIPPED = _Skipped()
+
+
+def _parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The command line's parser: every sub-command, or with ``only`` that one alone (``main``:
+    the command named first, whose parser, usage and errors are the same either way)."""
     p = Parser(prog="cell", description="kincell: robot calibration measurement cell", epilog=EPILOG)
     sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
+
+    def add(name: str, **kwargs: Any) -> argparse.ArgumentParser:
+        if only in (None, name):
+            return sub.add_parser(name, **kwargs)
+        sub.choices[name] = cast(Parser, SKIPPED)      # named in the usage line all the same
+        return cast(argparse.ArgumentParser, SKIPPED)
 
     def data_source(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("dir", nargs="?", type=Path,
@@ -56,7 +75,7 @@ def _parser() -> argparse.ArgumentParser:
                         help="keep K poses spread over the data out of the fit, for validation "
                              "(default: a campaign's plan's held-out configurations, else 0)")
 
-    s = sub.add_parser("solve", help="calibrate a robot from SMR measurements")
+    s = add("solve", help="calibrate a robot from SMR measurements")
     data_source(s)
     s.add_argument("--method", choices=METHODS,
                    help=f"calibration method (default: a campaign's own, from its run.yaml; else {DEFAULT_METHOD})")
@@ -69,19 +88,19 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--out", type=Path, help="calibration.yaml to write (default: next to the data)")
     s.add_argument("--urdf", type=Path, help="also write the calibrated robot as URDF (metres)")
 
-    c = sub.add_parser("compare", help="the paper's Table 3: every method on the same data")
+    c = add("compare", help="the paper's Table 3: every method on the same data")
     data_source(c)
     c.add_argument("--out", type=Path, help="folder for compare.csv / compare.md / compare.png")
 
-    rp = sub.add_parser("report", help="(re)write a campaign's report/ and its exports (URDF, parameters.csv)")
+    rp = add("report", help="(re)write a campaign's report/ and its exports (URDF, parameters.csv)")
     rp.add_argument("dir", type=Path, help="a solved campaign directory")
 
-    pr = sub.add_parser("predict", help="the model's SMR positions for the poses of a measurements CSV")
+    pr = add("predict", help="the model's SMR positions for the poses of a measurements CSV")
     pr.add_argument("calibration", type=Path)
     pr.add_argument("--measurements", type=Path, required=True)
     pr.add_argument("--out", type=Path, help="CSV to write (default: standard output)")
 
-    run = sub.add_parser("run", help="run a campaign: measure every configuration of PLAN, then solve",
+    run = add("run", help="run a campaign: measure every configuration of PLAN, then solve",
                          epilog="the options are stored in the campaign (run.yaml, cell.yaml); "
                                 "`cell resume DIR` continues with them")
     run.add_argument("plan", type=Path)
@@ -96,7 +115,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--speed-scale", type=float, metavar="S",
                      help="--dry-run: fraction of the configured speed, 0 < S <= 1 (default 0.25; docs/drivers.md)")
 
-    ck = sub.add_parser("check", help="preflight: talk to every configured device without moving it, one table; "
+    ck = add("check", help="preflight: talk to every configured device without moving it, one table; "
                                       "exit 0 when the cell can run")
     ck.add_argument("--config", type=Path, help="cell config (default: the embedded simulated cell)")
     ck.add_argument("--plan", type=Path, help=f"the plan whose joint limits the arm and its first configuration must "
@@ -105,7 +124,7 @@ def _parser() -> argparse.ArgumentParser:
     ck.add_argument("--timeout", type=float, default=30.0,
                     help="seconds the whole check may take (default 30; each driver has its own connection timeouts)")
 
-    sd = sub.add_parser("simulate-device", help="serve a device's wire protocol on loopback with a simulated arm or "
+    sd = add("simulate-device", help="serve a device's wire protocol on loopback with a simulated arm or "
                                                 "tracker behind it, for your own tools (until Ctrl-C / SIGTERM)")
     sd.add_argument("name", help="the simulated device: abb, ur, emscon")
     sd.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; anything beyond "
@@ -117,7 +136,7 @@ def _parser() -> argparse.ArgumentParser:
     sd.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="one simulator option (a YAML value), over --config's; repeatable")
 
-    res = sub.add_parser("resume", help="continue a campaign from its MCAP record, with its stored options",
+    res = add("resume", help="continue a campaign from its MCAP record, with its stored options",
                          epilog="options default to the campaign's stored ones; a different value is refused "
                                 "(exit 2), except --time-scale")
     res.add_argument("dir", type=Path)
@@ -126,15 +145,15 @@ def _parser() -> argparse.ArgumentParser:
     res.add_argument("--no-solve", action="store_true", default=None)
     res.add_argument("--live", metavar="[HOST:]PORT", help="serve a live Foxglove view at [HOST:]PORT (a bare port: 127.0.0.1; docs/live.md)")
 
-    rec = sub.add_parser("record", help="run the recorder as its own process")
+    rec = add("record", help="run the recorder as its own process")
     rec.add_argument("--config", type=Path)
 
-    mc = sub.add_parser("mcap", help="MCAP segment tools")
+    mc = add("mcap", help="MCAP segment tools")
     mc_sub = mc.add_subparsers(dest="mcap_command", required=True, parser_class=Parser)
     mc_rec = mc_sub.add_parser("recover", help="rewrite a cut or damaged segment as a complete file of its verified records")
     mc_rec.add_argument("file", type=Path)
 
-    pl = sub.add_parser("plan", help="plan a campaign for a robot")
+    pl = add("plan", help="plan a campaign for a robot")
     pl.add_argument("robot", type=Path)
     pl.add_argument("--n", type=int, default=100, help="configurations")
     pl.add_argument("--out", type=Path, required=True)
@@ -156,21 +175,23 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--calibration", type=Path, help="--iso9283: compensate the joints with this calibration.yaml "
                     "(the same cube and poses, for `cell iso9283 --before`)")
 
-    iso = sub.add_parser("iso9283", help="ISO 9283 pose accuracy and repeatability of a measured --iso9283 campaign")
+    iso = add("iso9283", help="ISO 9283 pose accuracy and repeatability of a measured --iso9283 campaign")
     iso.add_argument("dir", type=Path, help="the campaign directory")
     iso.add_argument("--before", type=Path, metavar="DIR", help="the same test run before (uncompensated), side by side")
     iso.add_argument("--json", action="store_true", help="print the result as JSON")
     iso.add_argument("--report", action="store_true", help="also write DIR/iso9283/ (index.html, scatter.png, iso9283.json)")
 
-    dm = sub.add_parser("daemon", help="run the cell as a service commanded over Zenoh (cell ctl)")
+    dm = add("daemon", help="run the cell as a service commanded over Zenoh (cell ctl)")
     dm.add_argument("--config", type=Path)
     dm.add_argument("--live", metavar="[HOST:]PORT",
                     help="serve a live Foxglove view at [HOST:]PORT (default: the config's live.listen; "
                          "docs/live.md)")
 
-    ctl = sub.add_parser("ctl", help="command a running daemon; `ctl status` shows its campaign, "
+    ctl = add("ctl", help="command a running daemon; `ctl status` shows its campaign, "
                          "`ctl watch` follows it to its end (and exits as `cell run` would)")
-    ctl.add_argument("action", choices=(*CTL_ACTIONS, "watch"))
+    if ctl is not SKIPPED:          # the daemon's commands: the bus's messages, loaded for `cell ctl` only
+        from cell.record.messages import COMMANDS as CTL_ACTIONS
+        ctl.add_argument("action", choices=(*CTL_ACTIONS, "watch"))
     ctl.add_argument("plan", nargs="?", help="for start: the plan's name in the daemon's plan directory")
     ctl.add_argument("--cell", help="cell id (default: the config's)")
     ctl.add_argument("--config", type=Path, help="cell config with the bus endpoint and credentials")
@@ -185,7 +206,7 @@ def _parser() -> argparse.ArgumentParser:
     ctl.add_argument("--json", action="store_true", help="status: the daemon's reply as JSON (the machine form)")
     ctl.add_argument("--interval", type=float, default=0.5, help="watch: seconds between polls of the daemon")
 
-    sim = sub.add_parser("simulate", help="write a simulated data set with its true robot")
+    sim = add("simulate", help="write a simulated data set with its true robot")
     sim.add_argument("robot", type=Path, help="nominal robot model YAML")
     sim.add_argument("--out", type=Path, required=True, help="folder for measurements.csv, robot.yaml, truth.yaml")
     sim.add_argument("--poses", type=int, default=100)
@@ -194,7 +215,7 @@ def _parser() -> argparse.ArgumentParser:
     sim.add_argument("--mislock-rate", type=float, default=0.0,
                      help="fraction of readings locked on a wrong return (mm-size gross errors)")
 
-    cp = sub.add_parser("compensate", help="corrected joint targets that make the calibrated robot reach "
+    cp = add("compensate", help="corrected joint targets that make the calibrated robot reach "
                                            "what nominal targets or Cartesian poses mean")
     cp.add_argument("calibration", type=Path, help="calibration.yaml")
     what = cp.add_mutually_exclusive_group(required=True)
@@ -212,9 +233,9 @@ def _parser() -> argparse.ArgumentParser:
     cp.add_argument("--nominal", type=Path, help="nominal robot model the controller uses "
                                                  "(default: robot.yaml beside the calibration)")
 
-    rt = sub.add_parser("router", help="run a Zenoh router that many cells join (docs/fleet.md)")
+    rt = add("router", help="run a Zenoh router that many cells join (docs/fleet.md)")
     rt.add_argument("--config", type=Path, help="ROUTER.yaml: listen, connect, users_file, tls, acl")
-    ar = sub.add_parser("archive", help="keep a second copy of every campaign of every cell on the router")
+    ar = add("archive", help="keep a second copy of every campaign of every cell on the router")
     ar.add_argument("--root", type=Path, required=True, help="directory of the copies: ROOT/<cell>/<campaign>/")
     ar.add_argument("--config", type=Path, help="config whose bus section joins the router (an observer)")
     ar.add_argument("--solve", action="store_true",
@@ -224,7 +245,7 @@ def _parser() -> argparse.ArgumentParser:
     ar.add_argument("--cell-gb", type=float, default=64.0, help="disk one cell's copies may take (GiB)")
     ar.add_argument("--cell-budget-s", type=float, default=5.0,
                     help="time one cell may take of each pass (s), so one slow cell cannot stall the others")
-    fl = sub.add_parser("fleet", help="every cell on the router: status, recalibration after maintenance")
+    fl = add("fleet", help="every cell on the router: status, recalibration after maintenance")
     fl_sub = fl.add_subparsers(dest="fleet_command", required=True, parser_class=Parser)
     fs = fl_sub.add_parser("status", help="one table of every cell seen on the router")
     fs.add_argument("--config", type=Path, help="config whose bus section joins the router")
@@ -248,7 +269,7 @@ def _parser() -> argparse.ArgumentParser:
     fr.add_argument("--timeout", type=float, default=3600.0, help="seconds to wait for the cells")
     fr.add_argument("--json", action="store_true", help="print the aggregated result as JSON")
 
-    rc = sub.add_parser("recalibrate", help="after maintenance: measure PLAN, check the baseline, re-identify")
+    rc = add("recalibrate", help="after maintenance: measure PLAN, check the baseline, re-identify")
     rc.add_argument("--plan", type=Path, required=True)
     rc.add_argument("--baseline", type=Path, required=True, help="the calibration.yaml in service")
     rc.add_argument("--campaign", type=Path, help="campaign directory to create (default campaigns/<plan>-<time>)")
@@ -1266,7 +1287,11 @@ REFUSED_BY_THE_SYSTEM = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errn
 def main(argv: Sequence[str] | None = None) -> int:
     # made per run: rich fixes colour and width when built; no emoji, so "plan.yaml:100:" is not 💯
     console = Console(stderr=True, emoji=False)
-    args = _parser().parse_args(argv)
+    # pydantic looks for plugins in every installed distribution's entry points when it builds
+    # the first schema (~10 ms); the cell's file schemas are for the cell alone
+    os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
+    words = sys.argv[1:] if argv is None else list(argv)
+    args = _parser(words[0] if words and words[0] in COMMANDS else None).parse_args(words)
     try:
         with _terminal_logging(console, logging.INFO if args.command == "daemon" else logging.WARNING):
             return COMMANDS[args.command](args, console)

@@ -17,6 +17,7 @@ import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 import pytest
@@ -615,6 +616,37 @@ def test_no_option_can_be_abbreviated(capsys: pytest.CaptureFixture[str]) -> Non
             main(argv)
         err = capsys.readouterr().err
         assert exit_.value.code == 2 and f"unrecognized arguments: {argv[-2] if argv[-1][0] != '-' else argv[-1]}" in err, (argv, err)
+
+
+def test_the_parser_of_one_command_is_the_full_parser_s(capsys: pytest.CaptureFixture[str]) -> None:
+    """`main` builds only the named command's parser (argparse's ~10 ms over all of them is what
+    the solver takes on 100 poses): its help and errors are the full parser's, and the top-level
+    usage line an error prints still names every command."""
+    import argparse
+    from cell.cli import COMMANDS, _parser
+    full = {" ".join(path): p for path, p in every_parser()}
+    def built(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()) -> Iterator[tuple[str, argparse.ArgumentParser]]:
+        yield " ".join(path), parser
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, child in action.choices.items():
+                    if isinstance(child, argparse.ArgumentParser):       # not the stand-in of the others
+                        yield from built(child, (*path, name))
+
+    for name in COMMANDS:
+        alone = dict(built(_parser(name)))
+        assert set(alone) == {""} | {k for k in full if k.split(" ")[0] == name}, name     # that command's alone
+        assert alone[""].format_usage() == full[""].format_usage()        # the line an error prints
+        for words, parser in alone.items():
+            if words:                        # `cell -h` names no command: the full parser's
+                assert parser.format_help() == full[words].format_help(), words
+    for argv in (["solve", "x", "--meth", "sum"], ["fleet", "status", "--js"], ["ctl", "nope"], ["mcap"]):
+        outcome = []
+        for parser in (_parser(), _parser(argv[0])):
+            with pytest.raises(SystemExit) as exit_:
+                parser.parse_args(argv)
+            outcome.append((exit_.value.code, capsys.readouterr()))
+        assert outcome[0] == outcome[1], argv
 
 
 def test_design_md_cli_section_is_the_parsers_and_the_exit_table() -> None:

@@ -19,17 +19,26 @@ from cell.cli import main
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = REPO / "plans" / "robots" / "irb2600.yaml"
 
-# Packages (and scipy subpackages) `cell solve --method sum` has no use for.
+# Packages (and scipy subpackages) `cell solve --method sum` has no use for; and the bus's
+# messages (`cell ctl`'s, the daemon's), which the parser of every command once loaded.
 NOT_FOR_SUM = ("sklearn", "matplotlib", "jinja2", "osqp", "pinocchio", "zenoh", "mcap", "websockets",
-               "scipy.spatial", "scipy.sparse", "scipy.optimize", "scipy.special", "scipy.stats")
+               "scipy.spatial", "scipy.sparse", "scipy.optimize", "scipy.special", "scipy.stats", "cell.record")
 
-# Runs the command as `cell` does, then reports which of NOT_FOR_SUM were loaded.
+# Runs the command as `cell` does, then reports which of NOT_FOR_SUM were loaded, and which
+# entry-point groups were looked up (pydantic's plugin search reads every installed
+# distribution's at the first schema, ~10 ms).
 WRAPPER = r"""
 import json, sys
+import importlib.metadata
+groups = []
+def entry_points(**params):
+    groups.append(params.get("group"))
+    return looked_up(**params)
+looked_up, importlib.metadata.entry_points = importlib.metadata.entry_points, entry_points
 from cell.cli import main
 code = main(sys.argv[2:])
 names = json.loads(sys.argv[1])
-print(json.dumps({"exit": code, "loaded": sorted(n for n in names if n in sys.modules)}))
+print(json.dumps({"exit": code, "loaded": sorted(n for n in names if n in sys.modules), "entry_points": groups}))
 """
 
 
@@ -48,4 +57,5 @@ def test_solve_sum_loads_none_of_the_heavy_stacks(data_dir: Path, tmp_path: Path
     report = json.loads(done.stdout.strip().splitlines()[-1])
     assert report["exit"] == 0, done.stderr
     assert report["loaded"] == [], f"`cell solve --method sum` imported {report['loaded']}"
+    assert report["entry_points"] == [], f"`cell solve --method sum` searched entry points {report['entry_points']}"
     assert (tmp_path / "calibration.yaml").exists()
