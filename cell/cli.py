@@ -1287,6 +1287,8 @@ REFUSED_BY_THE_SYSTEM = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errn
 def main(argv: Sequence[str] | None = None) -> int:
     # made per run: rich fixes colour and width when built; no emoji, so "plan.yaml:100:" is not 💯
     console = Console(stderr=True, emoji=False)
+    if console.color_system is None:     # no colours: rich's highlighting (its regexes, ~4 ms) shows nothing
+        console = Console(stderr=True, emoji=False, highlight=False)
     # pydantic looks for plugins in every installed distribution's entry points when it builds
     # the first schema (~10 ms); the cell's file schemas are for the cell alone
     os.environ.setdefault("PYDANTIC_DISABLE_PLUGINS", "__all__")
