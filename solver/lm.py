@@ -6,6 +6,12 @@ iterate with no re-parameterisation. Damping follows Nielsen's rule on a Marquar
 steps are taken in scaled units (1 mm ~ 1 mrad) so the stopping test means the same for every
 parameter.
 
+The damping is mu * diag(A): Marquardt's scaling makes the scaled system's diagonal one, so
+Nielsen's starting mu0 = tau * max(diagonal) is ``TAU`` itself (a start believed good: the
+registered one), the same for 100 readings as for 10^5. It was once 1e-6 * max(diag(A)) times
+diag(A), a damping that grew with the number of readings (0.09 relative at 10,000 poses): LM
+then crept through 8 steps to the minimum a Gauss-Newton step nearly reaches in one.
+
 Stopping follows MINPACK's tests (``lmder``), which say when more iterations cannot change the
 answer by more than the data resolve: the relative cost change, actual and predicted, below
 ``ftol``; the scaled step below ``xtol`` of the scaled parameters; the gradient orthogonal to the
@@ -30,6 +36,7 @@ from solver.model import RobotModel
 MAX_REJECTIONS = 64
 FTOL = XTOL = 1.49012e-8      # sqrt(machine epsilon), MINPACK's lmder1 defaults
 GTOL = 1e-10
+TAU = 1e-6                    # Nielsen's starting damping, relative to the scaled diagonal
 
 # why LM stopped (LMResult.reason)
 BY_COST, BY_STEP, BY_GRADIENT = "relative cost change below ftol", "step below xtol", "gradient below gtol"
@@ -87,7 +94,7 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
             return LMResult(model, r, J, cost, it - 1, True, BY_GRADIENT)
         diag = np.maximum(np.diag(A), 1e-12 * np.diag(A).max())
         if mu is None:
-            mu = 1e-6 * diag.max()
+            mu = TAU
         for _ in range(MAX_REJECTIONS):
             step_s = -np.linalg.solve(A + mu * np.diag(diag), g)
             full = np.zeros(n_params)

@@ -115,6 +115,27 @@ def test_registration_needs_no_guess_and_ignores_a_wrong_one(nominal: RobotModel
     assert result.metrics["calibrated"].rmse_mm < 0.05
 
 
+def test_lm_damping_does_not_grow_with_the_readings(nominal: RobotModel) -> None:
+    """The same readings twice over (a design matrix scaled by 2, the same minimum) take the
+    same steps, and from the registered start the near-linear sum problem converges in the few
+    Gauss-Newton steps it needs, to the minimum a much tighter LM finds. (The starting damping
+    was 1e-6 of the largest diagonal *times* the diagonal, so it grew with the readings: 8
+    steps at 10,000 poses, 5 at 200 vs 3 at 10.)"""
+    world = make_world(nominal, seed=4)
+    data, _ = world.dataset(200, 4)
+    twice = Measurements(np.r_[data.pose, data.pose + 10**6], np.r_[data.smr, data.smr],
+                         np.r_[data.q, data.q], np.r_[data.xyz, data.xyz], np.r_[data.approach, data.approach])
+    start = register(nominal, data)
+    free = analyse(point_residuals(data)(start)[1], start.parameter_scale(), start.parameter_names(),
+                   preference=start.layout.preference).identified
+    once, doubled = (levenberg_marquardt(start, point_residuals(d), free) for d in (data, twice))
+    assert once.iterations == doubled.iterations <= 3
+    tight = levenberg_marquardt(start, point_residuals(data), free, ftol=1e-15, xtol=1e-15, gtol=0.0)
+    x, x_tight = once.model.parameter_vector(), tight.model.parameter_vector()
+    assert np.abs((x - x_tight) / start.parameter_scale()).max() < 1e-6     # mm / mrad
+    assert abs(once.cost / tight.cost - 1) < 1e-12
+
+
 # -------------------------------------------------------------------- accuracy
 
 @pytest.mark.parametrize("seed", [21, 22])
