@@ -12,7 +12,12 @@ from solver.model import RobotModel
 def kabsch(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
     """Rigid transform T (4, 4) minimising sum |dst - T src|^2 over point pairs (M, 3)."""
     src_c, dst_c = src.mean(axis=0), dst.mean(axis=0)
-    H = (src - src_c).T @ (dst - dst_c)
+    return _kabsch(src_c, dst_c, (src - src_c).T @ (dst - dst_c))
+
+
+def _kabsch(src_c: np.ndarray, dst_c: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """``kabsch`` from the point sets' means and their cross-covariance H = sum (src - src_c)
+    (dst - dst_c)^T: what registration's rounds update without touching every point again."""
     U, _, Vt = np.linalg.svd(H)
     fix = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
     R = Vt.T @ fix @ U.T
@@ -50,17 +55,40 @@ def register(model: RobotModel, data: Measurements, rounds: int = 8) -> RobotMod
     (``locate_smrs``) and base (Kabsch) are refined in turn; a few rounds bring both to the best
     the nominal kinematics allow, a start LM then finishes from.
     """
-    flange = _flange_per_reading(model.with_base(np.eye(4)), data)  # base <- flange, per reading
-    R, t = flange[:, :3, :3], flange[:, :3, 3]
-    # the kinematics stay, only the base moves: each round's SMR means are taken from this one
-    # walk, with the readings brought into the base frame (B^-1 x), not from a walk per round
+    q_pose, pose_of_row = data.joints_by_pose()
+    flange = flange_poses(model.with_base(np.eye(4)), q_pose)       # base <- flange, per pose
+    R, t = flange[pose_of_row, :3, :3], flange[pose_of_row, :3, 3]  # per reading
+    # The kinematics stay, only the base B and the SMRs s_k move, and a reading's point in the
+    # base frame, t + R s_k, is linear in s_k: so each round's Kabsch (means, cross-covariance
+    # with the readings) and SMR means (of R^T (B^-1 x - t)) are sums over the readings formed
+    # once here, and the rounds are 3x3 algebra (they were 8 passes over every reading: 50 ms
+    # at 10^4 poses). The readings are centred first (x = xbar + xc): no sum of ~3 m squares.
+    xbar = data.xyz.mean(axis=0)
+    xc = data.xyz - xbar
+    n = len(data)
+    sum_t, t_xc = t.sum(axis=0), t.T @ xc
+    sums = []          # per SMR: count, sum R, sum R^T t, sum R_ia xc_j (i, a, j), or None
+    for k in range(model.n_smrs):
+        rows = data.smr == k
+        if rows.any():
+            Rk = R[rows]
+            sums.append((int(rows.sum()), Rk.sum(axis=0), np.einsum("mia,mi->a", Rk, t[rows]),
+                         (Rk.reshape(-1, 9).T @ xc[rows]).reshape(3, 3, 3)))
+        else:
+            sums.append(None)
     located = model.smrs.copy()
     for _ in range(rounds):
-        in_base = t + np.einsum("mij,mj->mi", R, located[data.smr])
-        B = kabsch(in_base, data.xyz)
-        s_each = np.einsum("mji,mj->mi", R, (data.xyz - B[:3, 3]) @ B[:3, :3] - t)
-        for k in range(model.n_smrs):
-            rows = data.smr == k
-            if rows.any():
-                located[k] = s_each[rows].mean(axis=0)
+        src_c, H = sum_t.copy(), t_xc.copy()        # of t + R s_k over the readings
+        for k, moments in enumerate(sums):
+            if moments is not None:
+                _, sum_R, _, R_xc = moments
+                src_c += sum_R @ located[k]
+                H += np.einsum("a,iaj->ij", located[k], R_xc)
+        B = _kabsch(src_c / n, xbar, H)
+        BR, Bt = B[:3, :3], B[:3, 3]
+        for k, moments in enumerate(sums):
+            if moments is not None:
+                count, sum_R, sum_Rt_t, R_xc = moments
+                # sum over SMR k's readings of R^T (BR^T (xc + xbar - Bt) - t)
+                located[k] = (np.einsum("ji,iaj->a", BR, R_xc) + sum_R.T @ (BR.T @ (xbar - Bt)) - sum_Rt_t) / count
     return model.with_base(B).with_smrs(located) if rounds > 0 else model
