@@ -217,8 +217,11 @@ def flagged(weights: np.ndarray, loss: str) -> np.ndarray:
 
 def _outlier_rows(fit: Measurements, used: Measurements, weights: np.ndarray, loss: str) -> np.ndarray:
     """Row indices into ``fit`` of the readings of ``used`` the robust fit down-weighted."""
-    low = {(int(p), int(k)) for p, k, f in zip(used.pose, used.smr, flagged(weights, loss)) if f}
-    return np.array([i for i, (p, k) in enumerate(zip(fit.pose, fit.smr)) if (int(p), int(k)) in low], dtype=int)
+    flag = flagged(weights, loss)
+    low = {(int(p), int(k)) for p, k in zip(used.pose[flag], used.smr[flag])}
+    # only the readings of a flagged pose are looked at in Python (all 3x10^4 of them took 20 ms)
+    near = np.flatnonzero(np.isin(fit.pose, used.pose[flag]))
+    return np.array([i for i in near if (int(fit.pose[i]), int(fit.smr[i])) in low], dtype=int)
 
 
 def _robust_report(method: str, fit: Measurements, fitted: RobustFit, loss: str) -> RobustReport:

@@ -94,9 +94,12 @@ class Measurements:
 
     def pose_table(self, n_smrs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per pose: ids (P,), joints (P, n) and SMR positions (P, n_smrs, 3) with NaN where missing."""
-        ids = self.pose_ids()
-        index = {int(p): i for i, p in enumerate(ids)}
-        rows = np.array([index[int(p)] for p in self.pose], dtype=int)
+        _, first, inverse = np.unique(self.pose, return_index=True, return_inverse=True)
+        order = np.argsort(first)                   # distinct poses in order of first appearance
+        ids = self.pose[first[order]]
+        rank = np.empty(order.size, dtype=int)
+        rank[order] = np.arange(order.size)
+        rows = rank[inverse.ravel()]                # each reading's row in the table
         q = np.empty((len(ids), self.n_joints))
         q[rows] = self.q
         xyz = np.full((len(ids), n_smrs, 3), np.nan)

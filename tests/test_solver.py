@@ -136,6 +136,19 @@ def test_lm_damping_does_not_grow_with_the_readings(nominal: RobotModel) -> None
     assert abs(once.cost / tight.cost - 1) < 1e-12
 
 
+def test_pose_table_of_readings_out_of_order_with_missing_smrs() -> None:
+    pose = np.array([7, -3, 7, 2**62, -3, 7])
+    smr = np.array([2, 0, 0, 1, 2, 1])
+    q = np.repeat(pose[:, None].astype(float), 2, axis=1)
+    xyz = np.arange(18, dtype=float).reshape(6, 3)
+    ids, q_table, table = Measurements(pose, smr, q, xyz).pose_table(3)
+    assert ids.tolist() == [7, -3, 2**62]                 # order of first appearance
+    assert q_table[:, 0].tolist() == [7.0, -3.0, float(2**62)]
+    for m in range(6):
+        assert table[ids.tolist().index(pose[m]), smr[m]].tolist() == xyz[m].tolist()
+    assert np.isnan(table[1, 1]).all() and np.isnan(table[2, [0, 2]]).all()
+
+
 # -------------------------------------------------------------------- accuracy
 
 @pytest.mark.parametrize("seed", [21, 22])
