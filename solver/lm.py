@@ -14,9 +14,10 @@ then crept through 8 steps to the minimum a Gauss-Newton step nearly reaches in 
 
 Stopping follows MINPACK's tests (``lmder``), which say when more iterations cannot change the
 answer by more than the data resolve: the relative cost change, actual and predicted, below
-``ftol``; the scaled step below ``xtol`` of the scaled parameters; the gradient orthogonal to the
-residuals (largest cosine between r and a column of J below ``gtol``). Each result says which one
-stopped it, or that the iteration cap did (then ``converged`` is false).
+``ftol``; the scaled step below ``xtol`` of the scaled parameters (tested before the step is
+evaluated, and then not taken); the gradient orthogonal to the residuals (largest cosine between
+r and a column of J below ``gtol``). Each result says which one stopped it, or that the iteration
+cap did (then ``converged`` is false).
 
 Every loop is bounded: ``max_iterations`` steps, and at most MAX_REJECTIONS damping increases per
 step (the damping grows by 2, 4, 8, ... per rejection, so 1e30 is reached within about a dozen;
@@ -95,8 +96,15 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
         diag = np.maximum(np.diag(A), 1e-12 * np.diag(A).max())
         if mu is None:
             mu = TAU
+        # the scaled step test comes before the trial is evaluated: a step below xtol cannot change
+        # the answer by more than xtol, so it is not taken (MINPACK evaluates it first; here that
+        # is a whole Jacobian, the last of a 10^4-pose fit's four, and the step is rejected as
+        # often as not)
+        x_norm = float(np.linalg.norm(model.parameter_vector()[free] / scale))
         for _ in range(MAX_REJECTIONS):
             step_s = -np.linalg.solve(A + mu * np.diag(diag), g)
+            if np.linalg.norm(step_s) <= xtol * (xtol + x_norm):
+                return LMResult(model, r, J, cost, it, True, BY_STEP)
             full = np.zeros(n_params)
             full[free] = step_s * scale
             trial = model.retract(full)
@@ -110,19 +118,12 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
                 break
             mu *= nu
             nu *= 2.0
-            x_norm = float(np.linalg.norm(model.parameter_vector()[free] / scale))
-            if np.linalg.norm(step_s) <= xtol * (xtol + x_norm):
-                return LMResult(model, r, J, cost, it, True, BY_STEP)
             if mu > 1e30:
                 return LMResult(model, r, J, cost, it, True, BY_DAMPING)
         else:
             return LMResult(model, r, J, cost, it, False, BY_REJECTIONS)
-        x_norm = float(np.linalg.norm(model.parameter_vector()[free] / scale))
-        small_step = np.linalg.norm(step_s) <= xtol * (xtol + x_norm)
         small_gain = cost - cost_new <= ftol * cost and 2.0 * predicted <= ftol * cost and rho <= 2.0
         model, r, J, cost = trial, r_new, J_new, cost_new
         if small_gain:
             return LMResult(model, r, J, cost, it, True, BY_COST)
-        if small_step:
-            return LMResult(model, r, J, cost, it, True, BY_STEP)
     return LMResult(model, r, J, cost, it, False, BY_CAP)

@@ -133,7 +133,7 @@ def test_lm_damping_does_not_grow_with_the_readings(nominal: RobotModel) -> None
     tight = levenberg_marquardt(start, point_residuals(data), free, ftol=1e-15, xtol=1e-15, gtol=0.0)
     x, x_tight = once.model.parameter_vector(), tight.model.parameter_vector()
     assert np.abs((x - x_tight) / start.parameter_scale()).max() < 1e-6     # mm / mrad
-    assert abs(once.cost / tight.cost - 1) < 1e-12
+    assert abs(once.cost / tight.cost - 1) < 1e-10
 
 
 def test_pose_table_of_readings_out_of_order_with_missing_smrs() -> None:
