@@ -67,6 +67,12 @@ def test_quick_run(name: str) -> None:
     assert "Traceback" not in proc.stderr, proc.stderr
 
 
+def test_bench_solver_runs_the_scipy_row_alone() -> None:
+    proc = tool("bench_solver.py", "--scipy-only", "--quick", "--repeat", "2", timeout=300)
+    assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-4000:]
+    assert "scipy LM (lmdif)" in proc.stdout and "process wall time" not in proc.stdout, proc.stdout
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(SLOW_RUNS))
 def test_quick_run_slow(name: str) -> None:

@@ -33,8 +33,11 @@ from the same ``sum`` warm start, solved by our SQP and by scipy's SLSQP with th
 gradients: time ratio (target >= 10x) and objective agreement (target within 0.1 %).
 
     python tools/bench_solver.py [--repeat 5] [--seed 1] [--baseline COMMIT] [--no-baseline] [--quick]
+                                 [--scipy-only]
 
 ``--quick``: the command's wall time (3 rounds) and the scipy comparison on 300 poses only.
+``--scipy-only``: the scipy comparison alone (10,000 poses; 300 with ``--quick``), ``--repeat``
+halved rounds as in the full run.
 """
 from __future__ import annotations
 
@@ -291,6 +294,8 @@ def main() -> None:
     ap.add_argument("--baseline", default=BASELINE, help="commit whose solver is the baseline")
     ap.add_argument("--no-baseline", action="store_true", help="only our figures (no ratios)")
     ap.add_argument("--quick", action="store_true", help="the command's wall time and the scipy LM on 300 poses only")
+    ap.add_argument("--scipy-only", action="store_true",
+                    help="only the scipy LM comparison (10,000 poses; 300 with --quick)")
     args = ap.parse_args()
     console = Console()
     nominal = load_robot(ROBOT)
@@ -298,9 +303,10 @@ def main() -> None:
     table = Table(title=f"kincell solver benchmark (IRB 2600, simulated, 3 SMRs; load {os.getloadavg()[0]:.1f})")
     for col in ("case", "time", "ratio", "note"):
         table.add_column(col)
-    command_row(table, 3 if args.quick else 2 * args.repeat + 1, console)
+    if not args.scipy_only:
+        command_row(table, 3 if args.quick else 2 * args.repeat + 1, console)
     scipy_row(table, world, 300 if args.quick else 10_000, args, console)
-    if args.quick:
+    if args.quick or args.scipy_only:
         console.print(table)
         return
     scale_rows(table, world, args, console)
