@@ -67,7 +67,8 @@ def register(model: RobotModel, data: Measurements, rounds: int = 8) -> RobotMod
     xc = data.xyz - xbar
     n = len(data)
     sum_t, t_xc = t.sum(axis=0), t.T @ xc
-    sums = []          # per SMR: count, sum R, sum R^T t, sum R_ia xc_j (i, a, j), or None
+    sums: list[tuple[int, np.ndarray, np.ndarray, np.ndarray] | None] = []   # per SMR: count, sum R,
+    # sum R^T t, sum R_ia xc_j (i, a, j); None without readings
     for k in range(model.n_smrs):
         rows = data.smr == k
         if rows.any():
