@@ -29,6 +29,11 @@ TIE_BREAK = 1e-9
 EXACT_DEPENDENCE = 1e-9     # relative size of what the identified columns leave of an exact combination
 
 
+# Above this many rows the scaled Jacobian is first compressed block by block (``_compressed``)
+TSQR_ROWS = 4096
+TSQR_BLOCK = 1024      # rows per block: 1024 x 40 doubles stay in the L2 cache
+
+
 @dataclass(frozen=True)
 class FixedParameter:
     name: str
@@ -53,12 +58,12 @@ def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
     (``ParameterLayout.preference``); None: the earlier column."""
     P = jacobian.shape[1]
     rank_of = np.arange(P) if preference is None else np.asarray(preference)
-    Js = jacobian * (scale * (1.0 - TIE_BREAK * rank_of / max(P, 1)))
+    weights = scale * (1.0 - TIE_BREAK * rank_of / max(P, 1))
     # Only R is needed: Q's columns are orthonormal, so what the identified columns leave of a
     # held one, its least-squares combination of them and the condition number all follow from
     # R (forming Q, then lstsq and an SVD on the tall matrix, was most of the time at 10^4 poses).
     import scipy.linalg    # here, not at import: loading a robot file (cell check, cell run) needs no scipy
-    _, R, perm = scipy.linalg.qr(Js, mode="raw", pivoting=True, overwrite_a=True)
+    _, R, perm = scipy.linalg.qr(_compressed(jacobian, weights), mode="raw", pivoting=True, overwrite_a=True)
     pivots = np.abs(np.diag(R))
     rank = int((pivots > tol * pivots[0]).sum()) if pivots.size and pivots[0] > 0 else 0
     order = np.argsort(perm[:rank])                    # pivot order -> vector order
@@ -88,3 +93,26 @@ def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
     sv = np.linalg.svd(R11, compute_uv=False)
     cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
     return Identifiability(keep, tuple(fixed), cond)
+
+
+def _compressed(jacobian: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """The columns of ``jacobian`` (rows, P) times ``weights``, or, for a tall one, a matrix of
+    at most (rows / TSQR_BLOCK + 1) * P rows with the same R: the stacked triangles of each row
+    block's Householder QR (TSQR). The Jacobian is [Q_1 R_1; Q_2 R_2; ...] = diag(Q_b) [R_b], an
+    orthogonal map of the stack, so the stack's pivoted QR is the Jacobian's: the same pivots,
+    R and rank, with Householder's accuracy (no normal equations). One pass over the Jacobian,
+    each block in cache: the pivoted QR of all 3x10^4 x 3 rows at once walks the whole matrix
+    once per column (40 passes over 29 MB), 50-100 ms depending on what else loads the memory
+    bus, where the blocks take ~40 ms."""
+    if jacobian.shape[0] <= TSQR_ROWS:
+        return jacobian * weights
+    from scipy.linalg import lapack
+    P = jacobian.shape[1]
+    triangles = []
+    for b0 in range(0, jacobian.shape[0], TSQR_BLOCK):
+        qr, _, _, info = lapack.dgeqrf(jacobian[b0:b0 + TSQR_BLOCK] * weights, overwrite_a=True)
+        if info != 0:
+            raise ValueError(f"QR of the Jacobian failed (LAPACK info {info})")
+        triangles.append(np.triu(qr[:P]))
+    return np.vstack(triangles)
+

@@ -85,6 +85,30 @@ def test_irb2600_with_base_and_three_smrs_has_33_identifiable(nominal: RobotMode
     assert all("dependent" in why or "does not move" in why for why in fixed.values())
 
 
+def test_a_tall_jacobian_compressed_block_by_block_is_analysed_alike(nominal: RobotModel,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """Above TSQR_ROWS the identifiability QR runs on the stacked triangles of row blocks: the
+    same identified set, the same reasons (exact dependence and barely resolved told apart alike)
+    and condition number as the pivoted QR of every row at once."""
+    import solver.identifiability as identifiability
+    world = make_world(nominal, seed=12)
+    data, _ = world.dataset(700, 12)                 # 6,300 rows: above TSQR_ROWS
+    start = register(nominal, data)
+    _, J = point_residuals(data)(start)
+    rng = np.random.default_rng(1)
+    J[:, 17] = J[:, 3] - 0.5 * J[:, 9] + 1e-6 * np.abs(J[:, 3]).max() * rng.normal(size=J.shape[0])
+    assert J.shape[0] > identifiability.TSQR_ROWS
+    args = (J, start.parameter_scale(), start.parameter_names())
+    blocks = analyse(*args, preference=start.layout.preference)
+    monkeypatch.setattr(identifiability, "TSQR_ROWS", 10**9)
+    whole = analyse(*args, preference=start.layout.preference)
+    assert blocks.identified.tolist() == whole.identified.tolist()
+    assert [(f.name, f.reason) for f in blocks.fixed] == [(f.name, f.reason) for f in whole.fixed]
+    assert any("not resolved" in f.reason for f in blocks.fixed)
+    assert any("linearly dependent" in f.reason for f in blocks.fixed)
+    assert blocks.condition_number == pytest.approx(whole.condition_number, rel=1e-9)
+
+
 def test_single_smr_observes_no_other_smr(nominal: RobotModel) -> None:
     world = make_world(nominal, seed=5)
     data, _ = world.dataset(60, 5)
