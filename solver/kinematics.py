@@ -81,39 +81,45 @@ def _rotate_columns(cols: np.ndarray, axis: int, c: np.ndarray | float, s: np.nd
 
 
 def chain_frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None = None,
-                 full: bool = True) -> ChainFrames:
+                 full: bool = True, joints: bool = True) -> ChainFrames:
     """Walk the kinematic chain for joint readings ``q`` (N, n) in radians, each approached from
     ``approach`` (N, n) (None: from itself; only backlash reads it). A model with joint errors
     (``solver.joint_errors``) walks it at the readings plus their deflection dq = Phi c, and
     first at the readings alone when a term (compliance) needs those frames; ``deflection`` and
     ``error_design`` record dq and Phi. ``full=False``: only the flange frame of the (last) walk
-    is filled in, what flange poses and points need."""
+    is filled in, what flange poses and points need. ``joints=False``: the last walk's joint
+    frames (``joint_origins``, ``joint_axes``, ``joint_pivots``, ``joint_R``) are left empty, as
+    the identification Jacobian, which reads the motions only, needs them (storing them was a
+    fifth of its time)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if q.shape[1] != model.n_joints:
         raise ValueError(f"q has {q.shape[1]} joints, model has {model.n_joints}")
     terms = model.joint_errors
     if not terms:
-        return _walk(model, q, full)
+        return _walk(model, q, full, joints)
     if approach is not None:
         approach = np.atleast_2d(np.asarray(approach, dtype=float))
     phi = joint_errors.design(model, q, approach, _walk(model, q) if any(t.needs_frames for t in terms) else None)
     dq = phi @ np.concatenate([t.coefficients for t in terms])
-    return replace(_walk(model, q + dq, full), deflection=dq, error_design=phi)
+    return replace(_walk(model, q + dq, full, joints), deflection=dq, error_design=phi)
 
 
-def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
+def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = True) -> ChainFrames:
     """One walk down the chain, every output preallocated in its final layout, every step in
     place, BLOCK poses at a time so the running frame stays in cache (on 10^5 poses, whole-array
     steps and their temporaries ran from memory, 40x slower per pose than on 10^4).
-    ``full=False`` yields only the flange frame (the other fields are empty)."""
+    ``full=False`` yields only the flange frame (the other fields are empty); ``joints=False``
+    leaves out the joint frames (``chain_frames``)."""
     n_pose, n = q.shape
     if n_pose == 1 and not full:
         return _walk_one(model, q)
     chain = CHAINS[model.convention]
     k = n if full else 0
+    kj = k if joints else 0             # joint frames
     axes, origins = np.empty((k, len(chain), n_pose, 3)), np.empty((k, len(chain), n_pose, 3))
-    joint_origins, joint_axes, pivots = np.empty((n_pose, k + 1, 3)), np.empty((n_pose, k, 3)), np.empty((n_pose, k, 3))
-    rotations, flange_R, flange_t = np.empty((n_pose, k, 3, 3)), np.empty((n_pose, 3, 3)), np.empty((n_pose, 3))
+    joint_origins, joint_axes, pivots = np.empty((n_pose, kj + 1, 3)), np.empty((n_pose, kj, 3)), np.empty((n_pose, kj, 3))
+    rotations, flange_R, flange_t = np.empty((n_pose, kj, 3, 3)), np.empty((n_pose, 3, 3)), np.empty((n_pose, 3))
+    store_joints = full and joints
     theta = model.theta[None, :] + q
     cos_q, sin_q = np.cos(theta), np.sin(theta)
     steps = [(m, key, kind, ax, float(getattr(model, key)[i])) for i in range(n) for m, (key, kind, ax) in enumerate(chain)]
@@ -125,7 +131,7 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
         cols, t, work = cols_buf[:, :size], t_buf[:size], work_buf[:, :size]
         cols[...] = model.base[:3, :3].T[:, None, :]    # cols[c]: column c of the running rotation
         t[...] = model.base[:3, 3]
-        if full:
+        if store_joints:
             joint_origins[b, 0] = t
         for s, (m, key, kind, ax, value) in enumerate(steps):
             i = s // len(chain)
@@ -133,7 +139,7 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
                 axes[i, m, b] = cols[ax]
                 origins[i, m, b] = t
             if key == "theta":
-                if full:
+                if store_joints:
                     joint_axes[b, i] = cols[ax]
                     pivots[b, i] = t
                 _rotate_columns(cols, ax, cos_q[b, i, None], sin_q[b, i, None], work)
@@ -144,7 +150,7 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True) -> ChainFrames:
                 t += work[0]
             else:
                 _rotate_columns(cols, ax, np.cos(value), np.sin(value), work)
-            if full and m == len(chain) - 1:
+            if store_joints and m == len(chain) - 1:
                 joint_origins[b, i + 1] = t
                 rotations[b, i] = cols.transpose(1, 2, 0)
         flange_R[b] = cols.transpose(1, 2, 0)
@@ -266,7 +272,7 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
         # they never leave the cache (whole-batch frames are ~1 kB per pose)
         b = slice(b0, min(b0 + block, n_pose))
         size = b.stop - b0
-        f = chain_frames(model, q[b], None if approach is None else approach[b])
+        f = chain_frames(model, q[b], None if approach is None else approach[b], joints=False)
         flange_R[b] = f.flange_R
         if phi is not None:
             phi[b] = f.error_design
@@ -299,10 +305,12 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
             if not on_grid:
                 Jt[c, rows] = out.reshape(-1, 3)[local]
         del f, axes, origins                # before the next block's walk: one block's frames at a time
-    R_of_row = flange_R[pose_of_row]
-    for k, block in enumerate(layout.smr_blocks):
-        rows = smr == k
-        Jt[block, rows, :] = R_of_row[rows].transpose(2, 0, 1)                        # d p / d s_k
+    for k, block in enumerate(layout.smr_blocks):                                 # d p / d s_k
+        if on_grid:             # SMR k's readings are every n_smr-th row, one per pose, in order
+            Jt[block, k::n_smr, :] = flange_R.transpose(2, 0, 1)
+        else:
+            rows = smr == k
+            Jt[block, rows, :] = flange_R[pose_of_row[rows]].transpose(2, 0, 1)
     if phi is not None:
         # dq_i = Phi_i(q) c: d p / d c = (d p / d q_i) Phi_i, and d p / d q_i is joint i's theta column
         Jt[errors] = np.einsum("imx,mic->cmx", Jt[layout.joint_columns["theta"]], phi[pose_of_row])
