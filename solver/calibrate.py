@@ -271,7 +271,11 @@ def calibrate(nominal: RobotModel, data: Measurements, method: str = "minimax",
     if model == AUTO or RESIDUAL in parse_model(model):
         raise ValueError(f"model {model!r}: the residual and auto are fitted by solver.selection.solve")
     # The matrices here are small (readings x ~40); threaded BLAS only adds wake-up latency,
-    # measured 10x slower QR and lstsq on two cores.
+    # measured 10x slower QR and lstsq on two cores. The limit covers only the BLAS libraries
+    # loaded when it is set, and scipy's is its own (scipy.libs), loaded by the first
+    # ``import scipy.linalg``: so that import comes first, or the first calibration in a process
+    # (``cell solve``'s only one) ran its QR on every core.
+    import scipy.linalg  # noqa: F401
     with threadpool_limits(limits=1, user_api="blas"):
         nominal = with_model(nominal, data, parse_model(model), holdout)
         return replace(_calibrate(nominal, data, method, holdout, qp, distance_tol_mm, loss),

@@ -1,6 +1,9 @@
 """The solver against a known truth: the simulated IRB 2600 with geometric errors and tracker noise."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -171,6 +174,39 @@ def test_pose_table_of_readings_out_of_order_with_missing_smrs() -> None:
     for m in range(6):
         assert table[ids.tolist().index(pose[m]), smr[m]].tolist() == xyz[m].tolist()
     assert np.isnan(table[1, 1]).all() and np.isnan(table[2, [0, 2]]).all()
+
+
+SCIPY_THREADS = r"""
+import sys
+from pathlib import Path
+from threadpoolctl import threadpool_info
+import solver.identifiability as identifiability
+from drivers.sim.world import make_world
+from solver.calibrate import calibrate
+from solver.robotfile import load_robot
+seen = []
+analyse = identifiability.analyse
+def recording(*args, **kwargs):
+    import scipy.linalg     # as analyse does: then scipy's BLAS is loaded
+    seen.extend(i["num_threads"] for i in threadpool_info() if "scipy.libs" in i["filepath"])
+    return analyse(*args, **kwargs)
+identifiability.analyse = recording
+import solver.calibrate
+solver.calibrate.analyse = recording
+nominal = load_robot(Path(sys.argv[1]))
+data, _ = make_world(nominal, seed=1).dataset(30, 1)
+calibrate(nominal, data, "sum")
+print(max(seen, default=-1))
+"""
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: BLAS runs one thread anyway")
+def test_the_first_calibration_in_a_process_runs_scipy_on_one_thread() -> None:
+    """threadpool_limits covers the BLAS libraries loaded when it is set; scipy's own is loaded
+    by the identifiability test's first ``import scipy.linalg``, inside the limit."""
+    out = subprocess.run([sys.executable, "-c", SCIPY_THREADS, str(ROBOT)], capture_output=True, text=True,
+                         check=True, env=dict(os.environ, OPENBLAS_NUM_THREADS="", OMP_NUM_THREADS=""))
+    assert out.stdout.split()[-1] == "1", out.stdout + out.stderr
 
 
 # -------------------------------------------------------------------- accuracy
