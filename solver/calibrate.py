@@ -20,6 +20,7 @@ from threadpoolctl import threadpool_limits
 from solver.compliance import compliance_for
 from solver.joint_errors import backlash_for, periodic_for
 from solver.identifiability import FixedParameter, Identifiability, analyse
+from solver.kinematics import reusing_jacobians
 from solver.robust import RobustFit, robust_fit
 from solver.measurements import Measurements
 from solver.methods import AUTO, DEFAULT_LOSS, METHODS, PERIODIC1, RESIDUAL, model_name, parse_model
@@ -336,12 +337,13 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
     initial = register(nominal, fit)
     names = initial.parameter_names()
     objective = _objective(method, fit, initial)          # minimax starts from the sum fit
-    first = [objective(initial)]                          # the identifiability test's and LM's start
-    ident: Identifiability = analyse(first[0][1], initial.parameter_scale(), names,
-                                     preference=initial.layout.preference)
-    free = ident.identified
     group = 6 if method == "pose" else 3            # residual rows per weighted unit
-    fitted = robust_fit(initial, objective, free, group, loss, start=first)     # empties ``first``
+    with reusing_jacobians():       # the start Jacobian's memory serves LM's second trial
+        first = [objective(initial)]                      # the identifiability test's and LM's start
+        ident: Identifiability = analyse(first[0][1], initial.parameter_scale(), names,
+                                         preference=initial.layout.preference)
+        free = ident.identified
+        fitted = robust_fit(initial, objective, free, group, loss, start=first)     # empties ``first``
     lm = fitted.lm
     model, jac, res = lm.model, lm.jacobian, lm.residuals
     if method.startswith("single-") or method == "pose":

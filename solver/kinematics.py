@@ -35,7 +35,12 @@ def reusing_jacobians() -> Iterator[None]:
     """Within: ``identification_jacobian`` writes into the buffer of an earlier Jacobian that
     nothing references any more (a rejected trial's, the iterate's before the step) instead of
     fresh memory. At 10^5 readings a Jacobian is 300 MB, and the kernel's zeroing of fresh pages
-    for each one cost a third of the fit. The buffers are released on exit."""
+    for each one cost a third of the fit (at 10^4, 8 of a Jacobian's 30 ms). The buffers are
+    released on exit. Within one already (a calibration's start Jacobian and its LM fits), the
+    outer pool is shared."""
+    if _POOL.get() is not None:
+        yield
+        return
     token = _POOL.set([])
     try:
         yield
