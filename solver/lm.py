@@ -78,13 +78,21 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
                          start: list[tuple[np.ndarray, np.ndarray]] | None) -> LMResult:
     scale = model.parameter_scale()[free]
     n_params = model.layout.size
-    r, J = start.pop() if start else residuals(model)
-    if not (np.isfinite(r).all() and np.isfinite(J).all()):
+    r, J0 = start.pop() if start else residuals(model)
+    if not (np.isfinite(r).all() and np.isfinite(J0).all()):
         raise ValueError("the residuals or their Jacobian are not finite at the start; nothing to fit")
+    J: np.ndarray | None = J0
+    del J0
     cost = float(r @ r)
+
+    def jacobian() -> np.ndarray:
+        """The iterate's Jacobian for the result: evaluated again if a trial took its memory."""
+        return J if J is not None else residuals(model)[1]
+
     mu, nu = None, 2.0
     it = 0
     for it in range(1, max_iterations + 1):
+        assert J is not None            # every accepted trial brings its Jacobian
         # the scaled normal equations, formed on the whole Jacobian and then restricted: at 10^5
         # readings gathering the free columns cost more than the products (the scaled system's
         # condition is the identified set's, ~10^2-10^4, so squaring it loses nothing that counts)
@@ -101,13 +109,19 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
         # is a whole Jacobian, the last of a 10^4-pose fit's four, and the step is rejected as
         # often as not)
         x_norm = float(np.linalg.norm(model.parameter_vector()[free] / scale))
+        J_new: np.ndarray | None = None
         for _ in range(MAX_REJECTIONS):
             step_s = -np.linalg.solve(A + mu * np.diag(diag), g)
             if np.linalg.norm(step_s) <= xtol * (xtol + x_norm):
-                return LMResult(model, r, J, cost, it, True, BY_STEP)
+                return LMResult(model, r, jacobian(), cost, it, True, BY_STEP)
             full = np.zeros(n_params)
             full[free] = step_s * scale
             trial = model.retract(full)
+            # A and g hold what the step needs of the iterate's Jacobian, so it (and a rejected
+            # trial's) is let go before the trial is evaluated: the trial is written into its
+            # memory (``reusing_jacobians``), not into fresh pages, and the fit holds one
+            # Jacobian, not two. Should the fit then stop at this iterate, it is evaluated again.
+            J = J_new = None
             r_new, J_new = residuals(trial)
             cost_new = float(r_new @ r_new)
             predicted = -(step_s @ g) - 0.5 * step_s @ A @ step_s   # > 0 for a descent step
@@ -119,11 +133,11 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
             mu *= nu
             nu *= 2.0
             if mu > 1e30:
-                return LMResult(model, r, J, cost, it, True, BY_DAMPING)
+                return LMResult(model, r, jacobian(), cost, it, True, BY_DAMPING)
         else:
-            return LMResult(model, r, J, cost, it, False, BY_REJECTIONS)
+            return LMResult(model, r, jacobian(), cost, it, False, BY_REJECTIONS)
         small_gain = cost - cost_new <= ftol * cost and 2.0 * predicted <= ftol * cost and rho <= 2.0
         model, r, J, cost = trial, r_new, J_new, cost_new
         if small_gain:
             return LMResult(model, r, J, cost, it, True, BY_COST)
-    return LMResult(model, r, J, cost, it, False, BY_CAP)
+    return LMResult(model, r, jacobian(), cost, it, False, BY_CAP)

@@ -163,6 +163,27 @@ def test_lm_damping_does_not_grow_with_the_readings(nominal: RobotModel) -> None
     assert abs(once.cost / tight.cost - 1) < 1e-10
 
 
+def test_lm_evaluates_each_trial_into_the_iterates_jacobian_memory(nominal: RobotModel) -> None:
+    """The iterate's Jacobian is let go once its normal equations are formed, so every trial is
+    written into the one buffer (no fresh pages, one Jacobian held, not two), and the answer is
+    the same as evaluating the objective afresh."""
+    world = make_world(nominal, seed=5)
+    data, _ = world.dataset(300, 5)
+    start = register(nominal, data)
+    objective = point_residuals(data)
+    free = analyse(objective(start)[1], start.parameter_scale(), start.parameter_names()).identified
+    buffers = []
+
+    def recording(model: RobotModel) -> tuple[np.ndarray, np.ndarray]:
+        r, J = objective(model)
+        buffers.append(J.__array_interface__["data"][0])
+        return r, J
+    done = levenberg_marquardt(start, recording, free)
+    assert done.converged and len(buffers) >= 3 and len(set(buffers)) == 1
+    r, J = objective(done.model)
+    assert np.array_equal(done.residuals, r) and np.array_equal(done.jacobian, J)
+
+
 def test_pose_table_of_readings_out_of_order_with_missing_smrs() -> None:
     pose = np.array([7, -3, 7, 2**62, -3, 7])
     smr = np.array([2, 0, 0, 1, 2, 1])
