@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from solver.kinematics import flange_poses
+from solver.kinematics import chain_frames, flange_poses
 from solver.measurements import Measurements
 from solver.model import RobotModel
 
@@ -56,8 +56,7 @@ def register(model: RobotModel, data: Measurements, rounds: int = 8) -> RobotMod
     the nominal kinematics allow, a start LM then finishes from.
     """
     q_pose, pose_of_row = data.joints_by_pose()
-    flange = flange_poses(model.with_base(np.eye(4)), q_pose)       # base <- flange, per pose
-    R, t = flange[pose_of_row, :3, :3], flange[pose_of_row, :3, 3]  # per reading
+    frames = chain_frames(model.with_base(np.eye(4)), q_pose, full=False)   # base <- flange, per pose
     # The kinematics stay, only the base B and the SMRs s_k move, and a reading's point in the
     # base frame, t + R s_k, is linear in s_k: so each round's Kabsch (means, cross-covariance
     # with the readings) and SMR means (of R^T (B^-1 x - t)) are sums over the readings formed
@@ -66,15 +65,18 @@ def register(model: RobotModel, data: Measurements, rounds: int = 8) -> RobotMod
     xbar = data.xyz.mean(axis=0)
     xc = data.xyz - xbar
     n = len(data)
-    sum_t, t_xc = t.sum(axis=0), t.T @ xc
+    sum_t, t_xc = np.zeros(3), np.zeros((3, 3))
     sums: list[tuple[int, np.ndarray, np.ndarray, np.ndarray] | None] = []   # per SMR: count, sum R,
     # sum R^T t, sum R_ia xc_j (i, a, j); None without readings
     for k in range(model.n_smrs):
         rows = data.smr == k
         if rows.any():
-            Rk = R[rows]
-            sums.append((int(rows.sum()), Rk.sum(axis=0), np.einsum("mia,mi->a", Rk, t[rows]),
-                         (Rk.reshape(-1, 9).T @ xc[rows]).reshape(3, 3, 3)))
+            poses = pose_of_row[rows]
+            Rk, tk, xk = frames.flange_R[poses], frames.flange_t[poses], xc[rows]
+            sum_t += tk.sum(axis=0)
+            t_xc += tk.T @ xk
+            sums.append((int(poses.size), Rk.sum(axis=0), np.einsum("mia,mi->a", Rk, tk),
+                         (Rk.reshape(-1, 9).T @ xk).reshape(3, 3, 3)))
         else:
             sums.append(None)
     located = model.smrs.copy()
