@@ -212,9 +212,9 @@ def test_lm_rejects_a_step_to_a_non_finite_jacobian() -> None:
     model = load_robot(ROBOT)
     calls = []
 
-    def residuals(m):
+    def residuals(m):          # a function of the model, as every objective (LM may ask twice)
         calls.append(1)
-        if len(calls) == 1:
+        if np.array_equal(m.parameter_vector(), model.parameter_vector()):
             return np.ones(6), np.eye(6, m.layout.size)
         return np.full(6, 0.5), np.full((6, m.layout.size), np.nan)
     result = levenberg_marquardt(model, residuals, np.arange(6))
