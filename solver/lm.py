@@ -46,7 +46,7 @@ BY_CAP, BY_REJECTIONS = "iteration cap reached", "no step accepted within the da
 
 # residuals (m,) and their Jacobian (m, P) over the model's full parameter vector, both fresh
 # arrays the caller may overwrite (the robust fit weights the Jacobian in place: at 10^5 poses a
-# copy per evaluation is 300 MB)
+# copy per evaluation is 300 MB); a function of the model: LM may evaluate one model again
 ResidualFn = Callable[[RobotModel], tuple[np.ndarray, np.ndarray]]
 
 
@@ -79,7 +79,13 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
     scale = model.parameter_scale()[free]
     n_params = model.layout.size
     r, J0 = start.pop() if start else residuals(model)
-    if not (np.isfinite(r).all() and np.isfinite(J0).all()):
+    # the normal equations, formed on the whole Jacobian and restricted below: at 10^5 readings
+    # gathering the free columns cost more than the products (the scaled system's condition is
+    # the identified set's, ~10^2-10^4, so squaring it loses nothing that counts). They are formed
+    # once per Jacobian, when it comes, and tell whether it is finite: a NaN or inf anywhere in
+    # J makes its column's sum of squares one (no pass over J of its own).
+    JtJ = J0.T @ J0
+    if not (np.isfinite(r).all() and np.isfinite(JtJ).all()):
         raise ValueError("the residuals or their Jacobian are not finite at the start; nothing to fit")
     J: np.ndarray | None = J0
     del J0
@@ -93,10 +99,7 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
     it = 0
     for it in range(1, max_iterations + 1):
         assert J is not None            # every accepted trial brings its Jacobian
-        # the scaled normal equations, formed on the whole Jacobian and then restricted: at 10^5
-        # readings gathering the free columns cost more than the products (the scaled system's
-        # condition is the identified set's, ~10^2-10^4, so squaring it loses nothing that counts)
-        A = (J.T @ J)[np.ix_(free, free)] * np.outer(scale, scale)
+        A = JtJ[np.ix_(free, free)] * np.outer(scale, scale)
         g = (J.T @ r)[free] * scale
         norms = np.sqrt(np.diag(A)) * np.sqrt(cost)
         if cost == 0.0 or (np.abs(g) <= gtol * np.maximum(norms, 1e-300)).all():
@@ -126,10 +129,12 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
             cost_new = float(r_new @ r_new)
             predicted = -(step_s @ g) - 0.5 * step_s @ A @ step_s   # > 0 for a descent step
             rho = (cost - cost_new) / max(2.0 * predicted, 1e-300)  # cost = |r|^2, model 2x
-            if cost_new < cost and np.isfinite(J_new).all():
-                mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu = 2.0
-                break
+            if cost_new < cost:
+                JtJ_new = J_new.T @ J_new
+                if np.isfinite(JtJ_new).all():
+                    mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                    nu = 2.0
+                    break
             mu *= nu
             nu *= 2.0
             if mu > 1e30:
@@ -137,7 +142,7 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
         else:
             return LMResult(model, r, jacobian(), cost, it, False, BY_REJECTIONS)
         small_gain = cost - cost_new <= ftol * cost and 2.0 * predicted <= ftol * cost and rho <= 2.0
-        model, r, J, cost = trial, r_new, J_new, cost_new
+        model, r, J, cost, JtJ = trial, r_new, J_new, cost_new, JtJ_new
         if small_gain:
             return LMResult(model, r, J, cost, it, True, BY_COST)
     return LMResult(model, r, jacobian(), cost, it, False, BY_CAP)
