@@ -343,7 +343,8 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
         ident: Identifiability = analyse(first[0][1], initial.parameter_scale(), names,
                                          preference=initial.layout.preference)
         free = ident.identified
-        fitted = robust_fit(initial, objective, free, group, loss, start=first)     # empties ``first``
+        fitted = robust_fit(initial, objective, free, group, loss, start=first,    # empties ``first``
+                            gram=ident.gram)
     lm = fitted.lm
     model, jac, res = lm.model, lm.jacobian, lm.residuals
     if method.startswith("single-") or method == "pose":

@@ -45,6 +45,9 @@ class Identifiability:
     identified: np.ndarray          # indices into the model's parameter vector, in vector order
     fixed: tuple[FixedParameter, ...]
     condition_number: float         # of the scaled Jacobian restricted to the identified set
+    # J^T J of the Jacobian analysed (P, P), from R (R^T R, orthogonal Q): LM's first normal
+    # equations without one more product over the whole Jacobian
+    gram: np.ndarray | None = None
 
     @property
     def rank(self) -> int:
@@ -92,7 +95,10 @@ def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
                                                   f"cut-off {tol:g}): ≈ {terms} (scaled units)"))
     sv = np.linalg.svd(R11, compute_uv=False)
     cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
-    return Identifiability(keep, tuple(fixed), cond)
+    gram = np.empty((P, P))
+    gram[np.ix_(perm, perm)] = R.T @ R
+    gram /= np.outer(weights, weights)
+    return Identifiability(keep, tuple(fixed), cond, gram)
 
 
 def _compressed(jacobian: np.ndarray, weights: np.ndarray) -> np.ndarray:

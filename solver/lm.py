@@ -63,19 +63,22 @@ class LMResult:
 
 def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarray,
                         max_iterations: int = 100, ftol: float = FTOL, xtol: float = XTOL,
-                        gtol: float = GTOL, start: list[tuple[np.ndarray, np.ndarray]] | None = None) -> LMResult:
+                        gtol: float = GTOL, start: list[tuple[np.ndarray, np.ndarray]] | None = None,
+                        gram: np.ndarray | None = None) -> LMResult:
     """Minimise |r(model)|^2 over the parameters at indices ``free``. ``start``: a one-item list
     holding ``residuals(model)`` when the caller has it already (the identifiability test needs
     the same Jacobian; at 10^4 poses one evaluation is a tenth of the fit). The list is emptied:
     the arrays are handed over, so the caller's reference does not keep a 300 MB Jacobian (at
-    10^5 poses) alive beside the fit's own."""
+    10^5 poses) alive beside the fit's own. ``gram``: J^T J of ``start``'s Jacobian if the caller
+    has it (``Identifiability.gram``)."""
     with reusing_jacobians():        # a dropped trial's or iterate's Jacobian memory serves the next
-        return _levenberg_marquardt(model, residuals, free, max_iterations, ftol, xtol, gtol, start)
+        return _levenberg_marquardt(model, residuals, free, max_iterations, ftol, xtol, gtol, start,
+                                    gram if start else None)
 
 
 def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarray,
                          max_iterations: int, ftol: float, xtol: float, gtol: float,
-                         start: list[tuple[np.ndarray, np.ndarray]] | None) -> LMResult:
+                         start: list[tuple[np.ndarray, np.ndarray]] | None, gram: np.ndarray | None) -> LMResult:
     scale = model.parameter_scale()[free]
     n_params = model.layout.size
     r, J0 = start.pop() if start else residuals(model)
@@ -84,7 +87,7 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
     # the identified set's, ~10^2-10^4, so squaring it loses nothing that counts). They are formed
     # once per Jacobian, when it comes, and tell whether it is finite: a NaN or inf anywhere in
     # J makes its column's sum of squares one (no pass over J of its own).
-    JtJ = J0.T @ J0
+    JtJ = J0.T @ J0 if gram is None else gram
     if not (np.isfinite(r).all() and np.isfinite(JtJ).all()):
         raise ValueError("the residuals or their Jacobian are not finite at the start; nothing to fit")
     J: np.ndarray | None = J0

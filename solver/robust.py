@@ -55,13 +55,15 @@ def loss_weights(norms: np.ndarray, scale: float, loss: str) -> np.ndarray:
 
 def robust_fit(model: RobotModel, residuals: ResidualFn, free: np.ndarray, group: int, loss: str,
                max_outer: int = 25, tol: float = 1e-4,
-               start: list[tuple[np.ndarray, np.ndarray]] | None = None) -> RobustFit:
+               start: list[tuple[np.ndarray, np.ndarray]] | None = None,
+               gram: np.ndarray | None = None) -> RobustFit:
     """Fit with ``loss``; residual rows come in groups of ``group`` (a reading's x y z).
-    ``start``: ``[residuals(model)]`` if evaluated already, handed over (``levenberg_marquardt``)."""
+    ``start``: ``[residuals(model)]`` if evaluated already, handed over, and ``gram`` its
+    Jacobian's J^T J if known (``levenberg_marquardt``)."""
     if loss not in LOSSES:
         raise ValueError(f"unknown loss {loss!r}; expected one of {', '.join(LOSSES)}")
     weights: np.ndarray | None = None
-    lm = levenberg_marquardt(model, residuals, free, start=start)
+    lm = levenberg_marquardt(model, residuals, free, start=start, gram=gram)
     lm_iterations = lm.iterations
     outer = 1
     for outer in range(1, max_outer + 1):

@@ -110,6 +110,9 @@ def test_a_tall_jacobian_compressed_block_by_block_is_analysed_alike(nominal: Ro
     assert any("not resolved" in f.reason for f in blocks.fixed)
     assert any("linearly dependent" in f.reason for f in blocks.fixed)
     assert blocks.condition_number == pytest.approx(whole.condition_number, rel=1e-9)
+    JtJ = J.T @ J                                    # what LM's first step takes from R
+    for ident in (blocks, whole):
+        assert ident.gram is not None and np.abs(ident.gram - JtJ).max() < 1e-12 * np.abs(JtJ).max()
 
 
 def test_single_smr_observes_no_other_smr(nominal: RobotModel) -> None:
