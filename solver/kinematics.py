@@ -281,7 +281,8 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
         flange_R[b] = f.flange_R
         if phi is not None:
             phi[b] = f.error_design
-        p_grid = f.flange_t[:, None, :] + np.einsum("pij,kj->pki", f.flange_R, model.smrs)  # (B, K, 3)
+        # (B, K, 3); R s_k for every pose as one stacked matrix product (2x einsum's time)
+        p_grid = f.flange_t[:, None, :] + (f.flange_R @ model.smrs.T).transpose(0, 2, 1)
         axes = f.motion_axes.reshape(-1, size, 3)
         origins = f.motion_origins.reshape(-1, size, 3)
         if on_grid:
