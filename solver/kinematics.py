@@ -49,20 +49,25 @@ def reusing_jacobians() -> Iterator[None]:
 
 
 def _jacobian_buffer(shape: tuple[int, int, int], written: set[int]) -> np.ndarray:
-    """A (P, M, 3) buffer, zero in every column not in ``written`` (those the caller fills)."""
+    """A (P, M, 3) buffer, zero in every column not in ``written`` (those the caller fills in
+    every row): fresh memory is not zeroed where it is written next (np.zeros would memset all of
+    it, or fault it in zeroed, first)."""
     pool = _POOL.get()
-    if pool is None:
-        return np.zeros(shape)
-    for buf in pool:
+    for buf in pool or ():
         # referenced only by the pool, this loop and getrefcount's argument: no view is alive
         if buf.shape == shape and sys.getrefcount(buf) <= 3:
-            for c in range(shape[0]):
-                if c not in written:
-                    buf[c] = 0.0
-            return buf
-    buf = np.zeros(shape)
-    pool.append(buf)
-    del pool[:-POOL_SIZE]
+            return _zero_unwritten(buf, written)
+    buf = _zero_unwritten(np.empty(shape), written)
+    if pool is not None:
+        pool.append(buf)
+        del pool[:-POOL_SIZE]
+    return buf
+
+
+def _zero_unwritten(buf: np.ndarray, written: set[int]) -> np.ndarray:
+    for c in range(buf.shape[0]):
+        if c not in written:
+            buf[c] = 0.0
     return buf
 
 # (parameter, kind, local axis) in chain order; kind "R" rotation, "T" translation
