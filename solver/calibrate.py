@@ -20,6 +20,7 @@ from threadpoolctl import threadpool_limits
 from solver.compliance import compliance_for
 from solver.joint_errors import backlash_for, periodic_for
 from solver.identifiability import FixedParameter, Identifiability, analyse
+from solver.kinematics import reusing_jacobians
 from solver.robust import RobustFit, robust_fit
 from solver.measurements import Measurements
 from solver.methods import AUTO, DEFAULT_LOSS, METHODS, PERIODIC1, RESIDUAL, model_name, parse_model
@@ -217,8 +218,11 @@ def flagged(weights: np.ndarray, loss: str) -> np.ndarray:
 
 def _outlier_rows(fit: Measurements, used: Measurements, weights: np.ndarray, loss: str) -> np.ndarray:
     """Row indices into ``fit`` of the readings of ``used`` the robust fit down-weighted."""
-    low = {(int(p), int(k)) for p, k, f in zip(used.pose, used.smr, flagged(weights, loss)) if f}
-    return np.array([i for i, (p, k) in enumerate(zip(fit.pose, fit.smr)) if (int(p), int(k)) in low], dtype=int)
+    flag = flagged(weights, loss)
+    low = {(int(p), int(k)) for p, k in zip(used.pose[flag], used.smr[flag])}
+    # only the readings of a flagged pose are looked at in Python (all 3x10^4 of them took 20 ms)
+    near = np.flatnonzero(np.isin(fit.pose, used.pose[flag]))
+    return np.array([i for i in near if (int(fit.pose[i]), int(fit.smr[i])) in low], dtype=int)
 
 
 def _robust_report(method: str, fit: Measurements, fitted: RobustFit, loss: str) -> RobustReport:
@@ -268,7 +272,11 @@ def calibrate(nominal: RobotModel, data: Measurements, method: str = "minimax",
     if model == AUTO or RESIDUAL in parse_model(model):
         raise ValueError(f"model {model!r}: the residual and auto are fitted by solver.selection.solve")
     # The matrices here are small (readings x ~40); threaded BLAS only adds wake-up latency,
-    # measured 10x slower QR and lstsq on two cores.
+    # measured 10x slower QR and lstsq on two cores. The limit covers only the BLAS libraries
+    # loaded when it is set, and scipy's is its own (scipy.libs), loaded by the first
+    # ``import scipy.linalg``: so that import comes first, or the first calibration in a process
+    # (``cell solve``'s only one) ran its QR on every core.
+    import scipy.linalg  # noqa: F401
     with threadpool_limits(limits=1, user_api="blas"):
         nominal = with_model(nominal, data, parse_model(model), holdout)
         return replace(_calibrate(nominal, data, method, holdout, qp, distance_tol_mm, loss),
@@ -329,12 +337,14 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
     initial = register(nominal, fit)
     names = initial.parameter_names()
     objective = _objective(method, fit, initial)          # minimax starts from the sum fit
-    first = [objective(initial)]                          # the identifiability test's and LM's start
-    ident: Identifiability = analyse(first[0][1], initial.parameter_scale(), names,
-                                     preference=initial.layout.preference)
-    free = ident.identified
     group = 6 if method == "pose" else 3            # residual rows per weighted unit
-    fitted = robust_fit(initial, objective, free, group, loss, start=first)     # empties ``first``
+    with reusing_jacobians():       # the start Jacobian's memory serves LM's second trial
+        first = [objective(initial)]                      # the identifiability test's and LM's start
+        ident: Identifiability = analyse(first[0][1], initial.parameter_scale(), names,
+                                         preference=initial.layout.preference)
+        free = ident.identified
+        fitted = robust_fit(initial, objective, free, group, loss, start=first,    # empties ``first``
+                            gram=ident.gram)
     lm = fitted.lm
     model, jac, res = lm.model, lm.jacobian, lm.residuals
     if method.startswith("single-") or method == "pose":

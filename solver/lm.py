@@ -6,11 +6,18 @@ iterate with no re-parameterisation. Damping follows Nielsen's rule on a Marquar
 steps are taken in scaled units (1 mm ~ 1 mrad) so the stopping test means the same for every
 parameter.
 
+The damping is mu * diag(A): Marquardt's scaling makes the scaled system's diagonal one, so
+Nielsen's starting mu0 = tau * max(diagonal) is ``TAU`` itself (a start believed good: the
+registered one), the same for 100 readings as for 10^5. It was once 1e-6 * max(diag(A)) times
+diag(A), a damping that grew with the number of readings (0.09 relative at 10,000 poses): LM
+then crept through 8 steps to the minimum a Gauss-Newton step nearly reaches in one.
+
 Stopping follows MINPACK's tests (``lmder``), which say when more iterations cannot change the
 answer by more than the data resolve: the relative cost change, actual and predicted, below
-``ftol``; the scaled step below ``xtol`` of the scaled parameters; the gradient orthogonal to the
-residuals (largest cosine between r and a column of J below ``gtol``). Each result says which one
-stopped it, or that the iteration cap did (then ``converged`` is false).
+``ftol``; the scaled step below ``xtol`` of the scaled parameters (tested before the step is
+evaluated, and then not taken); the gradient orthogonal to the residuals (largest cosine between
+r and a column of J below ``gtol``). Each result says which one stopped it, or that the iteration
+cap did (then ``converged`` is false).
 
 Every loop is bounded: ``max_iterations`` steps, and at most MAX_REJECTIONS damping increases per
 step (the damping grows by 2, 4, 8, ... per rejection, so 1e30 is reached within about a dozen;
@@ -30,6 +37,7 @@ from solver.model import RobotModel
 MAX_REJECTIONS = 64
 FTOL = XTOL = 1.49012e-8      # sqrt(machine epsilon), MINPACK's lmder1 defaults
 GTOL = 1e-10
+TAU = 1e-6                    # Nielsen's starting damping, relative to the scaled diagonal
 
 # why LM stopped (LMResult.reason)
 BY_COST, BY_STEP, BY_GRADIENT = "relative cost change below ftol", "step below xtol", "gradient below gtol"
@@ -38,7 +46,7 @@ BY_CAP, BY_REJECTIONS = "iteration cap reached", "no step accepted within the da
 
 # residuals (m,) and their Jacobian (m, P) over the model's full parameter vector, both fresh
 # arrays the caller may overwrite (the robust fit weights the Jacobian in place: at 10^5 poses a
-# copy per evaluation is 300 MB)
+# copy per evaluation is 300 MB); a function of the model: LM may evaluate one model again
 ResidualFn = Callable[[RobotModel], tuple[np.ndarray, np.ndarray]]
 
 
@@ -55,67 +63,89 @@ class LMResult:
 
 def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarray,
                         max_iterations: int = 100, ftol: float = FTOL, xtol: float = XTOL,
-                        gtol: float = GTOL, start: list[tuple[np.ndarray, np.ndarray]] | None = None) -> LMResult:
+                        gtol: float = GTOL, start: list[tuple[np.ndarray, np.ndarray]] | None = None,
+                        gram: np.ndarray | None = None) -> LMResult:
     """Minimise |r(model)|^2 over the parameters at indices ``free``. ``start``: a one-item list
     holding ``residuals(model)`` when the caller has it already (the identifiability test needs
     the same Jacobian; at 10^4 poses one evaluation is a tenth of the fit). The list is emptied:
     the arrays are handed over, so the caller's reference does not keep a 300 MB Jacobian (at
-    10^5 poses) alive beside the fit's own."""
+    10^5 poses) alive beside the fit's own. ``gram``: J^T J of ``start``'s Jacobian if the caller
+    has it (``Identifiability.gram``)."""
     with reusing_jacobians():        # a dropped trial's or iterate's Jacobian memory serves the next
-        return _levenberg_marquardt(model, residuals, free, max_iterations, ftol, xtol, gtol, start)
+        return _levenberg_marquardt(model, residuals, free, max_iterations, ftol, xtol, gtol, start,
+                                    gram if start else None)
 
 
 def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarray,
                          max_iterations: int, ftol: float, xtol: float, gtol: float,
-                         start: list[tuple[np.ndarray, np.ndarray]] | None) -> LMResult:
+                         start: list[tuple[np.ndarray, np.ndarray]] | None, gram: np.ndarray | None) -> LMResult:
     scale = model.parameter_scale()[free]
     n_params = model.layout.size
-    r, J = start.pop() if start else residuals(model)
-    if not (np.isfinite(r).all() and np.isfinite(J).all()):
+    r, J0 = start.pop() if start else residuals(model)
+    # the normal equations, formed on the whole Jacobian and restricted below: at 10^5 readings
+    # gathering the free columns cost more than the products (the scaled system's condition is
+    # the identified set's, ~10^2-10^4, so squaring it loses nothing that counts). They are formed
+    # once per Jacobian, when it comes, and tell whether it is finite: a NaN or inf anywhere in
+    # J makes its column's sum of squares one (no pass over J of its own).
+    JtJ = J0.T @ J0 if gram is None else gram
+    if not (np.isfinite(r).all() and np.isfinite(JtJ).all()):
         raise ValueError("the residuals or their Jacobian are not finite at the start; nothing to fit")
+    J: np.ndarray | None = J0
+    del J0
     cost = float(r @ r)
+
+    def jacobian() -> np.ndarray:
+        """The iterate's Jacobian for the result: evaluated again if a trial took its memory."""
+        return J if J is not None else residuals(model)[1]
+
     mu, nu = None, 2.0
     it = 0
     for it in range(1, max_iterations + 1):
-        # the scaled normal equations, formed on the whole Jacobian and then restricted: at 10^5
-        # readings gathering the free columns cost more than the products (the scaled system's
-        # condition is the identified set's, ~10^2-10^4, so squaring it loses nothing that counts)
-        A = (J.T @ J)[np.ix_(free, free)] * np.outer(scale, scale)
+        assert J is not None            # every accepted trial brings its Jacobian
+        A = JtJ[np.ix_(free, free)] * np.outer(scale, scale)
         g = (J.T @ r)[free] * scale
         norms = np.sqrt(np.diag(A)) * np.sqrt(cost)
         if cost == 0.0 or (np.abs(g) <= gtol * np.maximum(norms, 1e-300)).all():
             return LMResult(model, r, J, cost, it - 1, True, BY_GRADIENT)
         diag = np.maximum(np.diag(A), 1e-12 * np.diag(A).max())
         if mu is None:
-            mu = 1e-6 * diag.max()
+            mu = TAU
+        # the scaled step test comes before the trial is evaluated: a step below xtol cannot change
+        # the answer by more than xtol, so it is not taken (MINPACK evaluates it first; here that
+        # is a whole Jacobian, the last of a 10^4-pose fit's four, and the step is rejected as
+        # often as not)
+        x_norm = float(np.linalg.norm(model.parameter_vector()[free] / scale))
+        J_new: np.ndarray | None = None
         for _ in range(MAX_REJECTIONS):
             step_s = -np.linalg.solve(A + mu * np.diag(diag), g)
+            if np.linalg.norm(step_s) <= xtol * (xtol + x_norm):
+                return LMResult(model, r, jacobian(), cost, it, True, BY_STEP)
             full = np.zeros(n_params)
             full[free] = step_s * scale
             trial = model.retract(full)
+            # A and g hold what the step needs of the iterate's Jacobian, so it (and a rejected
+            # trial's) is let go before the trial is evaluated: the trial is written into its
+            # memory (``reusing_jacobians``), not into fresh pages, and the fit holds one
+            # Jacobian, not two. Should the fit then stop at this iterate, it is evaluated again.
+            J = J_new = None
             r_new, J_new = residuals(trial)
             cost_new = float(r_new @ r_new)
             predicted = -(step_s @ g) - 0.5 * step_s @ A @ step_s   # > 0 for a descent step
             rho = (cost - cost_new) / max(2.0 * predicted, 1e-300)  # cost = |r|^2, model 2x
-            if cost_new < cost and np.isfinite(J_new).all():
-                mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
-                nu = 2.0
-                break
+            if cost_new < cost:
+                JtJ_new = J_new.T @ J_new
+                if np.isfinite(JtJ_new).all():
+                    mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
+                    nu = 2.0
+                    break
             mu *= nu
             nu *= 2.0
-            x_norm = float(np.linalg.norm(model.parameter_vector()[free] / scale))
-            if np.linalg.norm(step_s) <= xtol * (xtol + x_norm):
-                return LMResult(model, r, J, cost, it, True, BY_STEP)
             if mu > 1e30:
-                return LMResult(model, r, J, cost, it, True, BY_DAMPING)
+                return LMResult(model, r, jacobian(), cost, it, True, BY_DAMPING)
         else:
-            return LMResult(model, r, J, cost, it, False, BY_REJECTIONS)
-        x_norm = float(np.linalg.norm(model.parameter_vector()[free] / scale))
-        small_step = np.linalg.norm(step_s) <= xtol * (xtol + x_norm)
+            return LMResult(model, r, jacobian(), cost, it, False, BY_REJECTIONS)
         small_gain = cost - cost_new <= ftol * cost and 2.0 * predicted <= ftol * cost and rho <= 2.0
-        model, r, J, cost = trial, r_new, J_new, cost_new
+        model, r, J, cost, JtJ = trial, r_new, J_new, cost_new, JtJ_new
         if small_gain:
             return LMResult(model, r, J, cost, it, True, BY_COST)
-        if small_step:
-            return LMResult(model, r, J, cost, it, True, BY_STEP)
-    return LMResult(model, r, J, cost, it, False, BY_CAP)
+    return LMResult(model, r, jacobian(), cost, it, False, BY_CAP)

@@ -1,6 +1,9 @@
 """The solver against a known truth: the simulated IRB 2600 with geometric errors and tracker noise."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from dataclasses import replace
 from pathlib import Path
 
@@ -85,6 +88,33 @@ def test_irb2600_with_base_and_three_smrs_has_33_identifiable(nominal: RobotMode
     assert all("dependent" in why or "does not move" in why for why in fixed.values())
 
 
+def test_a_tall_jacobian_compressed_block_by_block_is_analysed_alike(nominal: RobotModel,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """Above TSQR_ROWS the identifiability QR runs on the stacked triangles of row blocks: the
+    same identified set, the same reasons (exact dependence and barely resolved told apart alike)
+    and condition number as the pivoted QR of every row at once."""
+    import solver.identifiability as identifiability
+    world = make_world(nominal, seed=12)
+    data, _ = world.dataset(700, 12)                 # 6,300 rows: above TSQR_ROWS
+    start = register(nominal, data)
+    _, J = point_residuals(data)(start)
+    rng = np.random.default_rng(1)
+    J[:, 17] = J[:, 3] - 0.5 * J[:, 9] + 1e-6 * np.abs(J[:, 3]).max() * rng.normal(size=J.shape[0])
+    assert J.shape[0] > identifiability.TSQR_ROWS
+    args = (J, start.parameter_scale(), start.parameter_names())
+    blocks = analyse(*args, preference=start.layout.preference)
+    monkeypatch.setattr(identifiability, "TSQR_ROWS", 10**9)
+    whole = analyse(*args, preference=start.layout.preference)
+    assert blocks.identified.tolist() == whole.identified.tolist()
+    assert [(f.name, f.reason) for f in blocks.fixed] == [(f.name, f.reason) for f in whole.fixed]
+    assert any("not resolved" in f.reason for f in blocks.fixed)
+    assert any("linearly dependent" in f.reason for f in blocks.fixed)
+    assert blocks.condition_number == pytest.approx(whole.condition_number, rel=1e-9)
+    JtJ = J.T @ J                                    # what LM's first step takes from R
+    for ident in (blocks, whole):
+        assert ident.gram is not None and np.abs(ident.gram - JtJ).max() < 1e-12 * np.abs(JtJ).max()
+
+
 def test_single_smr_observes_no_other_smr(nominal: RobotModel) -> None:
     world = make_world(nominal, seed=5)
     data, _ = world.dataset(60, 5)
@@ -113,6 +143,94 @@ def test_registration_needs_no_guess_and_ignores_a_wrong_one(nominal: RobotModel
         assert np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1)) < 0.01
     result = calibrate(wrong, data, "sum")
     assert result.metrics["calibrated"].rmse_mm < 0.05
+
+
+def test_lm_damping_does_not_grow_with_the_readings(nominal: RobotModel) -> None:
+    """The same readings twice over (a design matrix scaled by 2, the same minimum) take the
+    same steps, and from the registered start the near-linear sum problem converges in the few
+    Gauss-Newton steps it needs, to the minimum a much tighter LM finds. (The starting damping
+    was 1e-6 of the largest diagonal *times* the diagonal, so it grew with the readings: 8
+    steps at 10,000 poses, 5 at 200 vs 3 at 10.)"""
+    world = make_world(nominal, seed=4)
+    data, _ = world.dataset(200, 4)
+    twice = Measurements(np.r_[data.pose, data.pose + 10**6], np.r_[data.smr, data.smr],
+                         np.r_[data.q, data.q], np.r_[data.xyz, data.xyz], np.r_[data.approach, data.approach])
+    start = register(nominal, data)
+    free = analyse(point_residuals(data)(start)[1], start.parameter_scale(), start.parameter_names(),
+                   preference=start.layout.preference).identified
+    once, doubled = (levenberg_marquardt(start, point_residuals(d), free) for d in (data, twice))
+    assert once.iterations == doubled.iterations <= 3
+    tight = levenberg_marquardt(start, point_residuals(data), free, ftol=1e-15, xtol=1e-15, gtol=0.0)
+    x, x_tight = once.model.parameter_vector(), tight.model.parameter_vector()
+    assert np.abs((x - x_tight) / start.parameter_scale()).max() < 1e-6     # mm / mrad
+    assert abs(once.cost / tight.cost - 1) < 1e-10
+
+
+def test_lm_evaluates_each_trial_into_the_iterates_jacobian_memory(nominal: RobotModel) -> None:
+    """The iterate's Jacobian is let go once its normal equations are formed, so every trial is
+    written into the one buffer (no fresh pages, one Jacobian held, not two), and the answer is
+    the same as evaluating the objective afresh."""
+    world = make_world(nominal, seed=5)
+    data, _ = world.dataset(300, 5)
+    start = register(nominal, data)
+    objective = point_residuals(data)
+    free = analyse(objective(start)[1], start.parameter_scale(), start.parameter_names()).identified
+    buffers = []
+
+    def recording(model: RobotModel) -> tuple[np.ndarray, np.ndarray]:
+        r, J = objective(model)
+        buffers.append(J.__array_interface__["data"][0])
+        return r, J
+    done = levenberg_marquardt(start, recording, free)
+    assert done.converged and len(buffers) >= 3 and len(set(buffers)) == 1
+    r, J = objective(done.model)
+    assert np.array_equal(done.residuals, r) and np.array_equal(done.jacobian, J)
+
+
+def test_pose_table_of_readings_out_of_order_with_missing_smrs() -> None:
+    pose = np.array([7, -3, 7, 2**62, -3, 7])
+    smr = np.array([2, 0, 0, 1, 2, 1])
+    q = np.repeat(pose[:, None].astype(float), 2, axis=1)
+    xyz = np.arange(18, dtype=float).reshape(6, 3)
+    ids, q_table, table = Measurements(pose, smr, q, xyz).pose_table(3)
+    assert ids.tolist() == [7, -3, 2**62]                 # order of first appearance
+    assert q_table[:, 0].tolist() == [7.0, -3.0, float(2**62)]
+    for m in range(6):
+        assert table[ids.tolist().index(pose[m]), smr[m]].tolist() == xyz[m].tolist()
+    assert np.isnan(table[1, 1]).all() and np.isnan(table[2, [0, 2]]).all()
+
+
+SCIPY_THREADS = r"""
+import sys
+from pathlib import Path
+from threadpoolctl import threadpool_info
+import solver.identifiability as identifiability
+from drivers.sim.world import make_world
+from solver.calibrate import calibrate
+from solver.robotfile import load_robot
+seen = []
+analyse = identifiability.analyse
+def recording(*args, **kwargs):
+    import scipy.linalg     # as analyse does: then scipy's BLAS is loaded
+    seen.extend(i["num_threads"] for i in threadpool_info() if "scipy.libs" in i["filepath"])
+    return analyse(*args, **kwargs)
+identifiability.analyse = recording
+import solver.calibrate
+solver.calibrate.analyse = recording
+nominal = load_robot(Path(sys.argv[1]))
+data, _ = make_world(nominal, seed=1).dataset(30, 1)
+calibrate(nominal, data, "sum")
+print(max(seen, default=-1))
+"""
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: BLAS runs one thread anyway")
+def test_the_first_calibration_in_a_process_runs_scipy_on_one_thread() -> None:
+    """threadpool_limits covers the BLAS libraries loaded when it is set; scipy's own is loaded
+    by the identifiability test's first ``import scipy.linalg``, inside the limit."""
+    out = subprocess.run([sys.executable, "-c", SCIPY_THREADS, str(ROBOT)], capture_output=True, text=True,
+                         check=True, env=dict(os.environ, OPENBLAS_NUM_THREADS="", OMP_NUM_THREADS=""))
+    assert out.stdout.split()[-1] == "1", out.stdout + out.stderr
 
 
 # -------------------------------------------------------------------- accuracy
