@@ -104,27 +104,34 @@ def _cell() -> list[str]:
 
 
 def whole_command(grid: Measurements, method: str) -> None:
-    """``cell solve ... --model auto`` on the UR5 grid as a process, beside bare imports."""
+    """``cell solve ... --model auto`` on the UR5 grid as a process, beside bare imports, both from
+    compiled bytecode as an installed cell runs (bench_solver's command row says why: under
+    PYTHONDONTWRITEBYTECODE the checkout's modules would compile in every process), written under
+    the temporary directory in a first round that is not counted."""
     with tempfile.TemporaryDirectory() as tmp:
         csv = Path(tmp) / "measurements.csv"
         csv.write_text(measurements_csv(grid))
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        env["PYTHONPYCACHEPREFIX"] = str(Path(tmp) / "pycache")
         runs = {"python -c 'import numpy, scipy.linalg'": [sys.executable, "-c", "import numpy, scipy.linalg"],
                 "cell solve --model auto (whole command)": [
                     *_cell(), "solve", "--measurements", str(csv), "--robot", str(UR5),
                     "--model", "auto", "--method", method, "--out", str(Path(tmp) / "calibration.yaml")]}
         print("UR5 grid, whole command as a process:")
         print(f"  {'':<42} {'wall s':>8} {'CPU s':>8} {'load':>6}")
-        for label, cmd in runs.items():
-            load = os.getloadavg()[0]
-            before = os.times()
-            wall = time.perf_counter()
-            proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO)
-            wall = time.perf_counter() - wall
-            after = os.times()
-            if proc.returncode != 0:
-                raise RuntimeError(f"{label} failed: {proc.stderr[-2000:]}")
-            cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
-            print(f"  {label:<42} {wall:8.2f} {cpu:8.2f} {load:6.1f}")
+        for counted in (False, True):
+            for label, cmd in runs.items():
+                load = os.getloadavg()[0]
+                before = os.times()
+                wall = time.perf_counter()
+                proc = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, env=env)
+                wall = time.perf_counter() - wall
+                after = os.times()
+                if proc.returncode != 0:
+                    raise RuntimeError(f"{label} failed: {proc.stderr[-2000:]}")
+                cpu = (after.children_user - before.children_user) + (after.children_system - before.children_system)
+                if counted:
+                    print(f"  {label:<42} {wall:8.2f} {cpu:8.2f} {load:6.1f}")
 
 
 def main(argv: list[str] | None = None) -> int:
