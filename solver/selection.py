@@ -54,7 +54,7 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Any, Callable, Sequence
@@ -83,9 +83,8 @@ CHORD_STEPS = 2           # Gauss-Newton steps with the fold's fixed factor, at 
 EXACT_STEPS = 1           # then Gauss-Newton steps with the Jacobian at the point, at most
 CHORD_TOL = 1e-4          # scaled step (mm ~ mrad): a tenth of a micrometre, converged
 SEARCHES = ("fast", "exact")
-# Threads the fast search's folds run on: the folds are independent, their work is mostly LAPACK
-# and numpy (which release the GIL) with one BLAS thread each; two is what the cells' two-core
-# machines have, and a thread per core is the most that helps
+# Processes the fast search's folds run on (``_pool``): the folds are independent; two is what the
+# cells' two-core machines have, one BLAS thread each
 WORKERS = 2
 
 
@@ -183,8 +182,8 @@ def calibrate_combined(nominal: RobotModel, data: Measurements, model: str, *, m
     ``hyper_seed`` draws the residual's hyperparameter subset (``solver.residual``). ``search``:
     ``fast`` (the module docstring's search, where the method and loss allow it) or ``exact``
     (every candidate on every fold by ``solver.calibrate``: the reference the fast one is
-    measured against). ``workers``: threads the fast search's folds run on (default ``WORKERS``,
-    at most the machine's cores); the result does not depend on it."""
+    measured against). ``workers``: processes the fast search's folds run on (default ``WORKERS``,
+    at most the machine's cores; 1 runs them here); the result does not depend on it."""
     if search not in SEARCHES:
         raise ValueError(f"unknown search {search!r}; expected one of {', '.join(SEARCHES)}")
     candidates, left_out = auto_candidates(tuple(candidates), data) if model == AUTO else (tuple(candidates), "")
@@ -231,29 +230,29 @@ def inferred_approach_warning(model: str, data: Measurements) -> str:
 @dataclass
 class _Scores:
     """What the folds found, per candidate: fold RMSEs, parameter counts, time, and the last
-    fold's residual hyperparameters (the final fit's start)."""
+    fold's residual hyperparameters (the final fit's start) and effective parameters."""
 
     rmse: dict[str, list[float]] = field(default_factory=dict)
     identified: dict[str, int] = field(default_factory=dict)
-    residual: dict[str, ResidualModel] = field(default_factory=dict)
+    effective: dict[str, float] = field(default_factory=dict)
     hyper: dict[str, Hyperparameters] = field(default_factory=dict)
     spent: dict[str, float] = field(default_factory=dict)
 
     def add(self, name: str, rmse: float, identified: int, seconds: float,
-            residual: ResidualModel | None = None) -> None:
+            hyper: Hyperparameters | None = None, effective: float | None = None) -> None:
         self.rmse.setdefault(name, []).append(rmse)
         self.identified[name] = identified
         self.spent[name] = self.spent.get(name, 0.0) + seconds
-        if residual is not None:
-            self.hyper[name] = residual.hyper
-            self.residual[name] = residual
+        if hyper is not None:
+            self.hyper[name] = hyper
+        if effective is not None:
+            self.effective[name] = effective
 
     def table(self, names: Sequence[str]) -> tuple[CandidateScore, ...]:
         return tuple(CandidateScore(
             model=n, fold_rmse_mm=np.asarray(self.rmse[n]),
             n_parameters=self.identified[n] + (self.hyper[n].count if n in self.hyper else 0),
-            effective_parameters=self.identified[n] + (self.residual[n].effective_parameters if n in self.residual
-                                                       else 0.0),
+            effective_parameters=self.identified[n] + self.effective.get(n, 0.0),
             time_s=self.spent[n]) for n in names if n in self.rmse)
 
 
@@ -330,7 +329,7 @@ def _exact_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndar
                     t1 = time.perf_counter()
                     rmse = _rmse(mine[p].model, residual if with_res else None, test)
                     scores.add(name, rmse, mine[p].identified, t_fit + time.perf_counter() - t1,
-                               residual if with_res else None)
+                               *((residual.hyper, residual.effective_parameters) if with_res and residual else ()))
         step(f"fold {f + 1} of {len(fold_ids)}: done")
     return scores
 
@@ -451,32 +450,24 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
 def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarray], candidates: tuple[str, ...],
                  fits: dict, step: Callable[[str], None], hyper_seed: int, workers: int) -> _Scores:
     """The module docstring's search: every physical candidate on every fold from the fold's
-    factor (and the fold's residual kernel), then the residual where it can matter. Folds run
-    on ``workers`` threads (``WORKERS``)."""
+    factor (and the fold's residual kernel), then the residual where it can matter. The folds'
+    work runs as tasks on ``workers`` processes (``_pool``)."""
     parts = {name: split_model(name) for name in candidates}
-    physicals = list(dict.fromkeys(p for p, _ in parts.values()))
-    terms = tuple(dict.fromkeys(t for p in physicals for t in _term_parts(p)))
+    physicals = [p for p in dict.fromkeys(p for p, _ in parts.values()) if p != GEOMETRIC]
+    terms = tuple(dict.fromkeys(t for p in [GEOMETRIC, *physicals] for t in _term_parts(p)))
     any_residual = any(r for _, r in parts.values())
     n = len(fold_ids)
     folds: list[_Fold] = [None] * n            # type: ignore[list-item]
     physical_fits: list[dict[str, _PhysicalFit]] = [{} for _ in range(n)]
-    kernels: list[_FoldKernel | None] = [None] * n
-
-    def physical_part(f: int) -> dict[str, _PhysicalFit]:
-        return {p: _physical_fit(nominal, folds[f], p, fits) for p in physicals if p != GEOMETRIC}
-
-    def kernel_part(f: int) -> _FoldKernel:
-        head = _physical_fit(nominal, folds[f], GEOMETRIC, fits)
-        return _FoldKernel.of(head, hyper_seed) if any_residual else _FoldKernel(head, None, None)
-
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        def linearise(f: int) -> _Fold:
-            inside = np.isin(fit.pose, fold_ids[f])
-            return _linearise(nominal, fit.select(~inside), fit.select(inside), terms, fits)
-        # a fold's two halves (its physical candidates, its residual kernel) run as two tasks, so
-        # two threads share five folds' work evenly; each task is deterministic, so the result
-        # does not depend on the number of threads or their timing
-        pending: dict[Future[Any], tuple[str, int]] = {pool.submit(linearise, f): ("fold", f) for f in range(n)}
+    kernels: list[_FoldKernel] = [None] * n   # type: ignore[list-item]
+    test_rmse: list[dict[str, float]] = [{} for _ in range(n)]
+    scores = _Scores()
+    with _pool(workers) as pool:
+        # a fold's two halves (its physical candidates, its residual kernel) are two tasks, so two
+        # workers share five folds' work evenly; every task is deterministic, so the result does
+        # not depend on the number of workers or their timing
+        pending: dict[Future[Any], tuple[str, int]] = {
+            pool.submit(_linearise_task, nominal, fit, fold_ids[f], terms, fits): ("fold", f) for f in range(n)}
         left = [2] * n
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)
@@ -484,47 +475,108 @@ def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarr
                 kind, f = pending.pop(future)
                 if kind == "fold":
                     folds[f] = future.result()
-                    pending[pool.submit(physical_part, f)] = ("physical", f)
-                    pending[pool.submit(kernel_part, f)] = ("kernel", f)
+                    pending[pool.submit(_physical_task, nominal, folds[f], physicals, fits)] = ("physical", f)
+                    pending[pool.submit(_kernel_task, nominal, folds[f], fits, hyper_seed, any_residual)] = ("kernel", f)
                     continue
                 if kind == "physical":
-                    physical_fits[f].update(future.result())
+                    for p, (fitted, rmse) in future.result().items():
+                        physical_fits[f][p], test_rmse[f][p] = fitted, rmse
                 else:
-                    kernel = kernels[f] = future.result()
-                    physical_fits[f][GEOMETRIC] = kernel.head
+                    kernels[f] = future.result()
+                    physical_fits[f][GEOMETRIC] = kernels[f].head
+                    test_rmse[f][GEOMETRIC] = kernels[f].head_rmse
                 left[f] -= 1
                 if not left[f]:
                     step(f"fold {f + 1} of {n}: physical candidates")
-        scores = _Scores()
         for f in range(n):
             for name, (p, with_res) in parts.items():
                 if not with_res:
-                    t1 = time.perf_counter()
                     mine = physical_fits[f][p]
-                    scores.add(name, _rmse(mine.model, None, folds[f].test), mine.identified,
-                               mine.seconds + time.perf_counter() - t1)
+                    scores.add(name, test_rmse[f][p], mine.identified, mine.seconds)
         plain = [c for c in candidates if not parts[c][1]]
         shortlist = _residual_shortlist(candidates, parts, scores.table(plain)) if plain else \
             [c for c in candidates if parts[c][1]]
-
-        def residual_part(f: int) -> list[tuple[str, float, int, float, ResidualModel]]:
-            kernel = kernels[f]
-            assert kernel is not None
-            out = []
-            for name in shortlist:
-                physical = physical_fits[f][parts[name][0]]
-                t0 = time.perf_counter()
-                residual = kernel.residual(physical, hyper_seed)
-                out.append((name, _rmse(physical.model, residual, folds[f].test), physical.identified,
-                            physical.seconds + time.perf_counter() - t0, residual))
-            return out
-
         if shortlist:
-            for f, scored in enumerate(pool.map(residual_part, range(n))):
+            needed = {f: {p: physical_fits[f][p] for p in {GEOMETRIC, *(parts[c][0] for c in shortlist)}}
+                      for f in range(n)}
+            tasks = [pool.submit(_residual_task, kernels[f], needed[f], [(c, parts[c][0]) for c in shortlist],
+                                 folds[f].test, hyper_seed, f == n - 1) for f in range(n)]
+            for f, task in enumerate(tasks):
                 step(f"fold {f + 1} of {n}: residual candidates")
-                for name, rmse, identified, seconds, residual in scored:
-                    scores.add(name, rmse, identified, seconds, residual)
+                for name, rmse, identified, seconds, hyper, effective in task.result():
+                    scores.add(name, rmse, identified, seconds, hyper, effective)
     return scores
+
+
+class _Inline(Executor):
+    """An executor that runs each task when it is submitted (one worker: no process to start)."""
+
+    def submit(self, fn: Callable[..., Any], /, *args: Any, **kwargs: Any) -> Future[Any]:
+        future: Future[Any] = Future()
+        future.set_result(fn(*args, **kwargs))
+        return future
+
+
+def _pool(workers: int) -> Executor:
+    """``workers`` forked processes for the folds' tasks, or the caller itself for one. Processes,
+    not threads: the tasks are numpy and LAPACK on small matrices between Python steps, and two
+    threads measured 0.97x one thread's wall time on the UR5 set at load 0.2 (the interpreter
+    lock), 1.35x its CPU. Forked, so a worker starts in milliseconds with the caller's modules,
+    the task's arguments and results pickled (a fold: its training readings and factors, ~2 MB)."""
+    if workers <= 1:
+        return _Inline()
+    import multiprocessing
+    import scipy.optimize  # noqa: F401  (imported once here, not by each worker: its first fit)
+    return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
+                               initializer=_one_blas_thread)
+
+
+def _one_blas_thread() -> None:
+    """A forked worker's BLAS on one thread, as its parent's: OpenBLAS builds its thread pool
+    anew in the child with its default size (every core), which measured 2.5x the CPU."""
+    threadpool_limits(limits=1, user_api="blas")
+
+
+def _linearise_task(nominal: RobotModel, fit: Measurements, ids: np.ndarray, terms: tuple[str, ...],
+                    fits: dict) -> _Fold:
+    inside = np.isin(fit.pose, ids)
+    return _linearise(nominal, fit.select(~inside), fit.select(inside), terms, fits)
+
+
+def _physical_task(nominal: RobotModel, fold: _Fold, physicals: list[str],
+                   fits: dict) -> dict[str, tuple[_PhysicalFit, float]]:
+    """Each of ``physicals`` fitted on the fold's training poses, and its test RMSE."""
+    out = {}
+    for p in physicals:
+        fitted = _physical_fit(nominal, fold, p, fits)
+        t0 = time.perf_counter()
+        rmse = _rmse(fitted.model, None, fold.test)
+        out[p] = (replace(fitted, seconds=fitted.seconds + time.perf_counter() - t0), rmse)
+    return out
+
+
+def _kernel_task(nominal: RobotModel, fold: _Fold, fits: dict, hyper_seed: int, any_residual: bool) -> "_FoldKernel":
+    """The fold's geometric fit (its test RMSE too) and, when a residual candidate needs it, its kernel."""
+    head = _physical_fit(nominal, fold, GEOMETRIC, fits)
+    rmse = _rmse(head.model, None, fold.test)
+    return _FoldKernel.of(head, hyper_seed, rmse) if any_residual else _FoldKernel(head, None, None, rmse)
+
+
+def _residual_task(kernel: "_FoldKernel", physical_fits: dict[str, _PhysicalFit], shortlist: list[tuple[str, str]],
+                   test: Measurements, hyper_seed: int,
+                   last: bool) -> list[tuple[str, float, int, float, Hyperparameters, float | None]]:
+    """The shortlisted (name, physical part) residual candidates on one fold: test RMSE,
+    identified parameters, seconds, hyperparameters, and on the ``last`` fold the effective
+    parameters (the table's)."""
+    out = []
+    for name, physical in shortlist:
+        fitted = physical_fits[physical]
+        t0 = time.perf_counter()
+        residual = kernel.residual(fitted, hyper_seed)
+        rmse = _rmse(fitted.model, residual, test)
+        out.append((name, rmse, fitted.identified, fitted.seconds + time.perf_counter() - t0, residual.hyper,
+                    residual.effective_parameters if last else None))
+    return out
 
 
 @dataclass(frozen=True)
@@ -537,14 +589,16 @@ class _FoldKernel:
     head: _PhysicalFit
     geometric: Hyperparameters | None     # None: no residual candidate needs it
     basis: LengthScaleBasis | None
+    head_rmse: float = float("nan")       # the geometric fit's test RMSE, where the fold has a test set
     _unit: tuple[np.ndarray, np.ndarray] | None = None     # (inputs, their unit kernel), once made
 
     @classmethod
-    def of(cls, head: _PhysicalFit, hyper_seed: int) -> "_FoldKernel":
+    def of(cls, head: _PhysicalFit, hyper_seed: int, head_rmse: float = float("nan")) -> "_FoldKernel":
         q, r = head.residuals
         hyper = find_hyperparameters(q, r, seed=hyper_seed)
         smooth = hyper.amplitude_mm2 > 10 * AMPLITUDE_BOUNDS_MM2[0]
-        return cls(head, hyper, LengthScaleBasis.of(q, hyper.length_scales_rad, seed=hyper_seed) if smooth else None)
+        return cls(head, hyper, LengthScaleBasis.of(q, hyper.length_scales_rad, seed=hyper_seed) if smooth else None,
+                   head_rmse)
 
     def hyper(self, physical: _PhysicalFit, hyper_seed: int) -> Hyperparameters:
         """``physical``'s residual hyperparameters on this fold's training poses."""

@@ -84,9 +84,10 @@ def test_the_first_harmonic_alone_is_a_model_and_a_robot_file_keeps_it(tmp_path)
     assert replace(result.model).layout is result.model.layout
 
 
-def test_the_search_does_not_depend_on_its_threads() -> None:
-    """The fast search's folds run as tasks on threads (solver.selection.WORKERS): one thread and
-    three give the same fold RMSEs, the same choice and the same model, bit for bit."""
+def test_the_search_does_not_depend_on_its_workers() -> None:
+    """The fast search's folds run as tasks on forked worker processes (solver.selection.WORKERS):
+    one worker (the caller itself) and three give the same fold RMSEs, the same choice and the
+    same model, bit for bit."""
     ur5 = load_robot(UR5)
     world = make_world(ur5, seed=8, faults=JointFaults(periodic_deg=((0.01, 30, 0.004, -40), (0.015, 80, 0, 0),
                                                                      (0, 0, 0, 0), (0, 0, 0, 0), (0, 0, 0, 0),

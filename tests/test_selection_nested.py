@@ -3,7 +3,7 @@ on, the residual's hyperparameters included, sees that fold's training poses onl
 held-out poses take part in neither the selection nor any fit.
 
 The real fitting functions run; a recorder around them (``monkeypatch``, same arguments, same
-results) notes which poses each call was given."""
+results) notes which poses each call was given, in this process (``workers=1``)."""
 from __future__ import annotations
 
 import os
@@ -93,7 +93,8 @@ def test_every_residual_a_fold_scores_has_hyperparameters_fitted_on_its_own_trai
     rec = Recorder(monkeypatch, data)
     # residual candidates only: every fold scores both (none is left out for a physical score),
     # the second by the fold's shared length scales
-    result = selection.calibrate_combined(ur5, data, "auto", method="sum", candidates=CANDIDATES[2:])
+    # workers=1: the recorder sees the calls of this process (a forked worker's would be its own)
+    result = selection.calibrate_combined(ur5, data, "auto", method="sum", candidates=CANDIDATES[2:], workers=1)
     assert result.selection is not None
     folds = selection.fold_pose_ids(data.pose_ids(), selection.FOLDS)
     everything = frozenset(int(p) for p in data.pose_ids())
@@ -118,7 +119,8 @@ def test_held_out_poses_take_part_in_neither_selection_nor_fitting(
     # held-out readings wildly wrong: were they used anywhere, every number would show it
     wild = replace(data, xyz=data.xyz + 50.0 * np.isin(data.pose, held)[:, None])
     rec = Recorder(monkeypatch, wild)
-    result = selection.calibrate_combined(ur5, wild, "auto", method="sum", holdout=held, candidates=CANDIDATES)
+    result = selection.calibrate_combined(ur5, wild, "auto", method="sum", holdout=held, candidates=CANDIDATES,
+                                          workers=1)
     monkeypatch.undo()
     held_set = {int(p) for p in held}
     assert rec.calibrate and rec.hyper and rec.residual

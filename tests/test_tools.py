@@ -24,7 +24,7 @@ QUICK_RUNS: dict[str, list[str]] = {
     "accuracy_solver.py": ["--seeds", "1", "--poses", "30", "--held-out", "20", "--cases", "geometric"],
     "cli_usage.py": ["--check"],
     "bench_report.py": ["--poses", "30", "--repeat", "1"],
-    "bench_auto.py": ["--poses", "60", "--exact", "--threads"],
+    "bench_auto.py": ["--poses", "60", "--exact", "--workers"],
     "bench_solver.py": ["--quick", "--repeat", "2"],
 }
 SLOW_RUNS: dict[str, list[str]] = {

@@ -15,9 +15,11 @@ Cases: the public UR5 set (``--ur5 DIR``, its 1,000 grid poses; there also the w
 a bare ``python -c "import numpy, scipy.linalg"``), and simulated UR5 arms with periodic joint
 errors and a smooth unmodelled error, one SMR, of ``--poses`` sizes (default 1,000 and 10,000).
 
-    python tools/bench_auto.py [--ur5 DIR] [--poses 1000 10000] [--exact] [--threads] [--method sum]
+    python tools/bench_auto.py [--ur5 DIR] [--poses 1000 10000] [--exact] [--workers] [--method sum]
 
-``--threads``: also the fast search on one thread (``workers=1``), beside the default's ``WORKERS``.
+``--workers``: also the fast search with one worker (``workers=1``: in this process), beside the
+default's ``WORKERS`` forked processes (whose CPU is not this process's; the whole command's
+CPU, a child's, includes its workers').
 
 Exit code 2 with a one-line message for bad arguments or an unusable DIR.
 """
@@ -76,17 +78,17 @@ def row(label: str, result: CalibrationResult | None, wall: float, cpu: float, l
 
 
 def bench(name: str, nominal: RobotModel, data: Measurements, method: str, exact: bool,
-          threads: bool = False) -> None:
+          workers: bool = False) -> None:
     print(f"{name}: {len(data.pose_ids())} poses, {len(data)} readings, method {method}")
     print(f"  {'':<34} {'wall s':>8} {'CPU s':>8} {'/ geometric':>10} {'load':>6}  chosen")
     geo, g_wall, g_cpu, g_load = timed(lambda: solve(nominal, data, method, model="geometric"))
     print(row("geometric (one solve)", geo, g_wall, g_cpu, g_load, g_wall))
     auto, wall, cpu, load = timed(lambda: solve(nominal, data, method, model="auto"))
-    print(row(f"auto (fast search, {WORKERS} threads)", auto, wall, cpu, load, g_wall))
-    if threads:
+    print(row(f"auto (fast search, {WORKERS} workers)", auto, wall, cpu, load, g_wall))
+    if workers:
         one, o_wall, o_cpu, o_load = timed(lambda: calibrate_combined(nominal, data, "auto", method=method, workers=1))
-        print(row("auto (fast search, 1 thread)", one, o_wall, o_cpu, o_load, g_wall))
-        print(f"  {WORKERS} threads / 1: wall {wall / o_wall:.2f}")
+        print(row("auto (fast search, 1 worker: inline)", one, o_wall, o_cpu, o_load, g_wall))
+        print(f"  {WORKERS} workers / 1: wall {wall / o_wall:.2f} (CPU: this process's; the workers' is not in it)")
     sel = auto.selection
     assert sel is not None, "model auto returns its selection"
     print(f"  {len(sel.candidates)} candidates scored on every fold")
@@ -140,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--poses", type=int, nargs="*", default=[1000, 10000], help="simulated sizes")
     ap.add_argument("--exact", action="store_true", help="also time the exact search (slow at 10,000 poses)")
     ap.add_argument("--method", choices=("sum", "minimax"), default="sum")
-    ap.add_argument("--threads", action="store_true", help="also time the fast search on one thread")
+    ap.add_argument("--workers", action="store_true", help="also time the fast search with one worker (inline)")
     args = ap.parse_args(argv)
     if any(not 40 <= n <= 100_000 for n in args.poses):
         print("error: --poses must each be 40 to 100000", file=sys.stderr)
@@ -153,11 +155,11 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {err}", file=sys.stderr)
             return 2
     if grid is not None:
-        bench("UR5 data set (grid)", load_robot(UR5), grid, args.method, args.exact, args.threads)
+        bench("UR5 data set (grid)", load_robot(UR5), grid, args.method, args.exact, args.workers)
         whole_command(grid, args.method)
     for n in args.poses:
         nominal, data = simulated(n)
-        bench("simulated UR5, periodic errors + smooth error", nominal, data, args.method, args.exact, args.threads)
+        bench("simulated UR5, periodic errors + smooth error", nominal, data, args.method, args.exact, args.workers)
     return 0
 
 
