@@ -34,13 +34,12 @@ fold by ``solver.calibrate``, as before):
    compares every fold's RMSE with a full LM fit's (within 0.2 %, the compliance Jacobian being
    approximate; 1e-5 without compliance). A robust fit that would down-weight other readings
    than the geometric one did is made by ``solver.calibrate`` instead.
-2. The residual is scored only where it can matter: on the physical choice, on those within
-   one standard error of the best physical candidate (tied with it), and on the physical
-   candidates nested in one of these (what the residual may stand in for), on every fold. With
-   the fold's kernel shared, such a candidate costs one Cholesky factorisation per fold, so none
-   is stopped early: successive halving (stopping after 2 folds what the folds so far said could
-   not win) saved ~0.15 s on the UR5 set and, on one subset seed, stopped the candidate that
-   would have been chosen.
+2. Every residual candidate is scored on every fold, with the fold's kernel: such a candidate
+   costs one Cholesky factorisation per fold, so neither a shortlist (the residual only on the
+   physical candidates tied with the best and those nested in them) nor early stopping
+   (successive halving over folds) is worth what it risks: stopping saved ~0.15 s on the UR5
+   set and, with one subset seed, stopped the candidate that would have been chosen; the
+   shortlist made every fold wait for the others' physical scores.
 3. The chosen candidate alone is fitted on all calibration poses, by ``solver.calibrate``.
 
 The choice rule, the one-standard-error rule (Hastie, Tibshirani & Friedman, ESL 7.10): the first
@@ -342,13 +341,6 @@ def _term_parts(physical: str) -> tuple[str, ...]:
     return tuple("periodic" if p == PERIODIC1 else p for p in parse_model(physical))
 
 
-def _nested(inner: str, outer: str) -> bool:
-    """Whether physical combination ``inner`` is a special case of ``outer`` (its terms a subset;
-    ``periodic1`` within ``periodic`` or ``periodic1``)."""
-    a, b = parse_model(inner), parse_model(outer)
-    return all(p in b or (p == PERIODIC1 and "periodic" in b) for p in a)
-
-
 @dataclass(frozen=True)
 class _Fold:
     """One fold, linearised: the geometric fit on its training poses, the superset model at it,
@@ -449,23 +441,24 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
 
 def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarray], candidates: tuple[str, ...],
                  fits: dict, step: Callable[[str], None], hyper_seed: int, workers: int) -> _Scores:
-    """The module docstring's search: every physical candidate on every fold from the fold's
-    factor (and the fold's residual kernel), then the residual where it can matter. The folds'
-    work runs as tasks on ``workers`` processes (``_pool``)."""
+    """The module docstring's search: every candidate on every fold, the physical ones from the
+    fold's factor, the residual ones with the fold's kernel. The folds' work runs as tasks on
+    ``workers`` processes (``_pool``)."""
     parts = {name: split_model(name) for name in candidates}
     physicals = [p for p in dict.fromkeys(p for p, _ in parts.values()) if p != GEOMETRIC]
     terms = tuple(dict.fromkeys(t for p in [GEOMETRIC, *physicals] for t in _term_parts(p)))
-    any_residual = any(r for _, r in parts.values())
+    residuals = [(c, p) for c, (p, r) in parts.items() if r]
     n = len(fold_ids)
     folds: list[_Fold] = [None] * n            # type: ignore[list-item]
     physical_fits: list[dict[str, _PhysicalFit]] = [{} for _ in range(n)]
-    kernels: list[_FoldKernel] = [None] * n   # type: ignore[list-item]
     test_rmse: list[dict[str, float]] = [{} for _ in range(n)]
-    scores = _Scores()
+    kernels: list[_FoldKernel] = [None] * n   # type: ignore[list-item]
+    scored: list[list[tuple[str, float, int, float, Hyperparameters, float | None]]] = [[] for _ in range(n)]
     with _pool(workers) as pool:
-        # a fold's two halves (its physical candidates, its residual kernel) are two tasks, so two
-        # workers share five folds' work evenly; every task is deterministic, so the result does
-        # not depend on the number of workers or their timing
+        # per fold: its linearisation; then its physical candidates and its kernel, two tasks (so two
+        # workers share five folds evenly); then its residual candidates. No task waits for
+        # another fold's. Every task is deterministic: the result does not depend on the number
+        # of workers or their timing
         pending: dict[Future[Any], tuple[str, int]] = {
             pool.submit(_linearise_task, nominal, fit, fold_ids[f], terms, fits): ("fold", f) for f in range(n)}
         left = [2] * n
@@ -476,7 +469,12 @@ def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarr
                 if kind == "fold":
                     folds[f] = future.result()
                     pending[pool.submit(_physical_task, nominal, folds[f], physicals, fits)] = ("physical", f)
-                    pending[pool.submit(_kernel_task, nominal, folds[f], fits, hyper_seed, any_residual)] = ("kernel", f)
+                    pending[pool.submit(_kernel_task, nominal, folds[f], fits, hyper_seed, bool(residuals))] = \
+                        ("kernel", f)
+                    continue
+                if kind == "residual":
+                    scored[f] = future.result()
+                    step(f"fold {f + 1} of {n}: residual candidates")
                     continue
                 if kind == "physical":
                     for p, (fitted, rmse) in future.result().items():
@@ -488,23 +486,18 @@ def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarr
                 left[f] -= 1
                 if not left[f]:
                     step(f"fold {f + 1} of {n}: physical candidates")
-        for f in range(n):
-            for name, (p, with_res) in parts.items():
-                if not with_res:
-                    mine = physical_fits[f][p]
-                    scores.add(name, test_rmse[f][p], mine.identified, mine.seconds)
-        plain = [c for c in candidates if not parts[c][1]]
-        shortlist = _residual_shortlist(candidates, parts, scores.table(plain)) if plain else \
-            [c for c in candidates if parts[c][1]]
-        if shortlist:
-            needed = {f: {p: physical_fits[f][p] for p in {GEOMETRIC, *(parts[c][0] for c in shortlist)}}
-                      for f in range(n)}
-            tasks = [pool.submit(_residual_task, kernels[f], needed[f], [(c, parts[c][0]) for c in shortlist],
-                                 folds[f].test, hyper_seed, f == n - 1) for f in range(n)]
-            for f, task in enumerate(tasks):
-                step(f"fold {f + 1} of {n}: residual candidates")
-                for name, rmse, identified, seconds, hyper, effective in task.result():
-                    scores.add(name, rmse, identified, seconds, hyper, effective)
+                    if residuals:
+                        pending[pool.submit(_residual_task, kernels[f], physical_fits[f], residuals, folds[f].test,
+                                            hyper_seed, f == n - 1)] = ("residual", f)
+    scores = _Scores()
+    for f in range(n):                   # in the candidates' order, fold by fold
+        by_name = {row[0]: row for row in scored[f]}
+        for name, (p, with_res) in parts.items():
+            if with_res:
+                _, rmse, identified, seconds, hyper, effective = by_name[name]
+                scores.add(name, rmse, identified, seconds, hyper, effective)
+            else:
+                scores.add(name, test_rmse[f][p], physical_fits[f][p].identified, physical_fits[f][p].seconds)
     return scores
 
 
@@ -562,14 +555,14 @@ def _kernel_task(nominal: RobotModel, fold: _Fold, fits: dict, hyper_seed: int, 
     return _FoldKernel.of(head, hyper_seed, rmse) if any_residual else _FoldKernel(head, None, None, rmse)
 
 
-def _residual_task(kernel: "_FoldKernel", physical_fits: dict[str, _PhysicalFit], shortlist: list[tuple[str, str]],
+def _residual_task(kernel: "_FoldKernel", physical_fits: dict[str, _PhysicalFit], residuals: list[tuple[str, str]],
                    test: Measurements, hyper_seed: int,
                    last: bool) -> list[tuple[str, float, int, float, Hyperparameters, float | None]]:
-    """The shortlisted (name, physical part) residual candidates on one fold: test RMSE,
+    """The (name, physical part) residual candidates on one fold: test RMSE,
     identified parameters, seconds, hyperparameters, and on the ``last`` fold the effective
     parameters (the table's)."""
     out = []
-    for name, physical in shortlist:
+    for name, physical in residuals:
         fitted = physical_fits[physical]
         t0 = time.perf_counter()
         residual = kernel.residual(fitted, hyper_seed)
@@ -623,14 +616,3 @@ class _FoldKernel:
             object.__setattr__(self, "_unit", (residual.inputs_rad, unit))
         assert self._unit is not None
         return residual.factored_with(self._unit[1])
-
-
-def _residual_shortlist(candidates: tuple[str, ...], parts: dict[str, tuple[str, bool]],
-                        physical: tuple[CandidateScore, ...]) -> list[str]:
-    """The residual candidates worth scoring: on the physical choice and on those within one
-    standard error of the best physical (the rule's tie with it), and on every physical
-    candidate nested in one of these (the residual may stand in for the parts it lacks)."""
-    chosen, _ = choose(physical)
-    best = min(physical, key=lambda c: c.mean_mm)
-    tops = {chosen} | {c.model for c in physical if c.mean_mm <= best.mean_mm + best.se_mm}
-    return [n for n in candidates if parts[n][1] and any(_nested(parts[n][0], top) for top in tops)]

@@ -74,13 +74,13 @@ def simulated(n: int, seed: int = 3) -> tuple[RobotModel, Measurements]:
 
 def row(label: str, result: CalibrationResult | None, wall: float, cpu: float, load: float, unit: float) -> str:
     chosen = "" if result is None else result.model_name
-    return (f"  {label:<34} {wall:8.2f} {cpu:8.2f} {wall / unit:9.1f}x {load:6.1f}  {chosen}")
+    return (f"  {label:<38} {wall:8.2f} {cpu:8.2f} {wall / unit:9.1f}x {load:6.1f}  {chosen}")
 
 
 def bench(name: str, nominal: RobotModel, data: Measurements, method: str, exact: bool,
           workers: bool = False) -> None:
     print(f"{name}: {len(data.pose_ids())} poses, {len(data)} readings, method {method}")
-    print(f"  {'':<34} {'wall s':>8} {'CPU s':>8} {'/ geometric':>10} {'load':>6}  chosen")
+    print(f"  {'':<38} {'wall s':>8} {'CPU s':>8} {'/ geometric':>10} {'load':>6}  chosen")
     geo, g_wall, g_cpu, g_load = timed(lambda: solve(nominal, data, method, model="geometric"))
     print(row("geometric (one solve)", geo, g_wall, g_cpu, g_load, g_wall))
     auto, wall, cpu, load = timed(lambda: solve(nominal, data, method, model="auto"))
