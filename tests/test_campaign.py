@@ -295,13 +295,16 @@ def test_separate_recorder_killed_and_restarted_loses_nothing(procs, tmp_path, q
 
         # the observer heard the sequencer (so the window below is not vacuous by deafness)
         assert observer.between(0.0, t_kill), "the observer heard nothing from the cell"
-        # while nobody recorded, the sequencer held on to (at most) the one reading in hand:
-        # it repeated it, and announced itself, but took no further reading and finished no pose
+        # while nobody recorded, the sequencer held on to (at most) the configuration in hand: its
+        # acks are pipelined (cell.sequencer), so the tracker may measure that configuration's
+        # remaining SMRs, but the sequencer repeats them, announces itself, takes no reading of
+        # another configuration and finishes no pose
         window = observer.between(t_kill + 0.5, t_back)
         pending = {k for _, topic, m in window if (k := durable_key(topic, m))}
         print(f"recorder away {t_back - t_kill:.2f} s; heard {len(window)} messages, durable keys "
               f"{sorted(pending)}, kinds {sorted({m.get('kind') for _, t, m in window if t == 'campaign/event'})}")
-        assert len(pending) <= 1, f"the sequencer went on without acks: {sorted(pending)}"
+        in_hand = {k.split("/")[2] if k.startswith("e/") else k.split("/")[0] for k in pending}    # their poses
+        assert len(in_hand) <= 1, f"the sequencer went on without acks: {sorted(pending)}"
         assert not [m for _, topic, m in window if topic == "campaign/progress"], \
             "a configuration was counted done while no recorder acknowledged"
         assert not [m for _, topic, m in window if topic == "robot/joints"], \

@@ -204,15 +204,14 @@ def _coverage_cells(c: Coverage) -> tuple[str, str, str]:
 
 
 def _cv(selection: Selection, model: str) -> str:
-    """The CV RMSE (mean +- spread over the folds) of ``model``, if it was a candidate; the folds
-    it was scored on when the search stopped it early, "not scored" when it skipped it."""
+    """The CV RMSE (mean +- spread over the folds) of ``model``, if it was a candidate; "left out"
+    when auto left it out (``solver.selection.auto_candidates``: its reason says why)."""
     if model not in AUTO_CANDIDATES:
         return ""
     if model not in {c.model for c in selection.candidates}:
-        return "not scored"
+        return "left out"
     c = selection.score(model)
-    return f"{c.mean_mm:.4f} ± {c.std_mm:.4f}" + ("" if c.fold_rmse_mm.size == selection.folds
-                                                  else f" ({c.fold_rmse_mm.size} folds)")
+    return f"{c.mean_mm:.4f} ± {c.std_mm:.4f}"
 
 
 if __name__ == "__main__":

@@ -138,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
                   f"{c.n_parameters:6d} {c.time_s:6.2f}")
         skipped = [n for n in AUTO_CANDIDATES if n not in {c.model for c in sel.candidates}]
         if skipped:
-            print(f"  not scored (the residual cannot matter there): {', '.join(skipped)}")
+            print(f"  left out (the approach is not recorded): {', '.join(skipped)}")
         ok = sel.chosen == TRUTH
         found += ok
         auto_held, auto_truth = rmse(predicted(result, held), held.xyz), rmse(predicted(result, held), truth)
