@@ -340,8 +340,15 @@ def write_calibration(calibration: CalibrationFile, path: str | Path) -> None:
     dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
     text = yaml.dump(content, Dumper=dumper, sort_keys=False, allow_unicode=True, width=100)
     if residual is not None:
+        # the training poses' rows written here, a line each, as yaml's flow style writes them
+        # (``_yaml_float``; a test compares the two texts): ~9,000 numbers through its Python
+        # representer took 0.1 s, most of writing the file
+        block = residual["residual"]
+        rows = {key: block.pop(key) for key in ("inputs_deg", "targets_mm")}
         text += yaml.dump(residual, Dumper=dumper, sort_keys=False, allow_unicode=True, width=200,
                           default_flow_style=None)
+        text += "".join(f"  {key}:\n" + "".join("  - [" + ", ".join(map(_yaml_float, row)) + "]\n" for row in values)
+                        for key, values in rows.items())
     if selection is not None:
         text += yaml.dump(selection, Dumper=dumper, sort_keys=False, allow_unicode=True, width=100)
     if uncertainty is not None:
@@ -353,6 +360,13 @@ def write_calibration(calibration: CalibrationFile, path: str | Path) -> None:
         text += "  correlation:\n" + "".join("  - [" + ", ".join(f"{v:.6f}" for v in row) + "]\n"
                                              for row in block["correlation"])
     write_text_atomic(path, header + text)
+
+
+def _yaml_float(value: float) -> str:
+    """A finite float as yaml's safe representer writes it (its repr, with ".0" before an exponent
+    that has no decimal point: YAML 1.1 reads "1e-05" as a string)."""
+    text = repr(float(value)).lower()
+    return text.replace("e", ".0e", 1) if "." not in text and "e" in text else text
 
 
 def load_calibrated_model(path: str | Path) -> RobotModel:

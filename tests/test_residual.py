@@ -126,6 +126,25 @@ def test_a_calibration_file_with_a_residual_is_enough_to_predict(smooth_case, tm
     assert load_calibration(tmp_path / "geometric.yaml").residual is None
 
 
+def test_the_residual_block_is_written_as_yaml_would_write_it(smooth_case, tmp_path: Path) -> None:
+    """The training poses' rows are formatted by calibfile itself (yaml's Python representer was
+    most of writing the file): the text is the one yaml's flow style gives, edge values included
+    (an exponent without a decimal point, which YAML 1.1 would read as a string)."""
+    import yaml
+    from solver.calibfile import ResidualBlock, _yaml_float
+    with_residual = smooth_case[4]
+    path = tmp_path / "calibration.yaml"
+    write_result(with_residual, path)
+    text = path.read_text()
+    block = {"residual": ResidualBlock.of(with_residual.residual).model_dump(mode="json")}
+    dumper = getattr(yaml, "CSafeDumper", yaml.SafeDumper)
+    expected = yaml.dump(block, Dumper=dumper, sort_keys=False, allow_unicode=True, width=200, default_flow_style=None)
+    assert expected in text
+    for value in (1e-05, 1e17, -0.0, 0.0, 3.0, -2.5e-300, 123456789.123):
+        assert _yaml_float(value) == yaml.dump(value, Dumper=dumper).split("\n")[0], value
+        assert yaml.safe_load(_yaml_float(value)) == value
+
+
 def test_a_damaged_residual_block_is_bad_input_at_its_line(smooth_case, tmp_path: Path) -> None:
     path = tmp_path / "calibration.yaml"
     write_result(smooth_case[4], path)
