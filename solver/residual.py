@@ -310,10 +310,7 @@ class LengthScaleBasis:
            seed: int = HYPER_SEED) -> "LengthScaleBasis":
         q = np.asarray(q, dtype=float)
         rows = subset_rows(q.shape[0], subset, seed)
-        x = q[rows] / lengths
-        sq = (x * x).sum(1)
-        unit = np.exp(-0.5 * np.maximum(sq[:, None] + sq[None, :] - 2.0 * x @ x.T, 0.0))
-        values, vectors = np.linalg.eigh(unit)
+        values, vectors = np.linalg.eigh(unit_kernel(q[rows], q[rows], lengths))
         return cls(np.asarray(lengths, dtype=float), q.shape[0], rows, q, np.maximum(values, 0.0), vectors)
 
     @cached_property

@@ -516,9 +516,9 @@ def _pool(workers: int) -> Executor:
     threads measured 0.97x one thread's wall time on the UR5 set at load 0.2 (the interpreter
     lock), 1.35x its CPU. Forked, so a worker starts in milliseconds with the caller's modules,
     the task's arguments and results pickled (a fold: its training readings and factors, ~2 MB)."""
-    if workers <= 1:
-        return _Inline()
     import multiprocessing
+    if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():    # no fork (Windows): inline
+        return _Inline()
     import scipy.optimize  # noqa: F401  (imported once here, not by each worker: its first fit)
     return ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("fork"),
                                initializer=_one_blas_thread)
