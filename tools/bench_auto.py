@@ -31,13 +31,10 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import replace
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
-
-from drivers.sim.world import JointFaults, make_world
+from drivers.sim.world import JointFaults, make_world, with_smooth_error
 from solver.calibrate import CalibrationResult
 from solver.errors import InputError
 from solver.measurements import Measurements, measurements_csv, read_deviation_csv
@@ -66,10 +63,7 @@ def simulated(n: int, seed: int = 3) -> tuple[RobotModel, Measurements]:
     nominal = load_robot(UR5)
     world = make_world(nominal, seed=seed, faults=FAULTS)
     data, _ = world.dataset(n, seed)
-    q = data.q
-    smooth = 0.03 * np.stack([np.sin(2 * q[:, 0] + 0.3), np.cos(1.5 * q[:, 1]) * np.sin(q[:, 0]),
-                              np.sin(q[:, 1] + q[:, 2])], axis=1)
-    return nominal, replace(data, xyz=data.xyz + smooth @ world.true.base[:3, :3].T)
+    return nominal, with_smooth_error(world, data, 0.03)
 
 
 def row(label: str, result: CalibrationResult | None, wall: float, cpu: float, load: float, unit: float) -> str:
