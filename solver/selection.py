@@ -321,7 +321,7 @@ def _exact_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndar
             residual = None
             t0 = time.perf_counter()
             if kernel is not None and p in needs_residual:
-                residual = kernel.residual(mine[p], hyper_seed)
+                residual = kernel.residual(mine[p])
             t_fit = mine[p].seconds + time.perf_counter() - t0
             for name, (q, with_res) in parts.items():
                 if q == p:
@@ -488,7 +488,7 @@ def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarr
                     step(f"fold {f + 1} of {n}: physical candidates")
                     if residuals:
                         pending[pool.submit(_residual_task, kernels[f], physical_fits[f], residuals, folds[f].test,
-                                            hyper_seed, f == n - 1)] = ("residual", f)
+                                            f == n - 1)] = ("residual", f)
     scores = _Scores()
     for f in range(n):                   # in the candidates' order, fold by fold
         by_name = {row[0]: row for row in scored[f]}
@@ -552,12 +552,11 @@ def _kernel_task(nominal: RobotModel, fold: _Fold, fits: dict, hyper_seed: int, 
     """The fold's geometric fit (its test RMSE too) and, when a residual candidate needs it, its kernel."""
     head = _physical_fit(nominal, fold, GEOMETRIC, fits)
     rmse = _rmse(head.model, None, fold.test)
-    return _FoldKernel.of(head, hyper_seed, rmse) if any_residual else _FoldKernel(head, None, None, rmse)
+    return _FoldKernel.of(head, hyper_seed, rmse) if any_residual else _FoldKernel(head, None, None, hyper_seed, rmse)
 
 
 def _residual_task(kernel: "_FoldKernel", physical_fits: dict[str, _PhysicalFit], residuals: list[tuple[str, str]],
-                   test: Measurements, hyper_seed: int,
-                   last: bool) -> list[tuple[str, float, int, float, Hyperparameters, float | None]]:
+                   test: Measurements, last: bool) -> list[tuple[str, float, int, float, Hyperparameters, float | None]]:
     """The (name, physical part) residual candidates on one fold: test RMSE,
     identified parameters, seconds, hyperparameters, and on the ``last`` fold the effective
     parameters (the table's)."""
@@ -565,7 +564,7 @@ def _residual_task(kernel: "_FoldKernel", physical_fits: dict[str, _PhysicalFit]
     for name, physical in residuals:
         fitted = physical_fits[physical]
         t0 = time.perf_counter()
-        residual = kernel.residual(fitted, hyper_seed)
+        residual = kernel.residual(fitted)
         rmse = _rmse(fitted.model, residual, test)
         out.append((name, rmse, fitted.identified, fitted.seconds + time.perf_counter() - t0, residual.hyper,
                     residual.effective_parameters if last else None))
@@ -582,6 +581,7 @@ class _FoldKernel:
     head: _PhysicalFit
     geometric: Hyperparameters | None     # None: no residual candidate needs it
     basis: LengthScaleBasis | None
+    hyper_seed: int = HYPER_SEED          # the hyperparameter subset's (solver.residual)
     head_rmse: float = float("nan")       # the geometric fit's test RMSE, where the fold has a test set
     _unit: tuple[np.ndarray, np.ndarray] | None = None     # (inputs, their unit kernel), once made
 
@@ -591,9 +591,9 @@ class _FoldKernel:
         hyper = find_hyperparameters(q, r, seed=hyper_seed)
         smooth = hyper.amplitude_mm2 > 10 * AMPLITUDE_BOUNDS_MM2[0]
         return cls(head, hyper, LengthScaleBasis.of(q, hyper.length_scales_rad, seed=hyper_seed) if smooth else None,
-                   head_rmse)
+                   hyper_seed, head_rmse)
 
-    def hyper(self, physical: _PhysicalFit, hyper_seed: int) -> Hyperparameters:
+    def hyper(self, physical: _PhysicalFit) -> Hyperparameters:
         """``physical``'s residual hyperparameters on this fold's training poses."""
         assert self.geometric is not None, "the fold's kernel was not fitted"
         if physical is self.head:
@@ -602,12 +602,12 @@ class _FoldKernel:
         if self.basis is not None and q.shape[0] == self.basis.n_poses and np.array_equal(q, self.basis.q):
             return self.basis.fit(r, start=self.geometric)
         # another set of trusted poses (its own robust fit), or no smooth length scales to share
-        return find_hyperparameters(q, r, seed=hyper_seed, start=self.geometric)
+        return find_hyperparameters(q, r, seed=self.hyper_seed, start=self.geometric)
 
-    def residual(self, physical: _PhysicalFit, hyper_seed: int) -> ResidualModel:
+    def residual(self, physical: _PhysicalFit) -> ResidualModel:
         """``physical``'s residual on this fold's training poses; those that share the fold's
         length scales and inputs share its unit kernel matrix too."""
-        residual = fit_residual(physical.model, physical.trusted, self.hyper(physical, hyper_seed), physical.residuals)
+        residual = fit_residual(physical.model, physical.trusted, self.hyper(physical), physical.residuals)
         if self.geometric is None or not np.array_equal(residual.hyper.length_scales_rad,
                                                         self.geometric.length_scales_rad):
             return residual
