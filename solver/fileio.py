@@ -94,15 +94,12 @@ def csv_rows(path: str | Path) -> Iterator[tuple[int, list[str]]]:
     last line in the file. Lines longer than MAX_LINE_CHARS and malformed CSV (a NUL byte, a stray
     quote) are InputErrors at their line."""
     text = read_input_text(path)
-
-    def lines() -> Iterator[str]:
-        for number, line in enumerate(io.StringIO(text, newline=""), 1):
-            if len(line) > MAX_LINE_CHARS:
-                raise InputError(path, f"line is {len(line):,} characters long; a row may hold at most "
-                                       f"{MAX_LINE_CHARS:,}", line=number)
-            yield line
-
-    reader = csv.reader(lines())
+    # the lengths first, in C (a generator checking each line cost a third of reading 30,000 rows)
+    if max(map(len, io.StringIO(text, newline="")), default=0) > MAX_LINE_CHARS:
+        number, line = next((n, s) for n, s in enumerate(io.StringIO(text, newline=""), 1) if len(s) > MAX_LINE_CHARS)
+        raise InputError(path, f"line is {len(line):,} characters long; a row may hold at most "
+                               f"{MAX_LINE_CHARS:,}", line=number)
+    reader = csv.reader(io.StringIO(text, newline=""))
     while True:
         try:
             row = next(reader)
@@ -117,7 +114,7 @@ def csv_records(path: str | Path, rows: Iterator[tuple[int, list[str]]], width: 
     """The data rows left in ``rows`` (``csv_rows`` after its header): blank rows skipped, a row
     with fewer than the header's ``width`` values an InputError at its line."""
     for line, row in rows:
-        if not row or all(not c.strip() for c in row):
+        if not any(map(str.strip, row)):
             continue
         if len(row) < width:
             raise InputError(path, f"{len(row)} values but the header has {width} columns", line=line)

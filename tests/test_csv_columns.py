@@ -1,0 +1,121 @@
+"""The measurements CSV is read column by column when every row is good, and row by row when one
+is not (``solver.measurements``): the two readings must agree on every file. The column reading
+accepts a file only if the row reading would (else a bad reading reaches the solver), and what
+it accepts it reads to the same bits; a bad file gets the row reading's message and line."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers.sim.world import make_world
+from solver.errors import InputError
+from solver.fileio import csv_records, csv_rows
+from solver.measurements import Measurements, _checked_rows, _columns, measurements_csv, read_measurements
+from solver.robotfile import load_robot
+
+REPO = Path(__file__).resolve().parents[1]
+ROBOT = load_robot(REPO / "plans" / "robots" / "irb2600.yaml")
+
+
+@pytest.fixture(scope="module")
+def readings() -> Measurements:
+    return make_world(ROBOT, seed=3).dataset(8, 3)[0]
+
+
+def _both(path: Path, robot=ROBOT, limits: bool = True):
+    """Both readings of ``path``'s rows: (column result or None, row result or its InputError)."""
+    rows = csv_rows(path)
+    header = [h.strip() for h in next(rows)[1]]
+    joints = [f"q{i + 1}" for i in range(robot.n_joints)]
+    approach = [f"from_q{i + 1}" for i in range(robot.n_joints)] if "from_q1" in header else []
+    col = {name: header.index(name) for name in ["pose", "smr", *joints, "x", "y", "z", *approach]}
+    records = list(csv_records(path, rows, len(header)))
+    model = robot if limits else None
+    columns = _columns(records, col, joints, approach, model, robot.n_smrs)
+    try:
+        checked = _checked_rows(path, records, col, joints, approach, model, robot.n_smrs)
+    except InputError as err:
+        return columns, err
+    return columns, checked
+
+
+def _rows(readings: Measurements, tmp_path: Path, recorded: bool) -> tuple[Path, list[str]]:
+    assert readings.approach_recorded                  # simulated: the approach is known
+    data = readings if recorded else Measurements(readings.pose, readings.smr, readings.q, readings.xyz)
+    path = tmp_path / "measurements.csv"
+    text = measurements_csv(data)
+    path.write_text(text)
+    return path, text.splitlines()
+
+
+@pytest.mark.parametrize("recorded", [False, True], ids=["inferred approach", "recorded approach"])
+def test_a_good_file_reads_the_same_both_ways(readings: Measurements, tmp_path: Path, recorded: bool) -> None:
+    path, _ = _rows(readings, tmp_path, recorded)
+    columns, checked = _both(path)
+    assert columns is not None and not isinstance(checked, InputError)
+    for a, b in zip(columns, checked):
+        assert (a is None and b is None) or (a.dtype == b.dtype and np.array_equal(a, b))
+    read = read_measurements(path, ROBOT)
+    assert read.approach_recorded is recorded
+    assert np.abs(read.xyz - readings.xyz).max() < 1e-6 and np.array_equal(read.pose, readings.pose)
+
+
+# (line index of the data row to change, column, new text): each breaks one check of the row reading;
+# a joint's new text goes on every row of the pose (the row given is its first), so only that check fails
+BREAKS = {
+    "not a number": (2, "x", "12,5mm"),
+    "not finite": (1, "y", "nan"),
+    "infinite joint": (4, "q2", "-inf"),
+    "beyond any coordinate": (4, "z", "2e6"),
+    "beyond any joint": (1, "q1", "20000"),
+    "outside the limits": (4, "q3", "179"),
+    "not a whole pose id": (1, "pose", "1.0"),
+    "pose id beyond int64": (2, "pose", str(2**63)),
+    "SMR that does not exist": (3, "smr", "4"),
+    "SMR zero": (3, "smr", "0"),
+    "one SMR twice": (2, "smr", None),            # the SMR of the row before
+    "a pose's joints differ": (2, "q4", None),     # nudged by 1e-6 deg
+    "a pose's approach differs": (2, "from_q1", None),
+}
+
+
+@pytest.mark.parametrize("case", list(BREAKS))
+def test_a_bad_file_is_refused_both_ways_with_the_row_readings_message(readings: Measurements, tmp_path: Path,
+                                                                      case: str) -> None:
+    path, lines = _rows(readings, tmp_path, recorded=True)
+    header = lines[0].split(",")
+    index, column, text = BREAKS[case]
+    at = header.index(column)
+    row = lines[index].split(",")
+    if case == "one SMR twice":
+        row[at] = lines[index - 1].split(",")[at]
+        assert lines[index - 1].split(",")[0] == row[0]          # the same pose
+    elif text is None:
+        row[at] = repr(float(row[at]) + 1e-6)
+    else:
+        row[at] = text
+    lines[index] = ",".join(row)
+    if column.startswith(("q", "from_q")) and text is not None:     # a joint: on every row of the pose
+        for k, other in enumerate(lines[1:], 1):
+            cells = other.split(",")
+            if cells[0] == row[0]:
+                cells[at] = text
+                lines[k] = ",".join(cells)
+    path.write_text("\n".join(lines) + "\n")
+    columns, checked = _both(path)
+    assert columns is None, f"{case}: the column reading accepted a file the row reading refuses"
+    assert isinstance(checked, InputError), checked
+    with pytest.raises(InputError) as err:
+        read_measurements(path, ROBOT)
+    assert str(err.value) == str(checked) and f":{index + 1}:" in str(err.value)
+
+
+def test_without_a_robot_a_joint_beyond_any_reading_is_refused_both_ways(readings: Measurements,
+                                                                        tmp_path: Path) -> None:
+    path, lines = _rows(readings, tmp_path, recorded=False)
+    lines[1:4] = [",".join(["1", line.split(",", 2)[1], "20000", *line.split(",")[3:]]) for line in lines[1:4]]
+    path.write_text("\n".join(lines) + "\n")
+    columns, checked = _both(path, limits=False)
+    assert columns is None and isinstance(checked, InputError) and "beyond any real reading" in str(checked)
