@@ -7,7 +7,7 @@ whole, else the dotted path of the value):
 
 * anything but a regular file: a directory, a FIFO (reading it would block until some writer
   appears), a device (``/dev/zero`` never ends), a socket;
-* files over ``MAX_BYTES``. PyYAML's pure-Python parser reads ~0.3 MB/s and holds ~90 bytes of
+* files over ``MAX_BYTES``. PyYAML's pure-Python parser (the fallback where libyaml is not built, and the one that refuses) reads ~0.3 MB/s and holds ~90 bytes of
   node objects per byte of text; 2 MiB bounds any refused or accepted file to seconds and a few
   hundred MB, while the largest file kincell writes, a plan, is ~72 bytes per configuration
   (10 000 configurations, a hundred times a real campaign, are 0.7 MB);
@@ -177,6 +177,50 @@ class _BoundedLoader(yaml.SafeLoader):
 
 
 def _compose(path: str | Path, text: str) -> yaml.Node | None:
+    fast = _compose_in_c(text)
+    return fast if fast is not _REFUSED else _compose_in_python(path, text)
+
+
+_REFUSED = object()
+_STARTS = (yaml.MappingStartEvent, yaml.SequenceStartEvent)
+_ENDS = (yaml.MappingEndEvent, yaml.SequenceEndEvent)
+_LEAVES = (yaml.ScalarEvent, yaml.AliasEvent)
+
+
+def _compose_in_c(text: str) -> Any:
+    """The node tree by libyaml, where PyYAML was built with it (~12x faster: a robot file 6 ->
+    0.5 ms), or ``_REFUSED`` for anything short of a clean parse well inside the bounds: the
+    pure-Python composer then reads it again and is the one that refuses, with its messages.
+    Control characters (PyYAML's reader refuses them; libyaml does too) and nesting or node
+    counts near the bounds, counted on libyaml's events first, go to it as well, so libyaml
+    accepts nothing the Python composer would refuse."""
+    loader_class = getattr(yaml, "CSafeLoader", None)
+    if loader_class is None or yaml.reader.Reader.NON_PRINTABLE.search(text):
+        return _REFUSED
+    try:
+        depth = deepest = nodes = 0
+        for event in yaml.parse(text, Loader=loader_class):
+            if isinstance(event, _STARTS):
+                depth += 1
+                nodes += 1
+                deepest = max(deepest, depth)
+            elif isinstance(event, _ENDS):
+                depth -= 1
+            elif isinstance(event, _LEAVES):
+                nodes += 1
+                deepest = max(deepest, depth + 1)
+        if deepest >= MAX_DEPTH or nodes >= MAX_NODES:
+            return _REFUSED
+        loader = loader_class(text)
+        try:
+            return loader.get_single_node()
+        finally:
+            loader.dispose()
+    except yaml.YAMLError:
+        return _REFUSED
+
+
+def _compose_in_python(path: str | Path, text: str) -> yaml.Node | None:
     loader = None
     try:
         loader = _BoundedLoader(text)            # the reader already refuses control characters
