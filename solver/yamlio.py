@@ -7,10 +7,11 @@ whole, else the dotted path of the value):
 
 * anything but a regular file: a directory, a FIFO (reading it would block until some writer
   appears), a device (``/dev/zero`` never ends), a socket;
-* files over ``MAX_BYTES``. PyYAML's pure-Python parser (the fallback where libyaml is not built, and the one that refuses) reads ~0.3 MB/s and holds ~90 bytes of
-  node objects per byte of text; 2 MiB bounds any refused or accepted file to seconds and a few
-  hundred MB, while the largest file kincell writes, a plan, is ~72 bytes per configuration
-  (10 000 configurations, a hundred times a real campaign, are 0.7 MB);
+* files over ``MAX_BYTES``. PyYAML's pure-Python parser (the one that refuses, and the reader
+  where libyaml is not built) reads ~0.3 MB/s and holds ~90 bytes of node objects per byte of
+  text; 2 MiB bounds any refused or accepted file to seconds and a few hundred MB, while the
+  largest file kincell writes, a plan, is ~72 bytes per configuration (10 000 configurations, a
+  hundred times a real campaign, are 0.7 MB);
 * binary content (a NUL byte) and text that is not UTF-8; a byte order mark is dropped;
 * YAML syntax errors, with the parser's own explanation;
 * nesting deeper than ``MAX_DEPTH`` (the composer recurses once per level: ten thousand ``[``
