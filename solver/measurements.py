@@ -180,7 +180,7 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
     _check_geometry(path, poses, smrs, xyzs, lines)
     out = (poses, smrs, np.radians(qs), xyzs)
     # from_q given: the approach recorded; else the row order's, inferred (``in_order_approach``)
-    return Measurements(*out, np.radians(froms)) if given else Measurements(*out)
+    return Measurements(*out) if froms is None else Measurements(*out, np.radians(froms))
 
 
 _Columns = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, "np.ndarray | None"]

@@ -53,7 +53,7 @@ from __future__ import annotations
 
 import os
 import time
-from concurrent.futures import FIRST_COMPLETED, Executor, Future, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_COMPLETED, Executor, Future, wait
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from typing import Any, Callable, Sequence
@@ -516,7 +516,8 @@ def _pool(workers: int) -> Executor:
     threads measured 0.97x one thread's wall time on the UR5 set at load 0.2 (the interpreter
     lock), 1.35x its CPU. Forked, so a worker starts in milliseconds with the caller's modules,
     the task's arguments and results pickled (a fold: its training readings and factors, ~2 MB)."""
-    import multiprocessing
+    import multiprocessing            # here: the process pool's modules are for --model auto alone
+    from concurrent.futures import ProcessPoolExecutor
     if workers <= 1 or "fork" not in multiprocessing.get_all_start_methods():    # no fork (Windows): inline
         return _Inline()
     import scipy.optimize  # noqa: F401  (imported once here, not by each worker: its first fit)
