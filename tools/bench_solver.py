@@ -28,6 +28,11 @@ the bare ``python -c "import numpy, scipy.linalg"`` it cannot do without, altern
 run, medians (target: within 1.5x), with the solver's own time from the calibration it wrote, and
 the ratio of the two processes' CPU times (user + system), which a loaded machine disturbs less.
 
+Reading the readings: ``read_measurements`` on the measurements CSV of 10,000 poses x 3 SMRs
+(1,000 with ``--quick``), the column reading a good file gets, beside the row-by-row reading
+(``_checked_rows``, what a bad file gets and every file got before) on the same rows in the
+same run, medians.
+
 Then the SQP itself: the constrained epigraph problem (min t s.t. F_i <= t, |rt_l| <= tau_l)
 from the same ``sum`` warm start, solved by our SQP and by scipy's SLSQP with the same analytic
 gradients: time ratio (target >= 10x) and objective agreement (target within 0.1 %).
@@ -271,6 +276,38 @@ def command_row(table: Table, rounds: int, console: Console) -> None:
                   f"target <= 1.5x: {'met' if ratio <= 1.5 else 'MISSED'}; load {os.getloadavg()[0]:.1f}")
 
 
+def reading_row(table: Table, world, poses: int, rounds: int, console: Console) -> None:
+    """``read_measurements`` on ``poses`` x 3 readings, against the row-by-row reading of the same rows."""
+    from solver.fileio import csv_records, csv_rows
+    from solver.measurements import _checked_rows, measurements_csv, read_measurements
+    data, _ = world.dataset(poses, 7)
+    robot = load_robot(ROBOT)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "measurements.csv"
+        path.write_text(measurements_csv(data))
+        console.log(f"reading {len(data):,} rows: the column reading, then the row-by-row reading")
+        joints = [f"q{i + 1}" for i in range(robot.n_joints)]
+        approach = [f"from_q{i + 1}" for i in range(robot.n_joints)] if data.approach_recorded else []
+
+        def row_by_row() -> None:
+            rows = csv_rows(path)
+            header = [h.strip() for h in next(rows)[1]]
+            col = {name: header.index(name) for name in ["pose", "smr", *joints, "x", "y", "z", *approach]}
+            _checked_rows(path, list(csv_records(path, rows, len(header))), col, joints, approach, robot, robot.n_smrs)
+
+        ours: list[float] = []
+        theirs: list[float] = []
+        for _ in range(rounds):
+            for fn, times in ((lambda: read_measurements(path, robot), ours), (row_by_row, theirs)):
+                began = time.perf_counter()
+                fn()
+                times.append(time.perf_counter() - began)
+    mine, old = statistics.median(ours), statistics.median(theirs)
+    table.add_row(f"read_measurements, {len(data):,} rows", f"{mine * 1e3:.0f} ms",
+                  f"{old / mine:.1f}x faster than row by row ({old * 1e3:.0f} ms)",
+                  f"same rows, same run; load {os.getloadavg()[0]:.1f}")
+
+
 def scale_rows(table: Table, world, args: argparse.Namespace, console: Console) -> None:
     """The three scale figures, ours and the baseline's on the same readings."""
     cases = (("sum, 10,000 poses x 3 SMRs", 10_000, "sum", max(1, args.repeat // 2), 1.0),
@@ -316,6 +353,7 @@ def main() -> None:
         table.add_column(col)
     if not args.scipy_only:
         command_row(table, 3 if args.quick else 2 * args.repeat + 1, console)
+        reading_row(table, world, 1_000 if args.quick else 10_000, 3 if args.quick else args.repeat, console)
     scipy_row(table, world, 300 if args.quick else 10_000, args, console)
     if args.quick or args.scipy_only:
         console.print(table)
