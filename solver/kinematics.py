@@ -79,8 +79,11 @@ CHAINS: dict[str, tuple[tuple[str, str, int], ...]] = {
 
 def _rotate_columns(cols: np.ndarray, axis: int, c: np.ndarray | float, s: np.ndarray | float,
                     work: np.ndarray) -> None:
-    """cols (3, N, 3), the columns of R, become those of R @ Rot(axis, angle), in place: only two
-    mix. ``c``, ``s``: cos and sin of the angle, scalars or (N, 1); ``work`` (2, N, 3) scratch."""
+    """cols (3, 3, N), the columns of R component-major (cols[c, x, n] = R_n[x, c]), become those
+    of R @ Rot(axis, angle), in place: only two mix. ``c``, ``s``: cos and sin of the angle,
+    scalars or (N,); ``work`` (2, 3, N) scratch. Component-major, every operation runs over the
+    poses (pose-major, (N, 3) columns times (N, 1) angles ran numpy's loops three elements long:
+    twice the time)."""
     i, j = ((1, 2), (2, 0), (0, 1))[axis]
     np.multiply(cols[i], s, out=work[0])
     np.multiply(cols[j], s, out=work[1])
@@ -101,58 +104,72 @@ def chain_frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None =
     frames (``joint_origins``, ``joint_axes``, ``joint_pivots``, ``joint_R``) are left empty, as
     the identification Jacobian, which reads the motions only, needs them (storing them was a
     fifth of its time)."""
+    return _frames(model, q, approach, full, joints)
+
+
+def _frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None, full: bool, joints: bool,
+            by_component: bool = False) -> ChainFrames:
+    """``chain_frames``; ``by_component``: the motions stored component-major (``_walk``)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if q.shape[1] != model.n_joints:
         raise ValueError(f"q has {q.shape[1]} joints, model has {model.n_joints}")
     terms = model.joint_errors
     if not terms:
-        return _walk(model, q, full, joints)
+        return _walk(model, q, full, joints, by_component)
     if approach is not None:
         approach = np.atleast_2d(np.asarray(approach, dtype=float))
     phi = joint_errors.design(model, q, approach, _walk(model, q) if any(t.needs_frames for t in terms) else None)
     dq = phi @ np.concatenate([t.coefficients for t in terms])
-    return replace(_walk(model, q + dq, full, joints), deflection=dq, error_design=phi)
+    return replace(_walk(model, q + dq, full, joints, by_component), deflection=dq, error_design=phi)
 
 
-def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = True) -> ChainFrames:
+def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = True,
+          by_component: bool = False) -> ChainFrames:
     """One walk down the chain, every output preallocated in its final layout, every step in
     place, BLOCK poses at a time so the running frame stays in cache (on 10^5 poses, whole-array
-    steps and their temporaries ran from memory, 40x slower per pose than on 10^4).
-    ``full=False`` yields only the flange frame (the other fields are empty); ``joints=False``
-    leaves out the joint frames (``chain_frames``)."""
+    steps and their temporaries ran from memory, 40x slower per pose than on 10^4). The running
+    frame is held component-major (``_rotate_columns``). ``full=False`` yields only the flange
+    frame (the other fields are empty); ``joints=False`` leaves out the joint frames
+    (``chain_frames``); ``by_component``: ``motion_axes`` and ``motion_origins`` are stored
+    (n, 5, 3, N), the layout the identification Jacobian's cross products run on, not the
+    ``ChainFrames`` one."""
     n_pose, n = q.shape
     if n_pose == 1 and not full:
         return _walk_one(model, q)
     chain = CHAINS[model.convention]
     k = n if full else 0
     kj = k if joints else 0             # joint frames
-    axes, origins = np.empty((k, len(chain), n_pose, 3)), np.empty((k, len(chain), n_pose, 3))
+    motion_shape = (k, len(chain), 3, n_pose) if by_component else (k, len(chain), n_pose, 3)
+    axes, origins = np.empty(motion_shape), np.empty(motion_shape)
     joint_origins, joint_axes, pivots = np.empty((n_pose, kj + 1, 3)), np.empty((n_pose, kj, 3)), np.empty((n_pose, kj, 3))
     rotations, flange_R, flange_t = np.empty((n_pose, kj, 3, 3)), np.empty((n_pose, 3, 3)), np.empty((n_pose, 3))
     store_joints = full and joints
-    theta = model.theta[None, :] + q
+    theta = model.theta[:, None] + q.T                 # (n, N): each joint's angles contiguous
     cos_q, sin_q = np.cos(theta), np.sin(theta)
     steps = [(m, key, kind, ax, float(getattr(model, key)[i])) for i in range(n) for m, (key, kind, ax) in enumerate(chain)]
     block = min(BLOCK, max(n_pose, 1))
-    cols_buf, t_buf, work_buf = np.empty((3, block, 3)), np.empty((block, 3)), np.empty((2, block, 3))
+    cols_buf, t_buf, work_buf = np.empty((3, 3, block)), np.empty((3, block)), np.empty((2, 3, block))
     for b0 in range(0, n_pose, block):
         b = slice(b0, min(b0 + block, n_pose))
         size = b.stop - b0
-        cols, t, work = cols_buf[:, :size], t_buf[:size], work_buf[:, :size]
-        cols[...] = model.base[:3, :3].T[:, None, :]    # cols[c]: column c of the running rotation
-        t[...] = model.base[:3, 3]
+        cols, t, work = cols_buf[..., :size], t_buf[:, :size], work_buf[..., :size]
+        cols[...] = model.base[:3, :3].T[:, :, None]    # cols[c, x]: row x of column c of the rotation
+        t[...] = model.base[:3, 3, None]
         if store_joints:
-            joint_origins[b, 0] = t
+            joint_origins[b, 0] = t.T
         for s, (m, key, kind, ax, value) in enumerate(steps):
             i = s // len(chain)
-            if full:
-                axes[i, m, b] = cols[ax]
-                origins[i, m, b] = t
+            if full and by_component:
+                axes[i, m, :, b] = cols[ax]
+                origins[i, m, :, b] = t
+            elif full:
+                axes[i, m, b] = cols[ax].T
+                origins[i, m, b] = t.T
             if key == "theta":
                 if store_joints:
-                    joint_axes[b, i] = cols[ax]
-                    pivots[b, i] = t
-                _rotate_columns(cols, ax, cos_q[b, i, None], sin_q[b, i, None], work)
+                    joint_axes[b, i] = cols[ax].T
+                    pivots[b, i] = t.T
+                _rotate_columns(cols, ax, cos_q[i, b], sin_q[i, b], work)
             elif value == 0.0:
                 pass                # exactly the identity: skipping it changes no bit
             elif kind == "T":
@@ -161,10 +178,10 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = Tr
             else:
                 _rotate_columns(cols, ax, np.cos(value), np.sin(value), work)
             if store_joints and m == len(chain) - 1:
-                joint_origins[b, i + 1] = t
-                rotations[b, i] = cols.transpose(1, 2, 0)
-        flange_R[b] = cols.transpose(1, 2, 0)
-        flange_t[b] = t
+                joint_origins[b, i + 1] = t.T
+                rotations[b, i] = cols.transpose(2, 1, 0)
+        flange_R[b] = cols.transpose(2, 1, 0)
+        flange_t[b] = t.T
     return ChainFrames(flange_R, flange_t, axes, origins, joint_origins, joint_axes, pivots, rotations)
 
 
@@ -272,8 +289,9 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     Jt = _jacobian_buffer((layout.size, n_row, 3), {c for c, _, _ in columns})    # the rest start at zero
     block = min(BLOCK, max(n_pose, 1))
     grid = np.empty((block, n_smr, 3))                 # a column on the block's grid (off-grid readings)
-    # component-major scratch, (3, B, K): the cross products run on contiguous arrays
-    p_c, d_c, w_c = np.empty((3, block, n_smr)), np.empty((3, block, n_smr)), np.empty((2, block, n_smr))
+    # component-major scratch, (3, K, B): the cross products run over the poses, the innermost axis
+    p_c, d_c, w_c = np.empty((3, n_smr, block)), np.empty((3, n_smr, block)), np.empty((2, n_smr, block))
+    spread: dict[int, np.ndarray] = {}                  # block size -> translation columns' gather
     if not on_grid:
         order = np.argsort(pose_of_row, kind="stable")     # the readings, block by block
         bounds = np.searchsorted(pose_of_row[order], np.arange(0, n_pose + block, block))
@@ -282,14 +300,14 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
         # they never leave the cache (whole-batch frames are ~1 kB per pose)
         b = slice(b0, min(b0 + block, n_pose))
         size = b.stop - b0
-        f = chain_frames(model, q[b], None if approach is None else approach[b], joints=False)
+        f = _frames(model, q[b], None if approach is None else approach[b], True, False, by_component=True)
         flange_R[b] = f.flange_R
         if phi is not None:
             phi[b] = f.error_design
         # (B, K, 3); R s_k for every pose as one stacked matrix product (2x einsum's time)
         p_grid = f.flange_t[:, None, :] + (f.flange_R @ model.smrs.T).transpose(0, 2, 1)
-        axes = f.motion_axes.reshape(-1, size, 3)
-        origins = f.motion_origins.reshape(-1, size, 3)
+        axes = f.motion_axes.reshape(-1, 3, size)       # (motion, component, pose)
+        origins = f.motion_origins.reshape(-1, 3, size)
         if on_grid:
             rows: slice | np.ndarray = slice(b0 * n_smr, b.stop * n_smr)
             p[rows] = p_grid.reshape(-1, 3)
@@ -297,22 +315,29 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
             rows = order[bounds[b0 // block]:bounds[b0 // block + 1]]
             local = cell[rows] - b0 * n_smr
             p[rows] = p_grid.reshape(-1, 3)[local]
-        pc, d, w = p_c[:, :size], d_c[:, :size], w_c[:, :size]
-        pc[...] = p_grid.transpose(2, 0, 1)
+        pc, d, w = p_c[..., :size], d_c[..., :size], w_c[..., :size]
+        pc[...] = p_grid.transpose(2, 1, 0)
+        if size not in spread:
+            # element (pose, SMR, x) of a translation column is element (x, pose) of its axis: a
+            # gather with long loops (a broadcast copy runs numpy's loops three elements long)
+            spread[size] = (np.arange(3)[None, None, :] * size + np.arange(size)[:, None, None]
+                            + np.zeros((1, n_smr, 1), dtype=np.intp)).ravel()
         for c, motion, kind in columns:
             out = Jt[c, rows].reshape(size, n_smr, 3) if on_grid else grid[:size]
             if kind == "T":                                                          # d p / d length
-                out[...] = axes[motion, :, None, :] if motion >= 0 else base_R[:, c - base_cols.start]
+                source = axes[motion] if motion >= 0 else np.repeat(base_R[:, c - base_cols.start], size)
+                np.take(source.reshape(-1), spread[size], out=out.reshape(-1), mode="clip")
             else:                                  # d p / d angle = axis x (p - origin), per component
                 if motion >= 0:
-                    a, o = axes[motion].T[:, :, None], origins[motion].T[:, :, None]
+                    a, o = axes[motion][:, None, :], origins[motion][:, None, :]
                 else:                              # d p / d base rotation r: axis base_R e_r, at base_t
                     a, o = base_R[:, c - base_cols.start - 3, None, None], base_t[:, None, None]
                 np.subtract(pc, o, out=d)
+                by_x = out.transpose(2, 1, 0)      # (3, K, B) view of the column
                 for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):
                     np.multiply(a[y], d[z], out=w[0])
                     np.multiply(a[z], d[y], out=w[1])
-                    np.subtract(w[0], w[1], out=out[..., x])
+                    np.subtract(w[0], w[1], out=by_x[x])
             if not on_grid:
                 Jt[c, rows] = out.reshape(-1, 3)[local]
         del f, axes, origins                # before the next block's walk: one block's frames at a time
