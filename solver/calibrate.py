@@ -334,11 +334,13 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
     held = held_out(data, holdout)
     fit = data.select(~np.isin(data.pose, held))
     start = time.perf_counter()
-    initial = register(nominal, fit)
-    names = initial.parameter_names()
-    objective = _objective(method, fit, initial)          # minimax starts from the sum fit
-    group = 6 if method == "pose" else 3            # residual rows per weighted unit
-    with reusing_jacobians():       # the start Jacobian's memory serves LM's second trial
+    # within: the start Jacobian's memory serves LM's second trial, and every walk of the chain,
+    # registration's first, takes the readings' cosines and sines from the first
+    with reusing_jacobians():
+        initial = register(nominal, fit)
+        names = initial.parameter_names()
+        objective = _objective(method, fit, initial)      # minimax starts from the sum fit
+        group = 6 if method == "pose" else 3        # residual rows per weighted unit
         first = [objective(initial)]                      # the identifiability test's and LM's start
         ident: Identifiability = analyse(first[0][1], initial.parameter_scale(), names,
                                          preference=initial.layout.preference)
@@ -359,9 +361,8 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
     robust = minimax = None
     if loss != "linear":
         robust = _robust_report(method, fit, fitted, loss)
-        if group == 3:
-            rows = fit.of_smrs([int(method[-1]) - 1]) if method.startswith("single-") else fit
-            trusted = fit.select(~np.isin(np.arange(len(fit)), _outlier_rows(fit, rows, fitted.weights, loss)))
+        if group == 3 and method == "minimax":     # the readings the SQP runs on
+            trusted = fit.select(~np.isin(np.arange(len(fit)), _outlier_rows(fit, fit, fitted.weights, loss)))
     if method == "minimax":
         from solver.minimax import DistanceConstraints, minimax_sqp   # here: only minimax needs its QP stack
         cons = DistanceConstraints.from_data(trusted, model.n_smrs, tau_mm=distance_tol_mm)

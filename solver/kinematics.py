@@ -28,6 +28,9 @@ BLOCK = 2048
 # Jacobian buffers an iteration may reuse (``reusing_jacobians``); None outside one
 _POOL: ContextVar[list[np.ndarray] | None] = ContextVar("kincell_jacobian_pool", default=None)
 POOL_SIZE = 3
+# the readings' cosines and sines within one (``_readings_trig``): (q, cos q^T, sin q^T), newest last
+_TRIG: ContextVar[list[tuple[np.ndarray, np.ndarray, np.ndarray]] | None] = ContextVar("kincell_trig", default=None)
+TRIG_SIZE = 2
 
 
 @contextmanager
@@ -37,15 +40,44 @@ def reusing_jacobians() -> Iterator[None]:
     fresh memory. At 10^5 readings a Jacobian is 300 MB, and the kernel's zeroing of fresh pages
     for each one cost a third of the fit (at 10^4, 8 of a Jacobian's 30 ms). The buffers are
     released on exit. Within one already (a calibration's start Jacobian and its LM fits), the
-    outer pool is shared."""
+    outer pool is shared. The joint readings' cosines and sines are kept too
+    (``_readings_trig``): every walk of a fit is at the same readings."""
     if _POOL.get() is not None:
         yield
         return
-    token = _POOL.set([])
+    token, trig = _POOL.set([]), _TRIG.set([])
     try:
         yield
     finally:
         _POOL.reset(token)
+        _TRIG.reset(trig)
+
+
+def _readings_trig(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin of the readings ``q`` (N, n), transposed (n, N); within
+    ``reusing_jacobians`` computed once per distinct ``q`` (compared by value: a copy is kept)."""
+    cache = _TRIG.get()
+    for held, c, s in cache or ():
+        if held.shape == q.shape and np.array_equal(held, q):
+            return c, s
+    qt = np.ascontiguousarray(q.T)
+    c, s = np.cos(qt), np.sin(qt)
+    if cache is not None:
+        cache.append((q.copy(), c, s))
+        del cache[:-TRIG_SIZE]
+    return c, s
+
+
+def _joint_trig(model: RobotModel, q: np.ndarray,
+                trig: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """cos and sin (n, N) of the joint angles theta + q for readings ``q`` (N, n), by the
+    angle-addition formula from the readings' own (``trig``, else ``_readings_trig``) and the
+    model's thetas: a fit walks the chain at the same readings for every iterate, and numpy's
+    cos and sin of 6 x 10^4 angles took half a walk (3.4 ms at 10^4 poses) where the formula's
+    six products and sums take a tenth. Within 2 ulp of cos(theta + q) (1e-16 rad)."""
+    c, s = _readings_trig(q) if trig is None else trig
+    ct, st = np.cos(model.theta)[:, None], np.sin(model.theta)[:, None]
+    return ct * c - st * s, st * c + ct * s
 
 
 def _jacobian_buffer(shape: tuple[int, int, int], written: set[int]) -> np.ndarray:
@@ -108,14 +140,15 @@ def chain_frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None =
 
 
 def _frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None, full: bool, joints: bool,
-            by_component: bool = False) -> ChainFrames:
-    """``chain_frames``; ``by_component``: the motions stored component-major (``_walk``)."""
+            by_component: bool = False, trig: tuple[np.ndarray, np.ndarray] | None = None) -> ChainFrames:
+    """``chain_frames``; ``by_component``: the motions stored component-major, ``trig``: cos and
+    sin of ``q``, transposed, if known (``_walk``)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if q.shape[1] != model.n_joints:
         raise ValueError(f"q has {q.shape[1]} joints, model has {model.n_joints}")
     terms = model.joint_errors
     if not terms:
-        return _walk(model, q, full, joints, by_component)
+        return _walk(model, q, full, joints, by_component, trig)
     if approach is not None:
         approach = np.atleast_2d(np.asarray(approach, dtype=float))
     phi = joint_errors.design(model, q, approach, _walk(model, q) if any(t.needs_frames for t in terms) else None)
@@ -124,7 +157,7 @@ def _frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None, full:
 
 
 def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = True,
-          by_component: bool = False) -> ChainFrames:
+          by_component: bool = False, trig: tuple[np.ndarray, np.ndarray] | None = None) -> ChainFrames:
     """One walk down the chain, every output preallocated in its final layout, every step in
     place, BLOCK poses at a time so the running frame stays in cache (on 10^5 poses, whole-array
     steps and their temporaries ran from memory, 40x slower per pose than on 10^4). The running
@@ -132,7 +165,7 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = Tr
     frame (the other fields are empty); ``joints=False`` leaves out the joint frames
     (``chain_frames``); ``by_component``: ``motion_axes`` and ``motion_origins`` are stored
     (n, 5, 3, N), the layout the identification Jacobian's cross products run on, not the
-    ``ChainFrames`` one."""
+    ``ChainFrames`` one. ``trig``: cos and sin (n, N) of ``q`` if known (``_joint_trig``)."""
     n_pose, n = q.shape
     if n_pose == 1 and not full:
         return _walk_one(model, q)
@@ -144,8 +177,7 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = Tr
     joint_origins, joint_axes, pivots = np.empty((n_pose, kj + 1, 3)), np.empty((n_pose, kj, 3)), np.empty((n_pose, kj, 3))
     rotations, flange_R, flange_t = np.empty((n_pose, kj, 3, 3)), np.empty((n_pose, 3, 3)), np.empty((n_pose, 3))
     store_joints = full and joints
-    theta = model.theta[:, None] + q.T                 # (n, N): each joint's angles contiguous
-    cos_q, sin_q = np.cos(theta), np.sin(theta)
+    cos_q, sin_q = _joint_trig(model, q, trig)          # (n, N): each joint's angles contiguous
     steps = [(m, key, kind, ax, float(getattr(model, key)[i])) for i in range(n) for m, (key, kind, ax) in enumerate(chain)]
     block = min(BLOCK, max(n_pose, 1))
     cols_buf, t_buf, work_buf = np.empty((3, 3, block)), np.empty((3, block)), np.empty((2, 3, block))
@@ -191,8 +223,11 @@ def _walk_one(model: RobotModel, q: np.ndarray) -> ChainFrames:
     cost 300 us and this 27. The same operations in the same order on IEEE doubles, and the
     same numpy cosines, so the result is the array walk's to the bit (tested)."""
     chain = CHAINS[model.convention]
-    theta = model.theta[None, :] + q
-    cos_q, sin_q = np.cos(theta)[0].tolist(), np.sin(theta)[0].tolist()
+    angles = np.concatenate((q[0], model.theta))
+    cos_a, sin_a = np.cos(angles).tolist(), np.sin(angles).tolist()
+    n = q.shape[1]          # theta + q by the angle-addition formula, as ``_joint_trig``
+    cos_q = [cos_a[n + i] * cos_a[i] - sin_a[n + i] * sin_a[i] for i in range(n)]
+    sin_q = [sin_a[n + i] * cos_a[i] + cos_a[n + i] * sin_a[i] for i in range(n)]
     base = model.base.tolist()
     cols = [[base[0][c], base[1][c], base[2][c]] for c in range(3)]   # the running rotation's columns
     t = [base[0][3], base[1][3], base[2][3]]
@@ -295,12 +330,14 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     if not on_grid:
         order = np.argsort(pose_of_row, kind="stable")     # the readings, block by block
         bounds = np.searchsorted(pose_of_row[order], np.arange(0, n_pose + block, block))
+    trig = None if model.joint_errors else _readings_trig(q)   # with joint errors: walked at q + dq
     for b0 in range(0, n_pose, block):
         # the chain is walked a block at a time too: its frames are used here and dropped, so
         # they never leave the cache (whole-batch frames are ~1 kB per pose)
         b = slice(b0, min(b0 + block, n_pose))
         size = b.stop - b0
-        f = _frames(model, q[b], None if approach is None else approach[b], True, False, by_component=True)
+        f = _frames(model, q[b], None if approach is None else approach[b], True, False, by_component=True,
+                    trig=None if trig is None else (trig[0][:, b], trig[1][:, b]))
         flange_R[b] = f.flange_R
         if phi is not None:
             phi[b] = f.error_design

@@ -68,15 +68,26 @@ def register(model: RobotModel, data: Measurements, rounds: int = 8) -> RobotMod
     sum_t, t_xc = np.zeros(3), np.zeros((3, 3))
     sums: list[tuple[int, np.ndarray, np.ndarray, np.ndarray] | None] = []   # per SMR: count, sum R,
     # sum R^T t, sum R_ia xc_j (i, a, j); None without readings
+    every = np.arange(q_pose.shape[0])
+    of_all: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None     # the sums over every pose
     for k in range(model.n_smrs):
         rows = data.smr == k
         if rows.any():
             poses = pose_of_row[rows]
-            Rk, tk, xk = frames.flange_R[poses], frames.flange_t[poses], xc[rows]
-            sum_t += tk.sum(axis=0)
+            xk = xc[rows]
+            if poses.size == every.size and np.array_equal(poses, every):
+                # read at every pose, in pose order (the usual campaign): the frames as they are,
+                # no gather, and their sums, the same for each such SMR, formed once
+                Rk, tk = frames.flange_R, frames.flange_t
+                if of_all is None:
+                    of_all = tk.sum(axis=0), Rk.sum(axis=0), np.einsum("mia,mi->a", Rk, tk)
+                sum_tk, sum_Rk, sum_Rt_t = of_all
+            else:
+                Rk, tk = frames.flange_R[poses], frames.flange_t[poses]
+                sum_tk, sum_Rk, sum_Rt_t = tk.sum(axis=0), Rk.sum(axis=0), np.einsum("mia,mi->a", Rk, tk)
+            sum_t += sum_tk
             t_xc += tk.T @ xk
-            sums.append((int(poses.size), Rk.sum(axis=0), np.einsum("mia,mi->a", Rk, tk),
-                         (Rk.reshape(-1, 9).T @ xk).reshape(3, 3, 3)))
+            sums.append((int(poses.size), sum_Rk, sum_Rt_t, (Rk.reshape(-1, 9).T @ xk).reshape(3, 3, 3)))
         else:
             sums.append(None)
     located = model.smrs.copy()
