@@ -321,6 +321,11 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     # base columns (motion -1): B · [Exp(r) | t] moves p by base_R t and (base_R r) x (p - base_t)
     base_R, base_t, base_cols = model.base[:3, :3], model.base[:3, 3], layout.base
     columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
+    # in chain order: consecutive rotations with no translation between share their origin, and
+    # so p - origin (alpha_i, beta_i and theta_i+1 turn about the same point)
+    columns.sort(key=lambda col: col[1])
+    kinds = [kind for _ in range(model.n_joints) for _, kind, _ in chain]
+    origin_of = {-1: -1, **{m: sum(k == "T" for k in kinds[:m]) for m in range(len(kinds))}}
     Jt = _jacobian_buffer((layout.size, n_row, 3), {c for c, _, _ in columns})    # the rest start at zero
     block = min(BLOCK, max(n_pose, 1))
     grid = np.empty((block, n_smr, 3))                 # a column on the block's grid (off-grid readings)
@@ -359,6 +364,7 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
             # gather with long loops (a broadcast copy runs numpy's loops three elements long)
             spread[size] = (np.arange(3)[None, None, :] * size + np.arange(size)[:, None, None]
                             + np.zeros((1, n_smr, 1), dtype=np.intp)).ravel()
+        d_origin = None                                 # whose p - origin ``d`` holds
         for c, motion, kind in columns:
             out = Jt[c, rows].reshape(size, n_smr, 3) if on_grid else grid[:size]
             if kind == "T":                                                          # d p / d length
@@ -369,7 +375,9 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
                     a, o = axes[motion][:, None, :], origins[motion][:, None, :]
                 else:                              # d p / d base rotation r: axis base_R e_r, at base_t
                     a, o = base_R[:, c - base_cols.start - 3, None, None], base_t[:, None, None]
-                np.subtract(pc, o, out=d)
+                if origin_of[motion] != d_origin:
+                    np.subtract(pc, o, out=d)
+                    d_origin = origin_of[motion]
                 by_x = out.transpose(2, 1, 0)      # (3, K, B) view of the column
                 for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):
                     np.multiply(a[y], d[z], out=w[0])
