@@ -180,10 +180,11 @@ def slsqp_epigraph(model: RobotModel, data: Measurements, free: np.ndarray,
     return float(F.max()), int(res.nit), bool(res.success)
 
 
-def scipy_lm(nominal: RobotModel, data: Measurements, identified_only: bool) -> tuple[float, float]:
+def scipy_lm(nominal: RobotModel, data: Measurements, identified_only: bool) -> tuple[float, float, int]:
     """scipy's LM (MINPACK lmdif: its own forward-difference Jacobian) on the sum problem from
     our registered start, over every parameter or our identified ones: (its time in s, its RMSE
-    in mm)."""
+    in mm, its residual evaluations). Each evaluation is our ``point_positions``: its time is
+    most of scipy's, so the ratio moves with our forward kinematics as well as with our fit."""
     start = register(nominal, data)
     free = np.arange(start.layout.size)
     if identified_only:
@@ -191,14 +192,18 @@ def scipy_lm(nominal: RobotModel, data: Measurements, identified_only: bool) -> 
                        preference=start.layout.preference).identified
     scale, size = start.parameter_scale()[free], start.layout.size
 
+    calls = [0]
+
     def residuals(x: np.ndarray) -> np.ndarray:
+        calls[0] += 1
         step = np.zeros(size)
         step[free] = x * scale
         return (point_positions(start.retract(step), data.q, data.smr) - data.xyz).ravel()
 
     began = time.perf_counter()
     res = least_squares(residuals, np.zeros(free.size), method="lm")
-    return time.perf_counter() - began, float(np.sqrt((res.fun.reshape(-1, 3) ** 2).sum(axis=1).mean()))
+    return (time.perf_counter() - began, float(np.sqrt((res.fun.reshape(-1, 3) ** 2).sum(axis=1).mean())),
+            calls[0])
 
 
 def scipy_row(table: Table, world, n: int, args: argparse.Namespace, console: Console) -> None:
@@ -206,7 +211,7 @@ def scipy_row(table: Table, world, n: int, args: argparse.Namespace, console: Co
     data, _ = world.dataset(n, args.seed + 7 * n)
     nominal = world.nominal
     ours: list[float] = []
-    theirs: dict[bool, list[tuple[float, float]]] = {False: [], True: []}
+    theirs: dict[bool, list[tuple[float, float, int]]] = {False: [], True: []}
     with threadpool_limits(limits=1, user_api="blas"):
         calibrate(nominal, data.of_poses(data.pose_ids()[:100]), "sum")          # caches warm
         for _ in range(max(1, args.repeat // 2)):
@@ -217,12 +222,14 @@ def scipy_row(table: Table, world, n: int, args: argparse.Namespace, console: Co
                 theirs[identified_only].append(scipy_lm(nominal, data, identified_only))
     mine = statistics.median(ours)
     for identified_only, label in ((False, "all parameters"), (True, "our identified parameters")):
-        other = statistics.median(t for t, _ in theirs[identified_only])
+        other = statistics.median(t for t, _, _ in theirs[identified_only])
+        evaluations = theirs[identified_only][0][2]
         ratio = other / mine
         table.add_row(f"scipy LM (lmdif), {label}, same {n:,} x 3 readings", f"{other * 1e3:.0f} ms",
                       f"{ratio:.1f}x our sum ({mine * 1e3:.0f} ms)",
                       f"target >= 100x: {'met' if ratio >= 100 else 'MISSED'}; RMSE scipy "
                       f"{theirs[identified_only][0][1]:.6f} mm, ours {result.metrics['calibrated'].rmse_mm:.6f} mm; "
+                      f"scipy: {evaluations} residual evaluations, {other / evaluations * 1e3:.1f} ms each; "
                       f"load {os.getloadavg()[0]:.1f}")
 
 
