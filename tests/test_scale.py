@@ -167,3 +167,25 @@ def test_reused_jacobian_memory_never_touches_a_held_jacobian(nominal: RobotMode
         assert again.__array_interface__["data"][0] == address           # the dropped one's memory
         assert np.array_equal(again, expected_other)
         assert np.array_equal(held, kept)
+
+
+def test_readings_trig_kept_within_a_calibration_changes_no_bit(model: RobotModel) -> None:
+    """Within ``reusing_jacobians`` the readings' cosines and sines are computed once and kept
+    by value: walks and Jacobians equal those outside bit for bit, and readings changed in place
+    after a walk are not served the old ones."""
+    q = np.random.default_rng(9).uniform(-2.5, 2.5, (40, model.n_joints))
+    rows, smr = np.repeat(np.arange(40), 3), np.tile(np.arange(3), 40)
+    moved = q.copy()
+    moved[7, 1] += 0.3
+    outside = [chain_frames(model, x, full=False).flange_t for x in (q, moved)]
+    jac_outside = [identification_jacobian(model, x, smr, rows)[1] for x in (q, moved)]
+    with kinematics.reusing_jacobians():
+        walked = q.copy()
+        first = chain_frames(model, walked, full=False).flange_t
+        jac_first = identification_jacobian(model, walked, smr, rows)[1]
+        walked[7, 1] += 0.3                      # the same array, other readings
+        second = chain_frames(model, walked, full=False).flange_t
+        jac_second = identification_jacobian(model, walked, smr, rows)[1]
+    assert np.array_equal(first, outside[0]) and np.array_equal(second, outside[1])
+    assert np.array_equal(jac_first, jac_outside[0]) and np.array_equal(jac_second, jac_outside[1])
+    assert not np.array_equal(first, second)
