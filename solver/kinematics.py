@@ -53,10 +53,11 @@ def reusing_jacobians() -> Iterator[None]:
         _TRIG.reset(trig)
 
 
-def _readings_trig(q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _readings_trig(q: np.ndarray, keep: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """cos and sin of the readings ``q`` (N, n), transposed (n, N); within
-    ``reusing_jacobians`` computed once per distinct ``q`` (compared by value: a copy is kept)."""
-    cache = _TRIG.get()
+    ``reusing_jacobians`` computed once per distinct ``q`` (compared by value: a copy is kept).
+    ``keep=False``: angles no other walk will see (readings plus a fit's deflection), not kept."""
+    cache = _TRIG.get() if keep else None
     for held, c, s in cache or ():
         if held.shape == q.shape and np.array_equal(held, q):
             return c, s
@@ -142,7 +143,8 @@ def chain_frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None =
 def _frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None, full: bool, joints: bool,
             by_component: bool = False, trig: tuple[np.ndarray, np.ndarray] | None = None) -> ChainFrames:
     """``chain_frames``; ``by_component``: the motions stored component-major, ``trig``: cos and
-    sin of ``q``, transposed, if known (``_walk``)."""
+    sin of ``q``, transposed, if known (``_walk``; the walk at q + dq of joint errors computes
+    its own and keeps none)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if q.shape[1] != model.n_joints:
         raise ValueError(f"q has {q.shape[1]} joints, model has {model.n_joints}")
@@ -151,9 +153,12 @@ def _frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None, full:
         return _walk(model, q, full, joints, by_component, trig)
     if approach is not None:
         approach = np.atleast_2d(np.asarray(approach, dtype=float))
-    phi = joint_errors.design(model, q, approach, _walk(model, q) if any(t.needs_frames for t in terms) else None)
+    phi = joint_errors.design(model, q, approach,
+                              _walk(model, q, trig=trig) if any(t.needs_frames for t in terms) else None)
     dq = phi @ np.concatenate([t.coefficients for t in terms])
-    return replace(_walk(model, q + dq, full, joints, by_component), deflection=dq, error_design=phi)
+    deflected = q + dq
+    return replace(_walk(model, deflected, full, joints, by_component, _readings_trig(deflected, keep=False)),
+                   deflection=dq, error_design=phi)
 
 
 def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = True,
@@ -335,14 +340,14 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     if not on_grid:
         order = np.argsort(pose_of_row, kind="stable")     # the readings, block by block
         bounds = np.searchsorted(pose_of_row[order], np.arange(0, n_pose + block, block))
-    trig = None if model.joint_errors else _readings_trig(q)   # with joint errors: walked at q + dq
+    trig = _readings_trig(q)        # every block walk reads it (with joint errors: the terms' frames walk)
     for b0 in range(0, n_pose, block):
         # the chain is walked a block at a time too: its frames are used here and dropped, so
         # they never leave the cache (whole-batch frames are ~1 kB per pose)
         b = slice(b0, min(b0 + block, n_pose))
         size = b.stop - b0
         f = _frames(model, q[b], None if approach is None else approach[b], True, False, by_component=True,
-                    trig=None if trig is None else (trig[0][:, b], trig[1][:, b]))
+                    trig=(trig[0][:, b], trig[1][:, b]))
         flange_R[b] = f.flange_R
         if phi is not None:
             phi[b] = f.error_design
