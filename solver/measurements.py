@@ -189,8 +189,8 @@ _Columns = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, "np
 def _columns(records: list[tuple[int, list[str]]], col: dict[str, int], joint_cols: list[str],
              approach_cols: list[str], model: RobotModel | None, n_smrs: int) -> _Columns | None:
     """The readings as arrays when every check of ``_checked_rows`` passes, else None: the same
-    parse (``int``, ``float``) and the same comparisons, column by column. 30,000 rows read in
-    ~0.1 s instead of ~1.6 s; the row-by-row reading stays the one owner of the messages."""
+    parse (``int``, ``float``) and the same comparisons, column by column: a file of 30,000 rows
+    reads in ~0.4 s instead of ~1.6 s. The row-by-row reading stays the one owner of the messages."""
     n = len(records)
     lines = np.fromiter((line for line, _ in records), dtype=np.int64, count=n)
     cells = list(zip(*(row for _, row in records)))     # the columns (every row has the header's)
