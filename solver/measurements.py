@@ -139,7 +139,9 @@ def in_order_approach(pose: np.ndarray, q: np.ndarray) -> np.ndarray:
 
 def read_measurements(path: str | Path, model: RobotModel | None = None) -> Measurements:
     """Read and check a measurements CSV. With ``model``, joints must lie within its limits and
-    SMR indices within its SMR count. Every problem raises InputError naming file and line."""
+    SMR indices within its SMR count. Every problem raises InputError naming file and line; the
+    file's form (line lengths, CSV syntax, row widths) is checked before any value, then the
+    values at the first line that breaks a check."""
     path = Path(path)
     rows = csv_rows(path)
     _, header = next(rows, (1, []))
