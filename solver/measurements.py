@@ -140,9 +140,31 @@ def in_order_approach(pose: np.ndarray, q: np.ndarray) -> np.ndarray:
 def read_measurements(path: str | Path, model: RobotModel | None = None) -> Measurements:
     """Read and check a measurements CSV. With ``model``, joints must lie within its limits and
     SMR indices within its SMR count. Every problem raises InputError naming file and line; the
-    file's form (line lengths, CSV syntax, row widths) is checked before any value, then the
-    values at the first line that breaks a check."""
-    path = Path(path)
+    file's form (header, line lengths, CSV syntax, row widths) is checked before any value, then
+    the values at the first line that breaks a check."""
+    rows = _rows_of(Path(path), model)
+    # a good file by whole columns; anything wrong, row by row, which says what and where
+    poses, smrs, qs, xyzs, lines, froms = _columns(rows) or _checked_rows(rows)
+    _check_geometry(rows.path, poses, smrs, xyzs, lines)
+    out = (poses, smrs, np.radians(qs), xyzs)
+    # from_q given: the approach recorded; else the row order's, inferred (``in_order_approach``)
+    return Measurements(*out) if froms is None else Measurements(*out, np.radians(froms))
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """A measurements CSV's data rows, its header checked: what both readings of the values read."""
+
+    path: Path
+    records: list[tuple[int, list[str]]]     # (line, fields) of each data row
+    col: dict[str, int]                      # column index of each column read
+    joint_cols: list[str]                    # q1..qN
+    approach_cols: list[str]                 # from_q1..from_qN, or none
+    model: RobotModel | None
+    n_smrs: int
+
+
+def _rows_of(path: Path, model: RobotModel | None) -> _Rows:
     rows = csv_rows(path)
     _, header = next(rows, (1, []))
     if not header:
@@ -170,29 +192,21 @@ def read_measurements(path: str | Path, model: RobotModel | None = None) -> Meas
         stray = next(h for h in header if h.startswith("from_q"))
         raise InputError(path, f"column {stray!r} without the approach columns from_q1..from_q{n_joints}",
                          line=1, field=stray)
-    col = {name: header.index(name) for name in need + given}
     records = list(csv_records(path, rows, len(header)))
     if not records:
         raise InputError(path, "no readings after the header", line=2)
-    n_smrs = 3 if model is None else model.n_smrs
-    columns = _columns(records, col, joint_cols, approach_cols if given else [], model, n_smrs)
-    if columns is None:             # something is wrong: the row-by-row reading says what, where
-        columns = _checked_rows(path, records, col, joint_cols, approach_cols if given else [], model, n_smrs)
-    poses, smrs, qs, xyzs, lines, froms = columns
-    _check_geometry(path, poses, smrs, xyzs, lines)
-    out = (poses, smrs, np.radians(qs), xyzs)
-    # from_q given: the approach recorded; else the row order's, inferred (``in_order_approach``)
-    return Measurements(*out) if froms is None else Measurements(*out, np.radians(froms))
+    return _Rows(path, records, {name: header.index(name) for name in need + given}, joint_cols, given,
+                 model, 3 if model is None else model.n_smrs)
 
 
 _Columns = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, "np.ndarray | None"]
 
 
-def _columns(records: list[tuple[int, list[str]]], col: dict[str, int], joint_cols: list[str],
-             approach_cols: list[str], model: RobotModel | None, n_smrs: int) -> _Columns | None:
+def _columns(rows: _Rows) -> _Columns | None:
     """The readings as arrays when every check of ``_checked_rows`` passes, else None: the same
     parse (``int``, ``float``) and the same comparisons, column by column: a file of 30,000 rows
     reads in ~0.4 s instead of ~1.6 s. The row-by-row reading stays the one owner of the messages."""
+    records, col, model = rows.records, rows.col, rows.model
     n = len(records)
     lines = np.fromiter((line for line, _ in records), dtype=np.int64, count=n)
     cells = list(zip(*(row for _, row in records)))     # the columns (every row has the header's)
@@ -202,14 +216,14 @@ def _columns(records: list[tuple[int, list[str]]], col: dict[str, int], joint_co
 
     try:
         poses, smrs = parsed("pose", int), parsed("smr", int)
-        qs = np.stack([parsed(c, float) for c in joint_cols], axis=1)
-        froms = np.stack([parsed(c, float) for c in approach_cols], axis=1) if approach_cols else None
+        qs = np.stack([parsed(c, float) for c in rows.joint_cols], axis=1)
+        froms = np.stack([parsed(c, float) for c in rows.approach_cols], axis=1) if rows.approach_cols else None
         xyzs = np.stack([parsed(c, float) for c in "xyz"], axis=1)
     except (ValueError, OverflowError):         # not a number, or a pose id beyond int64
         return None
     joints = qs if froms is None else np.concatenate([qs, froms], axis=1)
     if not (np.isfinite(joints).all() and np.isfinite(xyzs).all() and np.abs(joints).max() <= MAX_JOINT_DEG
-            and np.abs(xyzs).max() <= MAX_COORDINATE_MM and 1 <= smrs.min() and smrs.max() <= n_smrs):
+            and np.abs(xyzs).max() <= MAX_COORDINATE_MM and 1 <= smrs.min() and smrs.max() <= rows.n_smrs):
         return None
     if model is not None:
         lo, hi = np.degrees(model.limits[:, 0]), np.degrees(model.limits[:, 1])
@@ -223,14 +237,14 @@ def _columns(records: list[tuple[int, list[str]]], col: dict[str, int], joint_co
     return poses, smrs - 1, qs, xyzs, lines, froms
 
 
-def _checked_rows(path: Path, records: list[tuple[int, list[str]]], col: dict[str, int], joint_cols: list[str],
-                  approach_cols: list[str], model: RobotModel | None, n_smrs: int) -> _Columns:
+def _checked_rows(rows: _Rows) -> _Columns:
     """The readings row by row, every check with its message at the first line that fails it."""
+    path, col, model, n_smrs, approach_cols = rows.path, rows.col, rows.model, rows.n_smrs, rows.approach_cols
     poses, smrs, qs, xyzs, lines, froms = [], [], [], [], [], []
     seen: dict[tuple[int, int], int] = {}
     first_q: dict[int, tuple[list[float], int]] = {}
     first_from: dict[int, tuple[list[float], int]] = {}
-    for line, row in records:
+    for line, row in rows.records:
         pose = _integer(path, line, "pose", row[col["pose"]])
         if not POSE_ID_RANGE[0] <= pose <= POSE_ID_RANGE[1]:
             raise InputError(path, f"pose id {pose} does not fit a 64-bit integer", line=line, field="pose")
@@ -241,7 +255,7 @@ def _checked_rows(path: Path, records: list[tuple[int, list[str]]], col: dict[st
             raise InputError(path, f"pose {pose} SMR {smr} is already on line {seen[pose, smr]}",
                              line=line, field="smr")
         seen[pose, smr] = line
-        q = [parse_real(path, line, c, row[col[c]], MAX_JOINT_DEG, "deg") for c in joint_cols]
+        q = [parse_real(path, line, c, row[col[c]], MAX_JOINT_DEG, "deg") for c in rows.joint_cols]
         if model is not None:
             for i, value in enumerate(q):
                 lo, hi = np.degrees(model.limits[i])

@@ -11,8 +11,7 @@ import pytest
 
 from drivers.sim.world import make_world
 from solver.errors import InputError
-from solver.fileio import csv_records, csv_rows
-from solver.measurements import Measurements, _checked_rows, _columns, measurements_csv, read_measurements
+from solver.measurements import Measurements, _checked_rows, _columns, _rows_of, measurements_csv, read_measurements
 from solver.robotfile import load_robot
 
 REPO = Path(__file__).resolve().parents[1]
@@ -26,19 +25,12 @@ def readings() -> Measurements:
 
 def _both(path: Path, robot=ROBOT, limits: bool = True):
     """Both readings of ``path``'s rows: (column result or None, row result or its InputError)."""
-    rows = csv_rows(path)
-    header = [h.strip() for h in next(rows)[1]]
-    joints = [f"q{i + 1}" for i in range(robot.n_joints)]
-    approach = [f"from_q{i + 1}" for i in range(robot.n_joints)] if "from_q1" in header else []
-    col = {name: header.index(name) for name in ["pose", "smr", *joints, "x", "y", "z", *approach]}
-    records = list(csv_records(path, rows, len(header)))
-    model = robot if limits else None
-    columns = _columns(records, col, joints, approach, model, robot.n_smrs)
+    rows = _rows_of(path, robot if limits else None)
+    columns = _columns(rows)
     try:
-        checked = _checked_rows(path, records, col, joints, approach, model, robot.n_smrs)
+        return columns, _checked_rows(rows)
     except InputError as err:
         return columns, err
-    return columns, checked
 
 
 def _rows(readings: Measurements, tmp_path: Path, recorded: bool) -> tuple[Path, list[str]]:

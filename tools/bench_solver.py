@@ -285,22 +285,16 @@ def command_row(table: Table, rounds: int, console: Console) -> None:
 
 def reading_row(table: Table, world, poses: int, rounds: int, console: Console) -> None:
     """``read_measurements`` on ``poses`` x 3 readings, against the row-by-row reading of the same rows."""
-    from solver.fileio import csv_records, csv_rows
-    from solver.measurements import _checked_rows, measurements_csv, read_measurements
+    from solver.measurements import _checked_rows, _rows_of, measurements_csv, read_measurements
     data, _ = world.dataset(poses, 7)
     robot = load_robot(ROBOT)
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "measurements.csv"
         path.write_text(measurements_csv(data))
         console.log(f"reading {len(data):,} rows: the column reading, then the row-by-row reading")
-        joints = [f"q{i + 1}" for i in range(robot.n_joints)]
-        approach = [f"from_q{i + 1}" for i in range(robot.n_joints)] if data.approach_recorded else []
 
         def row_by_row() -> None:
-            rows = csv_rows(path)
-            header = [h.strip() for h in next(rows)[1]]
-            col = {name: header.index(name) for name in ["pose", "smr", *joints, "x", "y", "z", *approach]}
-            _checked_rows(path, list(csv_records(path, rows, len(header))), col, joints, approach, robot, robot.n_smrs)
+            _checked_rows(_rows_of(path, robot))
 
         ours: list[float] = []
         theirs: list[float] = []
