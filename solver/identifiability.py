@@ -1,4 +1,5 @@
-"""Which parameters the data can identify: pivoted QR on the scaled identification Jacobian.
+"""Which parameters the data can identify: the pivoted QR of the scaled identification
+Jacobian, taken at the default cut-off from its normal equations (``_by_normal_equations``).
 
 Columns are scaled so that 1 mm and 1 mrad weigh alike; a column whose pivot falls below
 ``tol`` times the largest is a combination of the others (or does not move the readings at all)
@@ -62,43 +63,121 @@ def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
     P = jacobian.shape[1]
     rank_of = np.arange(P) if preference is None else np.asarray(preference)
     weights = scale * (1.0 - TIE_BREAK * rank_of / max(P, 1))
-    # Only R is needed: Q's columns are orthonormal, so what the identified columns leave of a
-    # held one, its least-squares combination of them and the condition number all follow from
-    # R (forming Q, then lstsq and an SVD on the tall matrix, was most of the time at 10^4 poses).
     import scipy.linalg    # here, not at import: loading a robot file (cell check, cell run) needs no scipy
-    _, R, perm = scipy.linalg.qr(_compressed(jacobian, weights), mode="raw", pivoting=True, overwrite_a=True)
-    pivots = np.abs(np.diag(R))
-    rank = int((pivots > tol * pivots[0]).sum()) if pivots.size and pivots[0] > 0 else 0
+    pivoted = (_by_normal_equations if tol >= GRAM_RESOLVES else _by_qr)(jacobian, weights, tol)
+    rank, perm, p0 = pivoted.rank, pivoted.perm, pivoted.p0
     order = np.argsort(perm[:rank])                    # pivot order -> vector order
     keep = perm[:rank][order]
     held = np.argsort(perm[rank:])
     dependent = perm[rank:][held]
-    R11, R12 = R[:rank, :rank], R[:, rank:][:, held]    # R12: held columns in Q's basis
-    coefs = (scipy.linalg.solve_triangular(R11, R12[:rank])[order] if dependent.size and rank
-             else np.zeros((rank, dependent.size)))
+    coefs, whole, left = pivoted.coefs[order][:, held], pivoted.whole[held], pivoted.left[held]
     fixed = []
     for c, j in enumerate(dependent):
-        if np.linalg.norm(R12[:, c]) <= tol * pivots[0]:
+        if whole[c] <= tol * p0:
             fixed.append(FixedParameter(names[j], "does not move the readings used"))
             continue
         coef = coefs[:, c]
         top = np.argsort(-np.abs(coef))[:3]
         terms = " ".join(f"{coef[t]:+.3g}·{names[keep[t]]}" for t in top if abs(coef[t]) > 1e-3)
-        left = float(np.linalg.norm(R12[rank:, c])) / pivots[0]
         if not terms:
             fixed.append(FixedParameter(names[j], "does not move the readings used"))
-        elif left <= EXACT_DEPENDENCE:
+        elif left[c] / p0 <= EXACT_DEPENDENCE:
             fixed.append(FixedParameter(names[j], f"linearly dependent: ≈ {terms} (scaled units)"))
         else:
             fixed.append(FixedParameter(names[j], f"not resolved by these readings (what the others leave "
-                                                  f"of it is {left:.2g} of the best-resolved direction, "
+                                                  f"of it is {left[c] / p0:.2g} of the best-resolved direction, "
                                                   f"cut-off {tol:g}): ≈ {terms} (scaled units)"))
-    sv = np.linalg.svd(R11, compute_uv=False)
+    sv = np.linalg.svd(pivoted.R11, compute_uv=False)
     cond = float(sv[0] / sv[-1]) if sv.size and sv[-1] > 0 else float("inf")
+    return Identifiability(keep, tuple(fixed), cond, pivoted.gram)
+
+
+# The rank test at RESOLVABLE_PIVOT is one at its square in the normal equations, 1e-8 of their
+# largest diagonal: eight orders above their rounding, so they decide it as the Jacobian's own QR
+# does. A cut-off below this (its square within 10^4 of rounding) is decided on the Jacobian.
+GRAM_RESOLVES = 1e-6
+
+
+@dataclass(frozen=True)
+class _Pivoted:
+    """What the pivoted factorisation of the scaled Jacobian says, in pivot order (``perm``):
+    R11, the identified columns' triangle; for each held column, its least-squares coefficients
+    on the identified ones (rank, held), its length (``whole``) and what they leave of it
+    (``left``), all in scaled units; ``p0`` the largest pivot; ``gram`` J^T J, unscaled, in
+    vector order (LM's first normal equations)."""
+
+    rank: int
+    perm: np.ndarray
+    p0: float
+    R11: np.ndarray
+    coefs: np.ndarray
+    whole: np.ndarray
+    left: np.ndarray
+    gram: np.ndarray
+
+
+def _by_qr(jacobian: np.ndarray, weights: np.ndarray, tol: float) -> _Pivoted:
+    """Householder's pivoted QR of the scaled Jacobian (compressed first when tall): only R is
+    needed, Q's columns being orthonormal, so what the identified columns leave of a held one,
+    its least-squares combination of them and the condition number all follow from R (forming
+    Q, then lstsq and an SVD on the tall matrix, was most of the time at 10^4 poses)."""
+    import scipy.linalg
+    _, R, perm = scipy.linalg.qr(_compressed(jacobian, weights), mode="raw", pivoting=True, overwrite_a=True)
+    pivots = np.abs(np.diag(R))
+    rank = int((pivots > tol * pivots[0]).sum()) if pivots.size and pivots[0] > 0 else 0
+    R11, R12 = R[:rank, :rank], R[:, rank:]             # R12: held columns in Q's basis
+    coefs = (scipy.linalg.solve_triangular(R11, R12[:rank]) if rank and R12.shape[1]
+             else np.zeros((rank, R12.shape[1])))
+    P = jacobian.shape[1]
     gram = np.empty((P, P))
     gram[np.ix_(perm, perm)] = R.T @ R
     gram /= np.outer(weights, weights)
-    return Identifiability(keep, tuple(fixed), cond, gram)
+    return _Pivoted(rank, perm, float(pivots[0]) if pivots.size else 0.0, R11, coefs,
+                    np.linalg.norm(R12, axis=0), np.linalg.norm(R12[rank:], axis=0), gram)
+
+
+def _by_normal_equations(jacobian: np.ndarray, weights: np.ndarray, tol: float) -> _Pivoted:
+    """The same from J^T J, which LM needs anyway: pivoted Cholesky (LAPACK dpstrf) of the scaled
+    normal equations picks, step by step, the column with the most left after projection on
+    those picked, as the pivoted QR does, and so the same pivots, rank and R11 (to rounding;
+    GRAM_RESOLVES). The held columns' least-squares fits come from the Gram too, but not what
+    they leave: for an exact dependence that is rounding in the Jacobian (~1e-16 of the largest
+    pivot) and its square root in the normal equations (~1e-8), on the wrong side of
+    EXACT_DEPENDENCE. So it is measured on the Jacobian itself, one product with it: the Gram's
+    fit is off by ~cond^2 rounding, but along the directions the Jacobian maps smallest, so
+    what it leaves is the least-squares residual to ~cond x 1e-16 of the largest pivot (at the
+    cut-off's cond <= ~1e4, far below EXACT_DEPENDENCE). At 10^4 poses x 3 SMRs the normal
+    equations and that product take 11 ms where the row-blocked QR took 32."""
+    from scipy.linalg import lapack, solve_triangular
+    P = jacobian.shape[1]
+    gram = jacobian.T @ jacobian                       # syrk: one pass over the Jacobian
+    if not np.isfinite(gram).all():
+        raise ValueError("the identification Jacobian is not finite")
+    scaled = gram * np.outer(weights, weights)
+    p0 = float(np.sqrt(scaled.diagonal().max())) if P else 0.0
+    if p0 == 0.0:
+        return _Pivoted(0, np.arange(P), 0.0, np.zeros((0, 0)), np.zeros((0, P)),
+                        np.zeros(P), np.zeros(P), gram)
+    # dpstrf stops at the first pivot whose square is at most its tol: the rank test of _by_qr
+    U, piv, rank, info = lapack.dpstrf(scaled, tol=(tol * p0) ** 2, lower=0)
+    if info < 0:
+        raise ValueError(f"pivoted Cholesky of the normal equations failed (LAPACK info {info})")
+    perm = piv.astype(np.intp) - 1
+    R11 = np.triu(U[:rank, :rank])
+    held = perm[rank:]
+    whole = np.sqrt(scaled.diagonal()[held])
+    coefs, left = np.zeros((rank, held.size)), whole.copy()
+    if rank and held.size:
+        # the fits from the Gram (rows past the rank of dpstrf's factor are not finished)
+        coefs = solve_triangular(R11, solve_triangular(R11, scaled[np.ix_(perm[:rank], held)], trans="T"))
+        # E maps the columns to each held column minus its fit; r^T = E^T J^T, on the Jacobian
+        # itself (in this orientation BLAS streams J once: 4 ms at 10^4 poses, J E took 6)
+        E = np.zeros((P, held.size))
+        E[held, np.arange(held.size)] = weights[held]
+        E[perm[:rank]] = -weights[perm[:rank], None] * coefs
+        rt = E.T @ jacobian.T
+        left = np.sqrt(np.einsum("ji,ji->j", rt, rt))
+    return _Pivoted(int(rank), perm, p0, R11, coefs, whole, left, gram)
 
 
 def _compressed(jacobian: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -88,11 +88,34 @@ def test_irb2600_with_base_and_three_smrs_has_33_identifiable(nominal: RobotMode
     assert all("dependent" in why or "does not move" in why for why in fixed.values())
 
 
-def test_a_tall_jacobian_compressed_block_by_block_is_analysed_alike(nominal: RobotModel,
-                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
-    """Above TSQR_ROWS the identifiability QR runs on the stacked triangles of row blocks: the
-    same identified set, the same reasons (exact dependence and barely resolved told apart alike)
-    and condition number as the pivoted QR of every row at once."""
+def _three_ways(monkeypatch: pytest.MonkeyPatch, *args, **kwargs) -> list:
+    """``analyse`` by the normal equations (the default cut-off's way), by the pivoted QR of
+    the row blocks' triangles (TSQR) and by the pivoted QR of every row at once."""
+    import solver.identifiability as identifiability
+    ways = [analyse(*args, **kwargs)]
+    with monkeypatch.context() as m:
+        m.setattr(identifiability, "GRAM_RESOLVES", np.inf)
+        ways.append(analyse(*args, **kwargs))
+        m.setattr(identifiability, "TSQR_ROWS", 10**9)
+        ways.append(analyse(*args, **kwargs))
+    return ways
+
+
+def _alike(ways: list, J: np.ndarray) -> None:
+    first = ways[0]
+    JtJ = J.T @ J                                    # what LM's first step takes
+    for ident in ways:
+        assert ident.identified.tolist() == first.identified.tolist()
+        assert [(f.name, f.reason) for f in ident.fixed] == [(f.name, f.reason) for f in first.fixed]
+        assert ident.condition_number == pytest.approx(first.condition_number, rel=1e-6)
+        assert ident.gram is not None and np.abs(ident.gram - JtJ).max() < 1e-12 * np.abs(JtJ).max()
+
+
+def test_identifiability_by_normal_equations_or_qr_says_the_same(nominal: RobotModel,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """The normal equations' pivoted Cholesky, the pivoted QR of the row blocks' triangles (above
+    TSQR_ROWS) and that of every row at once give the same identified set, the same reasons
+    (exact dependence and barely resolved told apart alike) and condition number."""
     import solver.identifiability as identifiability
     world = make_world(nominal, seed=12)
     data, _ = world.dataset(700, 12)                 # 6,300 rows: above TSQR_ROWS
@@ -101,18 +124,27 @@ def test_a_tall_jacobian_compressed_block_by_block_is_analysed_alike(nominal: Ro
     rng = np.random.default_rng(1)
     J[:, 17] = J[:, 3] - 0.5 * J[:, 9] + 1e-6 * np.abs(J[:, 3]).max() * rng.normal(size=J.shape[0])
     assert J.shape[0] > identifiability.TSQR_ROWS
-    args = (J, start.parameter_scale(), start.parameter_names())
-    blocks = analyse(*args, preference=start.layout.preference)
-    monkeypatch.setattr(identifiability, "TSQR_ROWS", 10**9)
-    whole = analyse(*args, preference=start.layout.preference)
-    assert blocks.identified.tolist() == whole.identified.tolist()
-    assert [(f.name, f.reason) for f in blocks.fixed] == [(f.name, f.reason) for f in whole.fixed]
-    assert any("not resolved" in f.reason for f in blocks.fixed)
-    assert any("linearly dependent" in f.reason for f in blocks.fixed)
-    assert blocks.condition_number == pytest.approx(whole.condition_number, rel=1e-9)
-    JtJ = J.T @ J                                    # what LM's first step takes from R
-    for ident in (blocks, whole):
-        assert ident.gram is not None and np.abs(ident.gram - JtJ).max() < 1e-12 * np.abs(JtJ).max()
+    ways = _three_ways(monkeypatch, J, start.parameter_scale(), start.parameter_names(),
+                       preference=start.layout.preference)
+    _alike(ways, J)
+    assert any("not resolved" in f.reason for f in ways[0].fixed)
+    assert any("linearly dependent" in f.reason for f in ways[0].fixed)
+
+
+def test_an_exact_dependence_on_a_barely_resolved_set_is_told_from_the_jacobian(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Of an exactly dependent column the normal equations keep ~1e-8 of the largest pivot (the
+    square root of their rounding), which would read as "not resolved"; what the identified
+    columns leave of it is measured on the Jacobian, so it is "linearly dependent", as the QR
+    says, here beside a pair the data resolve only to ~1e-4 (condition ~7,000)."""
+    rng = np.random.default_rng(2)
+    J = rng.normal(size=(3000, 4))
+    J[:, 1] = J[:, 0] + 1.5e-4 * rng.normal(size=3000)
+    J[:, 3] = 2.0 * J[:, 0] - 3.0 * J[:, 1] + J[:, 2]
+    ways = _three_ways(monkeypatch, J, np.ones(4), ["a", "b", "c", "d"])
+    _alike(ways, J)
+    assert ways[0].condition_number > 1e3
+    assert [f.reason.split(":")[0] for f in ways[0].fixed] == ["linearly dependent"]
 
 
 def test_single_smr_observes_no_other_smr(nominal: RobotModel) -> None:
