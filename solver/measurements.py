@@ -40,6 +40,21 @@ POSE_ID_RANGE = (-2**63, 2**63 - 1)     # the pose column is held as int64
 MIN_SMR_SEPARATION_MM = 5.0
 
 
+def pose_groups(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.unique(pose, return_index=True, return_inverse=True)[1:]``: the row where each
+    distinct pose id (ascending) first appears, and each row's pose in that order. Readings in
+    order of their pose ids (a campaign's, a simulation's) are grouped without the sort: a fit
+    groups them three times, and at 3x10^4 readings each sort took 1.8 ms, the scan 0.1."""
+    pose = np.asarray(pose)
+    if pose.ndim == 1 and pose.size and bool((pose[1:] >= pose[:-1]).all()):
+        starts = np.empty(pose.size, dtype=bool)
+        starts[0] = True
+        np.not_equal(pose[1:], pose[:-1], out=starts[1:])
+        return np.flatnonzero(starts), np.cumsum(starts, dtype=np.intp) - 1
+    _, first, inverse = np.unique(pose, return_index=True, return_inverse=True)
+    return first, inverse.reshape(-1)
+
+
 @dataclass(frozen=True)
 class Measurements:
     """N SMR readings. Rows of one pose share ``pose``, ``q`` and ``approach``.
@@ -80,19 +95,17 @@ class Measurements:
 
     def pose_ids(self) -> np.ndarray:
         """Distinct pose ids in order of first appearance."""
-        _, first = np.unique(self.pose, return_index=True)
-        return self.pose[np.sort(first)]
+        return self.pose[np.sort(pose_groups(self.pose)[0])]
 
     def joints_by_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """Joints once per distinct pose (P, n) and each reading's row in it (N,), so kinematics
         can be computed per pose rather than per reading."""
-        _, first, inverse = np.unique(self.pose, return_index=True, return_inverse=True)
+        first, inverse = pose_groups(self.pose)
         return self.q[first], inverse
 
     def approach_by_pose(self) -> np.ndarray:
         """The approach once per distinct pose (P, n), rows as ``joints_by_pose``'s."""
-        _, first = np.unique(self.pose, return_index=True)
-        return self.approach[first]
+        return self.approach[pose_groups(self.pose)[0]]
 
     def select(self, rows: np.ndarray) -> "Measurements":
         """The readings at boolean mask or indices ``rows``."""
@@ -107,12 +120,12 @@ class Measurements:
 
     def pose_table(self, n_smrs: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Per pose: ids (P,), joints (P, n) and SMR positions (P, n_smrs, 3) with NaN where missing."""
-        _, first, inverse = np.unique(self.pose, return_index=True, return_inverse=True)
+        first, inverse = pose_groups(self.pose)
         order = np.argsort(first)                   # distinct poses in order of first appearance
         ids = self.pose[first[order]]
         rank = np.empty(order.size, dtype=int)
         rank[order] = np.arange(order.size)
-        rows = rank[inverse.ravel()]                # each reading's row in the table
+        rows = rank[inverse]                # each reading's row in the table
         q = np.empty((len(ids), self.n_joints))
         q[rows] = self.q
         xyz = np.full((len(ids), n_smrs, 3), np.nan)
@@ -121,8 +134,7 @@ class Measurements:
 
     def approach_table(self) -> np.ndarray:
         """The approach per pose (P, n), rows as ``pose_table``'s."""
-        _, first = np.unique(self.pose, return_index=True)
-        return self.approach[np.sort(first)]
+        return self.approach[np.sort(pose_groups(self.pose)[0])]
 
 
 def in_order_approach(pose: np.ndarray, q: np.ndarray) -> np.ndarray:
@@ -131,11 +143,11 @@ def in_order_approach(pose: np.ndarray, q: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=float)
     if q.ndim != 2 or len(pose) == 0:
         return q.copy()
-    _, first, inverse = np.unique(pose, return_index=True, return_inverse=True)
+    first, inverse = pose_groups(pose)
     rank = np.argsort(np.argsort(first))               # each distinct pose's place in the order
     by_rank = q[np.sort(first)]                        # joints of the k-th pose measured
     previous = by_rank[np.maximum(rank - 1, 0)]        # of the one before it (the first: itself)
-    return previous[inverse.ravel()]
+    return previous[inverse]
 
 def read_measurements(path: str | Path, model: RobotModel | None = None) -> Measurements:
     """Read and check a measurements CSV. With ``model``, joints must lie within its limits and
@@ -229,7 +241,7 @@ def _columns(rows: _Rows) -> _Columns | None:
         lo, hi = np.degrees(model.limits[:, 0]), np.degrees(model.limits[:, 1])
         if ((qs < lo - 1e-9) | (qs > hi + 1e-9)).any():
             return None
-    _, first, inverse = np.unique(poses, return_index=True, return_inverse=True)
+    first, inverse = pose_groups(poses)
     if (np.unique(poses * MAX_SMRS + smrs).size < n                       # a (pose, SMR) twice
             or np.abs(qs[first][inverse] - qs).max() > 1e-9                  # a pose's joints differ
             or (froms is not None and np.abs(froms[first][inverse] - froms).max() > 1e-9)):
@@ -283,7 +295,7 @@ def _check_geometry(path: Path, pose: np.ndarray, smr: np.ndarray, xyz: np.ndarr
     """The SMRs of each pose must be MIN_SMR_SEPARATION_MM apart, and three of them must span a
     triangle (not lie on one line), or the pose has no orientation: InputError at the first line
     where a pose breaks this."""
-    _, where, row = np.unique(pose, return_index=True, return_inverse=True)
+    where, row = pose_groups(pose)
     table = np.full((where.size, MAX_SMRS, 3), np.nan)
     table[row, smr] = xyz
     line_of = np.zeros((where.size, MAX_SMRS), dtype=int)

@@ -11,7 +11,8 @@ import pytest
 
 from drivers.sim.world import make_world
 from solver.errors import InputError
-from solver.measurements import Measurements, _checked_rows, _columns, _rows_of, measurements_csv, read_measurements
+from solver.measurements import (Measurements, _checked_rows, _columns, _rows_of, measurements_csv, pose_groups,
+                                 read_measurements)
 from solver.robotfile import load_robot
 
 REPO = Path(__file__).resolve().parents[1]
@@ -111,3 +112,33 @@ def test_without_a_robot_a_joint_beyond_any_reading_is_refused_both_ways(reading
     path.write_text("\n".join(lines) + "\n")
     columns, checked = _both(path, limits=False)
     assert columns is None and isinstance(checked, InputError) and "beyond any real reading" in str(checked)
+
+
+@pytest.mark.parametrize("pose", [
+    np.repeat(np.arange(50), 3),                                 # a campaign's order: the scan
+    np.array([7, 7, 9, 12, 12, 12, 40]),
+    np.array([-2**63, -2**63, 0, 2**63 - 1]),                    # the int64 extremes, in order
+    np.array([5]),
+    np.array([3, 1, 3, 2, 1, 9, 0]),                             # out of order: np.unique's sort
+    np.array([1, 1, 0, 0]),
+    np.array([], dtype=np.int64),
+])
+def test_pose_groups_are_numpy_uniques(pose: np.ndarray) -> None:
+    """``pose_groups`` skips the sort for readings in pose order and must give np.unique's first
+    rows and inverse, dtype included, in every order (the fit's per-pose kinematics index by them)."""
+    _, first, inverse = np.unique(pose, return_index=True, return_inverse=True)
+    got_first, got_inverse = pose_groups(pose)
+    assert np.array_equal(got_first, first) and np.array_equal(got_inverse, inverse.reshape(-1))
+    assert got_first.dtype == first.dtype and got_inverse.dtype == inverse.dtype
+
+
+def test_readings_out_of_pose_order_group_as_in_order(readings: Measurements) -> None:
+    """The same readings shuffled give each pose the same joints and approach, and each reading
+    its own pose's row."""
+    order = np.random.default_rng(4).permutation(len(readings))
+    shuffled = readings.select(order)
+    q, row = readings.joints_by_pose()
+    q_s, row_s = shuffled.joints_by_pose()
+    assert np.array_equal(q, q_s) and np.array_equal(q_s[row_s], shuffled.q)
+    assert np.array_equal(readings.approach_by_pose(), shuffled.approach_by_pose())
+    assert np.array_equal(q[row], readings.q)
