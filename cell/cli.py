@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import argparse
 import errno
+import gc
 import logging
 import os
 import sys
 from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable, Iterator, Sequence, cast
+from typing import TYPE_CHECKING, Any, Callable, Iterator, NoReturn, Sequence, cast
 
 from rich.console import Console
 from rich.markup import escape
@@ -1326,5 +1327,30 @@ def main(argv: Sequence[str] | None = None) -> int:
         return ExitCode.FAILED
 
 
+# allocations (net) between collections of the cyclic collector's youngest generation (``run``)
+GC_YOUNGEST = 5000
+
+
+def run() -> NoReturn:
+    """The ``cell`` program (``[project.scripts]``, ``python -m cell.cli``): ``main`` on the
+    command line, with two settings of the cyclic garbage collector for this process alone (a
+    program that calls ``main`` keeps its own).
+
+    - Its youngest generation is collected every GC_YOUNGEST allocations, not CPython 3.11's 700
+      (3.13 took 2,000). A command's imports make ~5x10^4 objects that live as long as the
+      process, and at 700 the collector walked them again and again while they were made: ~100 ms
+      of wall time, much of it cache misses, in a 100-pose ``cell solve`` of ~0.6 s (median of 20
+      interleaved runs). What is left to collect waits a little longer, a few thousand objects.
+    - On the way out, what the process made is frozen (``gc.freeze``), so the interpreter's last
+      collections, which look for cycles among every object of a process about to end, skip them
+      (~50 ms more). Cyclic garbage left at exit is then not finalised: nothing here relies on that
+      (files, sessions and recordings are closed where they are used; Python promises no
+      finalisers at exit either)."""
+    gc.set_threshold(GC_YOUNGEST, *gc.get_threshold()[1:])
+    code = main()
+    gc.freeze()
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -59,3 +59,37 @@ def test_solve_sum_loads_none_of_the_heavy_stacks(data_dir: Path, tmp_path: Path
     assert report["loaded"] == [], f"`cell solve --method sum` imported {report['loaded']}"
     assert report["entry_points"] == [], f"`cell solve --method sum` searched entry points {report['entry_points']}"
     assert (tmp_path / "calibration.yaml").exists()
+
+
+# Runs the `cell` program's entry as the console script does, and says at exit how the cyclic
+# collector was set (atexit handlers run after sys.exit, before the interpreter's last collections).
+PROGRAM = r"""
+import atexit, gc, sys
+atexit.register(lambda: print("gc", gc.get_threshold()[0], gc.get_freeze_count() > 0, flush=True))
+sys.argv = ["cell", *sys.argv[1:]]
+from cell.cli import run
+run()
+"""
+
+
+def test_the_program_sets_the_collector_and_passes_the_exit_code_on(tmp_path: Path) -> None:
+    """``cell`` (``cell.cli.run``) collects the youngest generation every GC_YOUNGEST allocations
+    and freezes what it made on the way out; the command's exit code is the process's, for a
+    good command and for bad input."""
+    from cell.cli import GC_YOUNGEST
+    good = subprocess.run([sys.executable, "-c", PROGRAM, "simulate", str(ROBOT), "--out", str(tmp_path / "sim"),
+                           "--poses", "5", "--seed", "1"], cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert good.returncode == 0, good.stderr
+    assert good.stdout.strip().splitlines()[-1] == f"gc {GC_YOUNGEST} True"
+    bad = subprocess.run([sys.executable, "-c", PROGRAM, "solve", str(tmp_path / "nothing-here")],
+                         cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    assert bad.returncode == 2, bad.stderr
+    assert bad.stdout.strip().splitlines()[-1] == f"gc {GC_YOUNGEST} True"
+
+
+def test_main_in_a_program_of_its_own_leaves_the_collector_alone(tmp_path: Path) -> None:
+    """A program (or a test) that calls ``main`` keeps its own collector settings."""
+    import gc
+    before, frozen = gc.get_threshold(), gc.get_freeze_count()
+    assert main(["simulate", str(ROBOT), "--out", str(tmp_path / "sim"), "--poses", "5", "--seed", "1"]) == 0
+    assert gc.get_threshold() == before and gc.get_freeze_count() == frozen
