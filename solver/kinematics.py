@@ -84,17 +84,23 @@ def _joint_trig(model: RobotModel, q: np.ndarray,
 def _jacobian_buffer(shape: tuple[int, int, int], written: set[int]) -> np.ndarray:
     """A (P, M, 3) buffer, zero in every column not in ``written`` (those the caller fills in
     every row): fresh memory is not zeroed where it is written next (np.zeros would memset all of
-    it, or fault it in zeroed, first)."""
+    it, or fault it in zeroed, first). Within ``reusing_jacobians``, the front of the smallest
+    pooled buffer nothing references that is large enough: a fit's trials, on its free columns,
+    are written into the memory of the full start Jacobian."""
     pool = _POOL.get()
-    for buf in pool or ():
-        # referenced only by the pool, this loop and getrefcount's argument: no view is alive
-        if buf.shape == shape and sys.getrefcount(buf) <= 3:
-            return _zero_unwritten(buf, written)
-    buf = _zero_unwritten(np.empty(shape), written)
+    size = shape[0] * shape[1] * shape[2]
+    # referenced only by the pool, this loop and getrefcount's argument: no view is alive (a view
+    # of a view refers to the buffer itself, numpy's base)
+    free = [buf for buf in pool or () if buf.size >= size and sys.getrefcount(buf) <= 3]
+    if free:
+        buf = min(free, key=lambda b: b.size)
+        del free
+        return _zero_unwritten(buf.reshape(-1)[:size].reshape(shape), written)
+    buf = np.empty(shape)
     if pool is not None:
         pool.append(buf)
         del pool[:-POOL_SIZE]
-    return buf
+    return _zero_unwritten(buf, written)
 
 
 def _zero_unwritten(buf: np.ndarray, written: set[int]) -> np.ndarray:
@@ -293,8 +299,12 @@ def point_positions(model: RobotModel, q: np.ndarray, smr: np.ndarray,
 
 def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
                             pose_of_row: np.ndarray | None = None,
-                            approach: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Points (M, 3) and their Jacobian (M, 3, P), columns in ``model.layout`` order.
+                            approach: np.ndarray | None = None,
+                            columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Points (M, 3) and their Jacobian (M, 3, P), columns in ``model.layout`` order; with
+    ``columns`` (distinct layout indices) only those, (M, 3, len(columns)) in that order: a fit
+    needs only its free parameters' columns, and what it leaves out is neither computed nor
+    stored (``solver.lm``).
 
     Row m is SMR ``smr[m]`` (0-based) at joint readings ``q[m]`` (radians), or at
     ``q[pose_of_row[m]]`` when given (the chain is then walked once per pose, not per reading);
@@ -321,17 +331,27 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     errors = layout.joint_errors
     phi = np.empty((n_pose, model.n_joints, errors.stop - errors.start)) if model.joint_errors else None
     chain = CHAINS[model.convention]
-    columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
-               for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
+    slot = _column_slots(layout.size, columns)         # layout column -> its place in J, or -1
+    chain_columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
+                     for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
     # base columns (motion -1): B · [Exp(r) | t] moves p by base_R t and (base_R r) x (p - base_t)
     base_R, base_t, base_cols = model.base[:3, :3], model.base[:3, 3], layout.base
-    columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
+    chain_columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
+    # the joint errors' columns are made from the theta columns (below): those are computed even
+    # when not asked for, into a buffer of their own
+    theta_cols = layout.joint_columns["theta"]
+    errors_wanted = np.flatnonzero(slot[errors] >= 0) if phi is not None else np.zeros(0, dtype=np.intp)
+    unasked = [int(c) for c in theta_cols if slot[c] < 0] if errors_wanted.size else []
+    chain_columns = [col for col in chain_columns if slot[col[0]] >= 0 or col[0] in unasked]
     # in chain order: consecutive rotations with no translation between share their origin, and
     # so p - origin (alpha_i, beta_i and theta_i+1 turn about the same point)
-    columns.sort(key=lambda col: col[1])
+    chain_columns.sort(key=lambda col: col[1])
     kinds = [kind for _ in range(model.n_joints) for _, kind, _ in chain]
     origin_of = {-1: -1, **{m: sum(k == "T" for k in kinds[:m]) for m in range(len(kinds))}}
-    Jt = _jacobian_buffer((layout.size, n_row, 3), {c for c, _, _ in columns})    # the rest start at zero
+    n_out = int((slot >= 0).sum())
+    Jt = _jacobian_buffer((n_out, n_row, 3), {int(slot[c]) for c, _, _ in chain_columns if slot[c] >= 0})
+    extra = np.empty((len(unasked), n_row, 3))         # the rest of Jt starts at zero
+    dest = {c: Jt[slot[c]] if slot[c] >= 0 else extra[unasked.index(c)] for c, _, _ in chain_columns}
     block = min(BLOCK, max(n_pose, 1))
     grid = np.empty((block, n_smr, 3))                 # a column on the block's grid (off-grid readings)
     # component-major scratch, (3, K, B): the cross products run over the poses, the innermost axis
@@ -370,8 +390,8 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
             spread[size] = (np.arange(3)[None, None, :] * size + np.arange(size)[:, None, None]
                             + np.zeros((1, n_smr, 1), dtype=np.intp)).ravel()
         d_origin = None                                 # whose p - origin ``d`` holds
-        for c, motion, kind in columns:
-            out = Jt[c, rows].reshape(size, n_smr, 3) if on_grid else grid[:size]
+        for c, motion, kind in chain_columns:
+            out = dest[c][rows].reshape(size, n_smr, 3) if on_grid else grid[:size]
             if kind == "T":                                                          # d p / d length
                 source = axes[motion] if motion >= 0 else np.repeat(base_R[:, c - base_cols.start], size)
                 np.take(source.reshape(-1), spread[size], out=out.reshape(-1), mode="clip")
@@ -389,18 +409,46 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
                     np.multiply(a[z], d[y], out=w[1])
                     np.subtract(w[0], w[1], out=by_x[x])
             if not on_grid:
-                Jt[c, rows] = out.reshape(-1, 3)[local]
+                dest[c][rows] = out.reshape(-1, 3)[local]
         del f, axes, origins                # before the next block's walk: one block's frames at a time
     for k, block in enumerate(layout.smr_blocks):                                 # d p / d s_k
-        if on_grid:             # SMR k's readings are every n_smr-th row, one per pose, in order
-            Jt[block, k::n_smr, :] = flange_R.transpose(2, 0, 1)
-        else:
-            rows = smr == k
-            Jt[block, rows, :] = flange_R[pose_of_row[rows]].transpose(2, 0, 1)
-    if phi is not None:
+        axes_k = [a for a in range(3) if slot[block.start + a] >= 0]     # s_k's coordinates asked for
+        if not axes_k:
+            continue
+        # SMR k's readings: on the grid every n_smr-th row, one per pose, in order
+        rows_k = slice(k, None, n_smr) if on_grid else smr == k
+        R_k = flange_R if on_grid else flange_R[pose_of_row[rows_k]]
+        for a in axes_k:
+            Jt[slot[block.start + a], rows_k, :] = R_k[:, :, a]
+    if phi is not None and errors_wanted.size:
         # dq_i = Phi_i(q) c: d p / d c = (d p / d q_i) Phi_i, and d p / d q_i is joint i's theta column
-        Jt[errors] = np.einsum("imx,mic->cmx", Jt[layout.joint_columns["theta"]], phi[pose_of_row])
+        theta = np.stack([dest[int(c)] for c in theta_cols])
+        Jt[_as_slice(slot[errors][errors_wanted])] = np.einsum(
+            "imx,mic->cmx", theta, phi[pose_of_row][:, :, _as_slice(errors_wanted)])
     return p, Jt.transpose(1, 2, 0)
+
+
+def _column_slots(size: int, columns: np.ndarray | None) -> np.ndarray:
+    """(size,) where each layout column goes in a Jacobian of ``columns`` (None: all, in layout
+    order), -1 where it is left out."""
+    if columns is None:
+        return np.arange(size)
+    columns = np.asarray(columns)
+    if columns.ndim != 1 or (columns.size and (columns.dtype.kind not in "iu" or columns.min() < 0
+                                                 or columns.max() >= size)):
+        raise ValueError(f"columns must be layout indices 0..{size - 1}")
+    slot = np.full(size, -1)
+    slot[columns] = np.arange(columns.size)
+    if (slot >= 0).sum() != columns.size:
+        raise ValueError("columns must be distinct")
+    return slot
+
+
+def _as_slice(index: np.ndarray) -> slice | np.ndarray:
+    """``index`` as a slice when it is a run of consecutive integers (a view, not a gather)."""
+    if index.size and (np.diff(index) == 1).all():
+        return slice(int(index[0]), int(index[-1]) + 1)
+    return index
 
 
 def smr_view_angles(model: RobotModel, q: np.ndarray, normals: np.ndarray) -> np.ndarray:

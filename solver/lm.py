@@ -27,7 +27,7 @@ are an error rather than a fit, and a trial whose residuals or Jacobian are not 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Callable
+from typing import Protocol
 
 import numpy as np
 
@@ -44,17 +44,23 @@ BY_COST, BY_STEP, BY_GRADIENT = "relative cost change below ftol", "step below x
 BY_DAMPING = "no step lowers the cost any further"
 BY_CAP, BY_REJECTIONS = "iteration cap reached", "no step accepted within the damping bound"
 
-# residuals (m,) and their Jacobian (m, P) over the model's full parameter vector, both fresh
-# arrays the caller may overwrite (the robust fit weights the Jacobian in place: at 10^5 poses a
-# copy per evaluation is 300 MB); a function of the model: LM may evaluate one model again
-ResidualFn = Callable[[RobotModel], tuple[np.ndarray, np.ndarray]]
+class ResidualFn(Protocol):
+    """Residuals (m,) and their Jacobian at ``model``: (m, P) over the full parameter vector, or
+    with ``columns`` (distinct parameter indices) (m, len(columns)), column c the derivative by
+    parameter ``columns[c]``. LM asks for its free columns only: at 10^4 poses x 3 SMRs the
+    other 7 of 40 were a sixth of each trial's Jacobian and a third of its J^T J. Both arrays
+    are fresh, and the caller may overwrite them (the robust fit weights the Jacobian in place:
+    at 10^5 poses a copy per evaluation is 300 MB); a function of the model and the columns: LM
+    may evaluate one model again."""
+
+    def __call__(self, model: RobotModel, columns: np.ndarray | None = None, /) -> tuple[np.ndarray, np.ndarray]: ...
 
 
 @dataclass(frozen=True)
 class LMResult:
     model: RobotModel
     residuals: np.ndarray
-    jacobian: np.ndarray        # (m, P) at the solution, full parameter vector
+    jacobian: np.ndarray        # (m, len(free)) at the solution: the free columns, in ``free`` order
     cost: float                 # sum of squared residuals
     iterations: int
     converged: bool
@@ -69,8 +75,9 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
     holding ``residuals(model)`` when the caller has it already (the identifiability test needs
     the same Jacobian; at 10^4 poses one evaluation is a tenth of the fit). The list is emptied:
     the arrays are handed over, so the caller's reference does not keep a 300 MB Jacobian (at
-    10^5 poses) alive beside the fit's own. ``gram``: J^T J of ``start``'s Jacobian if the caller
-    has it (``Identifiability.gram``)."""
+    10^5 poses) alive beside the fit's own; its Jacobian has every column (P), and ``gram`` is
+    its J^T J if the caller has it (``Identifiability.gram``). Every other evaluation asks
+    ``residuals`` for the ``free`` columns alone."""
     with reusing_jacobians():        # a dropped trial's or iterate's Jacobian memory serves the next
         return _levenberg_marquardt(model, residuals, free, max_iterations, ftol, xtol, gtol, start,
                                     gram if start else None)
@@ -79,15 +86,31 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
 def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarray,
                          max_iterations: int, ftol: float, xtol: float, gtol: float,
                          start: list[tuple[np.ndarray, np.ndarray]] | None, gram: np.ndarray | None) -> LMResult:
+    free = np.asarray(free)
     scale = model.parameter_scale()[free]
     n_params = model.layout.size
-    r, J0 = start.pop() if start else residuals(model)
-    # the normal equations, formed on the whole Jacobian and restricted below: at 10^5 readings
-    # gathering the free columns cost more than the products (the scaled system's condition is
-    # the identified set's, ~10^2-10^4, so squaring it loses nothing that counts). They are formed
-    # once per Jacobian, when it comes, and tell whether it is finite: a NaN or inf anywhere in
-    # J makes its column's sum of squares one (no pass over J of its own).
-    JtJ = J0.T @ J0 if gram is None else gram
+
+    def evaluate(m: RobotModel) -> tuple[np.ndarray, np.ndarray]:
+        """``residuals`` on the free columns, their count checked (a wrong one would pair
+        derivatives with the wrong parameters)."""
+        r_, J_ = residuals(m, free)
+        if J_.shape != (r_.shape[0], free.size):
+            raise ValueError(f"the residual function gave a {J_.shape} Jacobian for {r_.shape[0]} "
+                             f"residuals and {free.size} columns asked for")
+        return r_, J_
+
+    # ``whole``: the iterate's Jacobian has every column (the caller's start), else only the free
+    given = bool(start)
+    r, J0 = start.pop() if start else evaluate(model)
+    whole = given and not np.array_equal(free, np.arange(n_params))
+    # the normal equations (of the free columns; the caller's start's are restricted below: at
+    # 10^5 readings gathering the free columns cost more than the products). The scaled system's
+    # condition is the identified set's, ~10^2-10^4, so squaring it loses nothing that counts.
+    # They are formed once per Jacobian, when it comes, and tell whether it is finite: a NaN or
+    # inf anywhere in J makes its column's sum of squares one (no pass over J of its own).
+    JtJ = (J0.T @ J0 if gram is None else gram)
+    if whole:
+        JtJ = JtJ[np.ix_(free, free)]
     if not (np.isfinite(r).all() and np.isfinite(JtJ).all()):
         raise ValueError("the residuals or their Jacobian are not finite at the start; nothing to fit")
     J: np.ndarray | None = J0
@@ -95,18 +118,20 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
     cost = float(r @ r)
 
     def jacobian() -> np.ndarray:
-        """The iterate's Jacobian for the result: evaluated again if a trial took its memory."""
-        return J if J is not None else residuals(model)[1]
+        """The iterate's free columns for the result: evaluated again if a trial took its memory."""
+        if J is None:
+            return evaluate(model)[1]
+        return J[:, free] if whole else J
 
     mu, nu = None, 2.0
     it = 0
     for it in range(1, max_iterations + 1):
         assert J is not None            # every accepted trial brings its Jacobian
-        A = JtJ[np.ix_(free, free)] * np.outer(scale, scale)
-        g = (J.T @ r)[free] * scale
+        A = JtJ * np.outer(scale, scale)
+        g = ((J.T @ r)[free] if whole else J.T @ r) * scale
         norms = np.sqrt(np.diag(A)) * np.sqrt(cost)
         if cost == 0.0 or (np.abs(g) <= gtol * np.maximum(norms, 1e-300)).all():
-            return LMResult(model, r, J, cost, it - 1, True, BY_GRADIENT)
+            return LMResult(model, r, jacobian(), cost, it - 1, True, BY_GRADIENT)
         diag = np.maximum(np.diag(A), 1e-12 * np.diag(A).max())
         if mu is None:
             mu = TAU
@@ -128,7 +153,7 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
             # memory (``reusing_jacobians``), not into fresh pages, and the fit holds one
             # Jacobian, not two. Should the fit then stop at this iterate, it is evaluated again.
             J = J_new = None
-            r_new, J_new = residuals(trial)
+            r_new, J_new = evaluate(trial)
             cost_new = float(r_new @ r_new)
             predicted = -(step_s @ g) - 0.5 * step_s @ A @ step_s   # > 0 for a descent step
             rho = (cost - cost_new) / max(2.0 * predicted, 1e-300)  # cost = |r|^2, model 2x
@@ -145,7 +170,7 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
         else:
             return LMResult(model, r, jacobian(), cost, it, False, BY_REJECTIONS)
         small_gain = cost - cost_new <= ftol * cost and 2.0 * predicted <= ftol * cost and rho <= 2.0
-        model, r, J, cost, JtJ = trial, r_new, J_new, cost_new, JtJ_new
+        model, r, J, cost, JtJ, whole = trial, r_new, J_new, cost_new, JtJ_new, False
         if small_gain:
             return LMResult(model, r, J, cost, it, True, BY_COST)
     return LMResult(model, r, jacobian(), cost, it, False, BY_CAP)

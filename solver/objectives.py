@@ -20,8 +20,8 @@ def point_residuals(data: Measurements) -> ResidualFn:
     q_pose, pose_of_row = data.joints_by_pose()
     approach = data.approach_by_pose()
 
-    def fn(model: RobotModel) -> tuple[np.ndarray, np.ndarray]:
-        p, J = identification_jacobian(model, q_pose, data.smr, pose_of_row, approach)
+    def fn(model: RobotModel, columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        p, J = identification_jacobian(model, q_pose, data.smr, pose_of_row, approach, columns)
         return (p - data.xyz).ravel(), J.reshape(-1, J.shape[2])
     return fn
 
@@ -48,8 +48,8 @@ def pose_residuals(data: Measurements, n_smrs: int) -> ResidualFn:
     smr = np.tile(np.arange(3), q.shape[0])
     pose_of_row = np.repeat(np.arange(q.shape[0]), 3)
 
-    def fn(model: RobotModel) -> tuple[np.ndarray, np.ndarray]:
-        p, J = identification_jacobian(model, q, smr, pose_of_row, approach)
+    def fn(model: RobotModel, columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        p, J = identification_jacobian(model, q, smr, pose_of_row, approach, columns)
         P = p.reshape(-1, 3, 3)
         Jp = J.reshape(-1, 9, J.shape[2])                      # (N, 9, P)
         weight = np.sqrt(((model.smrs - model.smrs.mean(axis=0)) ** 2).sum(axis=1).mean())

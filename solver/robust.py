@@ -80,8 +80,9 @@ def robust_fit(model: RobotModel, residuals: ResidualFn, free: np.ndarray, group
         weights = new
         root = np.repeat(np.sqrt(weights), group)
 
-        def weighted(m: RobotModel, root: np.ndarray = root) -> tuple[np.ndarray, np.ndarray]:
-            r_, J_ = residuals(m)
+        def weighted(m: RobotModel, columns: np.ndarray | None = None,
+                     root: np.ndarray = root) -> tuple[np.ndarray, np.ndarray]:
+            r_, J_ = residuals(m, columns)
             J_ *= root[:, None]         # in place: a ResidualFn returns fresh arrays (solver.lm)
             return r_ * root, J_
         lm = levenberg_marquardt(lm.model, weighted, free)

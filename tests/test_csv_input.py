@@ -201,8 +201,8 @@ def test_calibrate_refuses_non_finite_readings(readings: Measurements) -> None:
 def test_lm_refuses_non_finite_residuals() -> None:
     model = load_robot(ROBOT)
 
-    def residuals(m):
-        return np.full(6, np.nan), np.ones((6, m.layout.size))
+    def residuals(m, columns=None):
+        return np.full(6, np.nan), np.ones((6, m.layout.size))[:, slice(None) if columns is None else columns]
     with pytest.raises(ValueError, match="not finite"):
         levenberg_marquardt(model, residuals, np.arange(3))
 
@@ -213,11 +213,11 @@ def test_lm_rejects_a_step_to_a_non_finite_jacobian() -> None:
     model = load_robot(ROBOT)
     calls = []
 
-    def residuals(m):          # a function of the model, as every objective (LM may ask twice)
+    def residuals(m, columns=None):    # a function of the model, as every objective (LM may ask twice)
         calls.append(1)
         if np.array_equal(m.parameter_vector(), model.parameter_vector()):
-            return np.ones(6), np.eye(6, m.layout.size)
-        return np.full(6, 0.5), np.full((6, m.layout.size), np.nan)
+            return np.ones(6), np.eye(6, m.layout.size)[:, slice(None) if columns is None else columns]
+        return np.full(6, 0.5), np.full((6, m.layout.size), np.nan)[:, slice(None) if columns is None else columns]
     result = levenberg_marquardt(model, residuals, np.arange(6))
     assert np.isfinite(result.jacobian).all() and np.array_equal(result.residuals, np.ones(6))
     assert len(calls) <= 100

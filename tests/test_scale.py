@@ -169,6 +169,27 @@ def test_reused_jacobian_memory_never_touches_a_held_jacobian(nominal: RobotMode
         assert np.array_equal(held, kept)
 
 
+def test_a_jacobian_of_fewer_columns_reuses_a_dropped_whole_one(nominal: RobotModel) -> None:
+    """An LM trial on the free columns is written into the memory of the whole start Jacobian it
+    follows (a fit holds no more memory than with whole trials), and the front of a buffer a
+    held Jacobian sits in is never handed out again."""
+    model, other = perturbed(nominal, 1), perturbed(nominal, 2)
+    q = np.random.default_rng(3).uniform(-2.5, 2.5, (20, model.n_joints))
+    rows, smr = np.repeat(np.arange(20), 3), np.tile(np.arange(3), 20)
+    free = np.arange(2, model.layout.size, 2)
+    _, expected = identification_jacobian(other, q, smr, rows, columns=free)
+    with kinematics.reusing_jacobians():
+        _, whole = identification_jacobian(model, q, smr, rows)
+        address = whole.__array_interface__["data"][0]
+        del whole
+        _, trial = identification_jacobian(other, q, smr, rows, columns=free)
+        assert trial.__array_interface__["data"][0] == address and np.array_equal(trial, expected)
+        kept = trial.copy()
+        _, second = identification_jacobian(model, q, smr, rows, columns=free)
+        assert not np.shares_memory(trial, second)
+        assert np.array_equal(trial, kept)
+
+
 def test_readings_trig_kept_within_a_calibration_changes_no_bit(model: RobotModel) -> None:
     """Within ``reusing_jacobians`` the readings' cosines and sines are computed once and kept
     by value: walks and Jacobians equal those outside bit for bit, and readings changed in place

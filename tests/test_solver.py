@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 from drivers.sim.world import SimWorld, make_world
-from solver.calibrate import calibrate, holdout_poses
+from solver.calibrate import calibrate, holdout_poses, with_model
+from solver.compliance import compliance_for
 from solver.identifiability import analyse
+from solver.joint_errors import backlash_for, periodic_for
 from solver.kinematics import identification_jacobian, point_positions
 from solver.lm import levenberg_marquardt
 from solver.measurements import Measurements
@@ -68,6 +70,35 @@ def test_jacobian_per_pose_equals_per_reading(nominal: RobotModel) -> None:
     p1, J1 = identification_jacobian(model, q, smr, pose_of_row)
     p2, J2 = identification_jacobian(model, q[pose_of_row], smr)
     assert np.array_equal(p1, p2) and np.array_equal(J1, J2)
+
+
+@pytest.mark.parametrize("on_grid", [True, False])
+def test_jacobian_of_chosen_columns_is_those_of_the_whole(nominal: RobotModel, on_grid: bool) -> None:
+    """Asked for some columns, in any order, the Jacobian holds exactly those of the whole, the
+    joint errors' columns too when the theta columns they are made from are not asked for."""
+    rng = np.random.default_rng(4)
+    model = perturbed(nominal, rng)
+    model = replace(model, compliance=compliance_for(model), periodic=periodic_for(model), backlash=backlash_for(model))
+    model = model.retract(rng.normal(0, 1e-3, model.layout.size) * model.parameter_scale() * 1e3)
+    q = rng.uniform(-2, 2, (25, 6))
+    approach = q + rng.normal(0, 0.05, q.shape)
+    pose_of_row, smr = np.repeat(np.arange(25), 3), np.tile(np.arange(3), 25)
+    if not on_grid:
+        keep = rng.permutation(75)[:50]
+        pose_of_row, smr = pose_of_row[keep], smr[keep]
+    p, J = identification_jacobian(model, q, smr, pose_of_row, approach)
+    layout = model.layout
+    thetas = set(layout.joint_columns["theta"].tolist())
+    no_theta = np.array([c for c in range(layout.size) if c not in thetas])
+    assert no_theta.size < layout.size and layout.joint_errors.stop > layout.joint_errors.start
+    smr_partly = np.array([layout.smr_blocks[1].start + 2, layout.smr_blocks[0].start, 3])
+    for columns in (no_theta, no_theta[::-1], rng.permutation(layout.size)[:17], smr_partly,
+                    np.arange(layout.joint_errors.start, layout.joint_errors.stop), np.zeros(0, dtype=int)):
+        p_c, J_c = identification_jacobian(model, q, smr, pose_of_row, approach, columns)
+        assert np.array_equal(p_c, p) and np.array_equal(J_c, J[:, :, columns]), columns
+    for bad in (np.array([0, 0]), np.array([layout.size]), np.array([-1]), np.array([0.0])):
+        with pytest.raises(ValueError, match="columns"):
+            identification_jacobian(model, q, smr, pose_of_row, approach, bad)
 
 
 # ------------------------------------------------------------------- identifiability
@@ -209,14 +240,61 @@ def test_lm_evaluates_each_trial_into_the_iterates_jacobian_memory(nominal: Robo
     free = analyse(objective(start)[1], start.parameter_scale(), start.parameter_names()).identified
     buffers = []
 
-    def recording(model: RobotModel) -> tuple[np.ndarray, np.ndarray]:
-        r, J = objective(model)
+    def recording(model: RobotModel, columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        r, J = objective(model, columns)
         buffers.append(J.__array_interface__["data"][0])
         return r, J
     done = levenberg_marquardt(start, recording, free)
     assert done.converged and len(buffers) >= 3 and len(set(buffers)) == 1
     r, J = objective(done.model)
-    assert np.array_equal(done.residuals, r) and np.array_equal(done.jacobian, J)
+    assert np.array_equal(done.residuals, r) and np.array_equal(done.jacobian, J[:, free])
+
+
+@pytest.mark.parametrize("parts", [(), ("compliance", "periodic", "backlash")])
+def test_lm_on_the_free_columns_is_the_fit_on_whole_jacobians(nominal: RobotModel, parts: tuple[str, ...]) -> None:
+    """LM asks its objective for the free columns alone (solver.lm.ResidualFn), starting, as a
+    calibration does, from the whole start Jacobian and its J^T J: the same iterates, steps and
+    stop as from whole Jacobians with the free columns taken out afterwards, and the free columns
+    at the solution. With joint errors the theta columns their columns are made from are held
+    (j1.theta, j6.theta) while the error columns are free."""
+    world = make_world(nominal, seed=6)
+    data, _ = world.dataset(300, 6)
+    initial = register(with_model(nominal, data, parts), data)
+    objective = point_residuals(data)
+    first = objective(initial)
+    ident = analyse(first[1], initial.parameter_scale(), initial.parameter_names(),
+                    preference=initial.layout.preference)
+    free, layout = ident.identified, initial.layout
+    held = set(range(layout.size)) - set(free.tolist())
+    assert held and (not parts or (held & set(layout.joint_columns["theta"].tolist())
+                                   and set(range(layout.joint_errors.start, layout.joint_errors.stop)) & set(free.tolist())))
+    asked: list[np.ndarray | None] = []
+
+    def compact(model: RobotModel, columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        asked.append(columns)
+        return objective(model, columns)
+
+    def whole(model: RobotModel, columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        r, J = objective(model)
+        return r, J if columns is None else J[:, columns]
+    fit = levenberg_marquardt(initial, compact, free, start=[first], gram=ident.gram)
+    reference = levenberg_marquardt(initial, whole, free, start=[objective(initial)], gram=ident.gram)
+    assert asked and all(c is not None and np.array_equal(c, free) for c in asked)
+    assert fit.iterations == reference.iterations >= 2 and fit.reason == reference.reason
+    np.testing.assert_allclose(fit.model.parameter_vector(), reference.model.parameter_vector(), rtol=1e-13, atol=1e-13)
+    r, J = objective(fit.model)
+    assert fit.jacobian.shape == (r.size, free.size)
+    np.testing.assert_allclose(fit.jacobian, J[:, free], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fit.residuals, r, rtol=0, atol=1e-12)
+
+
+def test_lm_refuses_a_jacobian_without_the_columns_it_asked_for(nominal: RobotModel) -> None:
+    """An objective that ignores ``columns`` would pair derivatives with the wrong parameters."""
+    world = make_world(nominal, seed=6)
+    data, _ = world.dataset(30, 6)
+    objective = point_residuals(data)
+    with pytest.raises(ValueError, match="columns asked for"):
+        levenberg_marquardt(register(nominal, data), lambda model, columns=None: objective(model), np.arange(20))
 
 
 def test_pose_table_of_readings_out_of_order_with_missing_smrs() -> None:
