@@ -15,6 +15,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -356,7 +357,6 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     grid = np.empty((block, n_smr, 3))                 # a column on the block's grid (off-grid readings)
     # component-major scratch, (3, K, B): the cross products run over the poses, the innermost axis
     p_c, d_c, w_c = np.empty((3, n_smr, block)), np.empty((3, n_smr, block)), np.empty((2, n_smr, block))
-    spread: dict[int, np.ndarray] = {}                  # block size -> translation columns' gather
     if not on_grid:
         order = np.argsort(pose_of_row, kind="stable")     # the readings, block by block
         bounds = np.searchsorted(pose_of_row[order], np.arange(0, n_pose + block, block))
@@ -371,8 +371,10 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
         flange_R[b] = f.flange_R
         if phi is not None:
             phi[b] = f.error_design
-        # (B, K, 3); R s_k for every pose as one stacked matrix product (2x einsum's time)
-        p_grid = f.flange_t[:, None, :] + (f.flange_R @ model.smrs.T).transpose(0, 2, 1)
+        # (B, K, 3); R s_k for every pose as one matrix product, the rotations' rows stacked:
+        # one BLAS call (a stacked product of 3 x 3 matrices, numpy's own loop, took 4x as long)
+        Rs = (f.flange_R.reshape(-1, 3) @ model.smrs.T).reshape(size, 3, n_smr)
+        p_grid = f.flange_t[:, None, :] + Rs.transpose(0, 2, 1)
         axes = f.motion_axes.reshape(-1, 3, size)       # (motion, component, pose)
         origins = f.motion_origins.reshape(-1, 3, size)
         if on_grid:
@@ -384,17 +386,13 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
             p[rows] = p_grid.reshape(-1, 3)[local]
         pc, d, w = p_c[..., :size], d_c[..., :size], w_c[..., :size]
         pc[...] = p_grid.transpose(2, 1, 0)
-        if size not in spread:
-            # element (pose, SMR, x) of a translation column is element (x, pose) of its axis: a
-            # gather with long loops (a broadcast copy runs numpy's loops three elements long)
-            spread[size] = (np.arange(3)[None, None, :] * size + np.arange(size)[:, None, None]
-                            + np.zeros((1, n_smr, 1), dtype=np.intp)).ravel()
+        spread = _spread(size, n_smr)
         d_origin = None                                 # whose p - origin ``d`` holds
         for c, motion, kind in chain_columns:
             out = dest[c][rows].reshape(size, n_smr, 3) if on_grid else grid[:size]
             if kind == "T":                                                          # d p / d length
                 source = axes[motion] if motion >= 0 else np.repeat(base_R[:, c - base_cols.start], size)
-                np.take(source.reshape(-1), spread[size], out=out.reshape(-1), mode="clip")
+                np.take(source.reshape(-1), spread, out=out.reshape(-1), mode="clip")
             else:                                  # d p / d angle = axis x (p - origin), per component
                 if motion >= 0:
                     a, o = axes[motion][:, None, :], origins[motion][:, None, :]
@@ -426,6 +424,17 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
         Jt[_as_slice(slot[errors][errors_wanted])] = np.einsum(
             "imx,mic->cmx", theta, phi[pose_of_row][:, :, _as_slice(errors_wanted)])
     return p, Jt.transpose(1, 2, 0)
+
+
+@lru_cache(maxsize=8)
+def _spread(size: int, n_smr: int) -> np.ndarray:
+    """Where element (pose, SMR, x) of a translation column is in its axis (3, size): a gather
+    with long loops (a broadcast copy runs numpy's loops three elements long). Kept: every
+    Jacobian of a fit gathers with the same (half a millisecond each at 10^4 poses)."""
+    index = (np.arange(3)[None, None, :] * size + np.arange(size)[:, None, None]
+             + np.zeros((1, n_smr, 1), dtype=np.intp)).ravel()
+    index.flags.writeable = False
+    return index
 
 
 def _column_slots(size: int, columns: np.ndarray | None) -> np.ndarray:
