@@ -148,28 +148,30 @@ def chain_frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None =
 
 
 def _frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None, full: bool, joints: bool,
-            by_component: bool = False, trig: tuple[np.ndarray, np.ndarray] | None = None) -> ChainFrames:
+            by_component: bool = False, trig: tuple[np.ndarray, np.ndarray] | None = None,
+            stored: tuple[frozenset[int], frozenset[int]] | None = None) -> ChainFrames:
     """``chain_frames``; ``by_component``: the motions stored component-major, ``trig``: cos and
     sin of ``q``, transposed, if known (``_walk``; the walk at q + dq of joint errors computes
-    its own and keeps none)."""
+    its own and keeps none); ``stored``: which motions' axes and origins (``_walk``)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if q.shape[1] != model.n_joints:
         raise ValueError(f"q has {q.shape[1]} joints, model has {model.n_joints}")
     terms = model.joint_errors
     if not terms:
-        return _walk(model, q, full, joints, by_component, trig)
+        return _walk(model, q, full, joints, by_component, trig, stored)
     if approach is not None:
         approach = np.atleast_2d(np.asarray(approach, dtype=float))
     phi = joint_errors.design(model, q, approach,
                               _walk(model, q, trig=trig) if any(t.needs_frames for t in terms) else None)
     dq = phi @ np.concatenate([t.coefficients for t in terms])
     deflected = q + dq
-    return replace(_walk(model, deflected, full, joints, by_component, _readings_trig(deflected, keep=False)),
+    return replace(_walk(model, deflected, full, joints, by_component, _readings_trig(deflected, keep=False), stored),
                    deflection=dq, error_design=phi)
 
 
 def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = True,
-          by_component: bool = False, trig: tuple[np.ndarray, np.ndarray] | None = None) -> ChainFrames:
+          by_component: bool = False, trig: tuple[np.ndarray, np.ndarray] | None = None,
+          stored: tuple[frozenset[int], frozenset[int]] | None = None) -> ChainFrames:
     """One walk down the chain, every output preallocated in its final layout, every step in
     place, BLOCK poses at a time so the running frame stays in cache (on 10^5 poses, whole-array
     steps and their temporaries ran from memory, 40x slower per pose than on 10^4). The running
@@ -177,7 +179,10 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = Tr
     frame (the other fields are empty); ``joints=False`` leaves out the joint frames
     (``chain_frames``); ``by_component``: ``motion_axes`` and ``motion_origins`` are stored
     (n, 5, 3, N), the layout the identification Jacobian's cross products run on, not the
-    ``ChainFrames`` one. ``trig``: cos and sin (n, N) of ``q`` if known (``_joint_trig``)."""
+    ``ChainFrames`` one. ``trig``: cos and sin (n, N) of ``q`` if known (``_joint_trig``).
+    ``stored`` (with ``by_component``): the motions (joint * 5 + step) whose axis, and whose
+    origin, are stored, the others' left unset: a Jacobian reads the axes of its columns' motions
+    and the origins of its rotations', and storing all 60 was a third of its walk."""
     n_pose, n = q.shape
     if n_pose == 1 and not full:
         return _walk_one(model, q)
@@ -204,8 +209,10 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = Tr
         for s, (m, key, kind, ax, value) in enumerate(steps):
             i = s // len(chain)
             if full and by_component:
-                axes[i, m, :, b] = cols[ax]
-                origins[i, m, :, b] = t
+                if stored is None or s in stored[0]:
+                    axes[i, m, :, b] = cols[ax]
+                if stored is None or s in stored[1]:
+                    origins[i, m, :, b] = t
             elif full:
                 axes[i, m, b] = cols[ax].T
                 origins[i, m, b] = t.T
@@ -347,6 +354,9 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     # in chain order: consecutive rotations with no translation between share their origin, and
     # so p - origin (alpha_i, beta_i and theta_i+1 turn about the same point)
     chain_columns.sort(key=lambda col: col[1])
+    # the walk stores what these columns read: their motions' axes, their rotations' origins
+    stored = (frozenset(motion for _, motion, _ in chain_columns if motion >= 0),
+              frozenset(motion for _, motion, kind in chain_columns if motion >= 0 and kind == "R"))
     kinds = [kind for _ in range(model.n_joints) for _, kind, _ in chain]
     origin_of = {-1: -1, **{m: sum(k == "T" for k in kinds[:m]) for m in range(len(kinds))}}
     n_out = int((slot >= 0).sum())
@@ -367,7 +377,7 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
         b = slice(b0, min(b0 + block, n_pose))
         size = b.stop - b0
         f = _frames(model, q[b], None if approach is None else approach[b], True, False, by_component=True,
-                    trig=(trig[0][:, b], trig[1][:, b]))
+                    trig=(trig[0][:, b], trig[1][:, b]), stored=stored)
         flange_R[b] = f.flange_R
         if phi is not None:
             phi[b] = f.error_design
