@@ -62,29 +62,36 @@ def register(model: RobotModel, data: Measurements, rounds: int = 8) -> RobotMod
     # with the readings) and SMR means (of R^T (B^-1 x - t)) are sums over the readings formed
     # once here, and the rounds are 3x3 algebra (they were 8 passes over every reading: 50 ms
     # at 10^4 poses). The readings are centred first (x = xbar + xc): no sum of ~3 m squares.
-    xbar = data.xyz.mean(axis=0)
-    xc = data.xyz - xbar
+    # sums over the readings by einsum: numpy's reductions along the first axis of an (N, 3) array
+    # run loops three long (0.6 ms for a mean of 3 x 10^4 points; einsum's, in the same order, 0.1)
     n = len(data)
+    xbar = np.einsum("mi->i", data.xyz) / n
+    xc = data.xyz - xbar
+    n_smr = model.n_smrs
+    # the usual campaign: every SMR at every pose, pose by pose; SMR k's readings are then every
+    # n_smr-th row (a view; a boolean gather of each was 0.2 ms)
+    grid = len(data) == q_pose.shape[0] * n_smr and bool(
+        (pose_of_row * n_smr + data.smr == np.arange(len(data))).all())
     sum_t, t_xc = np.zeros(3), np.zeros((3, 3))
     sums: list[tuple[int, np.ndarray, np.ndarray, np.ndarray] | None] = []   # per SMR: count, sum R,
     # sum R^T t, sum R_ia xc_j (i, a, j); None without readings
     every = np.arange(q_pose.shape[0])
     of_all: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None     # the sums over every pose
     for k in range(model.n_smrs):
-        rows = data.smr == k
-        if rows.any():
-            poses = pose_of_row[rows]
+        rows: slice | np.ndarray = slice(k, None, n_smr) if grid else data.smr == k
+        poses = pose_of_row[rows]
+        if poses.size:
             xk = xc[rows]
             if poses.size == every.size and np.array_equal(poses, every):
                 # read at every pose, in pose order (the usual campaign): the frames as they are,
                 # no gather, and their sums, the same for each such SMR, formed once
                 Rk, tk = frames.flange_R, frames.flange_t
                 if of_all is None:
-                    of_all = tk.sum(axis=0), Rk.sum(axis=0), np.einsum("mia,mi->a", Rk, tk)
+                    of_all = np.einsum("mi->i", tk), np.einsum("mia->ia", Rk), np.einsum("mia,mi->a", Rk, tk)
                 sum_tk, sum_Rk, sum_Rt_t = of_all
             else:
                 Rk, tk = frames.flange_R[poses], frames.flange_t[poses]
-                sum_tk, sum_Rk, sum_Rt_t = tk.sum(axis=0), Rk.sum(axis=0), np.einsum("mia,mi->a", Rk, tk)
+                sum_tk, sum_Rk, sum_Rt_t = np.einsum("mi->i", tk), np.einsum("mia->ia", Rk), np.einsum("mia,mi->a", Rk, tk)
             sum_t += sum_tk
             t_xc += tk.T @ xk
             sums.append((int(poses.size), sum_Rk, sum_Rt_t, (Rk.reshape(-1, 9).T @ xk).reshape(3, 3, 3)))
