@@ -17,6 +17,7 @@ from solver.metrics import evaluate
 from solver.model import se3_exp
 from solver.robotfile import load_robot, robot_from_yaml
 from solver.result import load_calibrated_model, write_result
+from solver.robust import row_norms
 from solver.yamlio import load_located
 from support import floor_mm
 
@@ -154,3 +155,11 @@ def test_robust_minimax_runs_on_the_trusted_readings(nominal) -> None:
 def cramer_rao(world, result, fit, true_fit, held) -> float:
     """The Cramér–Rao floor of ``result`` on ``held`` under ``world``'s tracker noise."""
     return cramer_rao_rms_mm(result.model, result.identified, fit, world.noise.sigma_mm(true_fit), held)
+
+
+@pytest.mark.parametrize("group", [1, 3, 6])
+def test_row_norms_are_numpys_to_the_bit(group: int) -> None:
+    """The robust weights compare these norms with a cut-off: they are np.linalg.norm's, bit for bit."""
+    rng = np.random.default_rng(group)
+    r = rng.normal(size=(5000, group)) * rng.uniform(1e-4, 1e2, size=(5000, 1))
+    assert np.array_equal(row_norms(r), np.linalg.norm(r, axis=1))
