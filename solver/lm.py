@@ -137,7 +137,7 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
             mu = TAU
         # the scaled step test comes before the trial is evaluated: a step below xtol cannot change
         # the answer by more than xtol, so it is not taken (MINPACK evaluates it first; here that
-        # is a whole Jacobian, the last of a 10^4-pose fit's four, and the step is rejected as
+        # is a Jacobian, the last of a 10^4-pose fit's four, and the step is rejected as
         # often as not)
         x_norm = float(np.linalg.norm(model.parameter_vector()[free] / scale))
         J_new: np.ndarray | None = None
