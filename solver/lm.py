@@ -48,7 +48,7 @@ class ResidualFn(Protocol):
     """Residuals (m,) and their Jacobian at ``model``: (m, P) over the full parameter vector, or
     with ``columns`` (distinct parameter indices) (m, len(columns)), column c the derivative by
     parameter ``columns[c]``. LM asks for its free columns only: at 10^4 poses x 3 SMRs the
-    other 7 of 40 were a sixth of each trial's Jacobian and a third of its J^T J. Both arrays
+    other 7 of 40 were ~2 of each trial's 15 ms of Jacobian and a third of its J^T J. Both arrays
     are fresh, and the caller may overwrite them (the robust fit weights the Jacobian in place:
     at 10^5 poses a copy per evaluation is 300 MB); a function of the model and the columns: LM
     may evaluate one model again."""
@@ -108,7 +108,7 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
     # condition is the identified set's, ~10^2-10^4, so squaring it loses nothing that counts.
     # They are formed once per Jacobian, when it comes, and tell whether it is finite: a NaN or
     # inf anywhere in J makes its column's sum of squares one (no pass over J of its own).
-    JtJ = (J0.T @ J0 if gram is None else gram)
+    JtJ = J0.T @ J0 if gram is None else gram
     if whole:
         JtJ = JtJ[np.ix_(free, free)]
     if not (np.isfinite(r).all() and np.isfinite(JtJ).all()):
