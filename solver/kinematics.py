@@ -15,6 +15,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass, replace
+from functools import lru_cache
 
 import numpy as np
 
@@ -84,17 +85,23 @@ def _joint_trig(model: RobotModel, q: np.ndarray,
 def _jacobian_buffer(shape: tuple[int, int, int], written: set[int]) -> np.ndarray:
     """A (P, M, 3) buffer, zero in every column not in ``written`` (those the caller fills in
     every row): fresh memory is not zeroed where it is written next (np.zeros would memset all of
-    it, or fault it in zeroed, first)."""
+    it, or fault it in zeroed, first). Within ``reusing_jacobians``, the front of the smallest
+    pooled buffer nothing references that is large enough: a fit's trials, on its free columns,
+    are written into the memory of the full start Jacobian."""
     pool = _POOL.get()
-    for buf in pool or ():
-        # referenced only by the pool, this loop and getrefcount's argument: no view is alive
-        if buf.shape == shape and sys.getrefcount(buf) <= 3:
-            return _zero_unwritten(buf, written)
-    buf = _zero_unwritten(np.empty(shape), written)
+    size = shape[0] * shape[1] * shape[2]
+    # referenced only by the pool, this loop and getrefcount's argument: no view is alive (a view
+    # of a view refers to the buffer itself, numpy's base)
+    free = [buf for buf in pool or () if buf.size >= size and sys.getrefcount(buf) <= 3]
+    if free:
+        buf = min(free, key=lambda b: b.size)
+        del free
+        return _zero_unwritten(buf.reshape(-1)[:size].reshape(shape), written)
+    buf = np.empty(shape)
     if pool is not None:
         pool.append(buf)
         del pool[:-POOL_SIZE]
-    return buf
+    return _zero_unwritten(buf, written)
 
 
 def _zero_unwritten(buf: np.ndarray, written: set[int]) -> np.ndarray:
@@ -141,28 +148,30 @@ def chain_frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None =
 
 
 def _frames(model: RobotModel, q: np.ndarray, approach: np.ndarray | None, full: bool, joints: bool,
-            by_component: bool = False, trig: tuple[np.ndarray, np.ndarray] | None = None) -> ChainFrames:
+            by_component: bool = False, trig: tuple[np.ndarray, np.ndarray] | None = None,
+            stored: tuple[frozenset[int], frozenset[int]] | None = None) -> ChainFrames:
     """``chain_frames``; ``by_component``: the motions stored component-major, ``trig``: cos and
     sin of ``q``, transposed, if known (``_walk``; the walk at q + dq of joint errors computes
-    its own and keeps none)."""
+    its own and keeps none); ``stored``: which motions' axes and origins (``_walk``)."""
     q = np.atleast_2d(np.asarray(q, dtype=float))
     if q.shape[1] != model.n_joints:
         raise ValueError(f"q has {q.shape[1]} joints, model has {model.n_joints}")
     terms = model.joint_errors
     if not terms:
-        return _walk(model, q, full, joints, by_component, trig)
+        return _walk(model, q, full, joints, by_component, trig, stored)
     if approach is not None:
         approach = np.atleast_2d(np.asarray(approach, dtype=float))
     phi = joint_errors.design(model, q, approach,
                               _walk(model, q, trig=trig) if any(t.needs_frames for t in terms) else None)
     dq = phi @ np.concatenate([t.coefficients for t in terms])
     deflected = q + dq
-    return replace(_walk(model, deflected, full, joints, by_component, _readings_trig(deflected, keep=False)),
+    return replace(_walk(model, deflected, full, joints, by_component, _readings_trig(deflected, keep=False), stored),
                    deflection=dq, error_design=phi)
 
 
 def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = True,
-          by_component: bool = False, trig: tuple[np.ndarray, np.ndarray] | None = None) -> ChainFrames:
+          by_component: bool = False, trig: tuple[np.ndarray, np.ndarray] | None = None,
+          stored: tuple[frozenset[int], frozenset[int]] | None = None) -> ChainFrames:
     """One walk down the chain, every output preallocated in its final layout, every step in
     place, BLOCK poses at a time so the running frame stays in cache (on 10^5 poses, whole-array
     steps and their temporaries ran from memory, 40x slower per pose than on 10^4). The running
@@ -170,7 +179,10 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = Tr
     frame (the other fields are empty); ``joints=False`` leaves out the joint frames
     (``chain_frames``); ``by_component``: ``motion_axes`` and ``motion_origins`` are stored
     (n, 5, 3, N), the layout the identification Jacobian's cross products run on, not the
-    ``ChainFrames`` one. ``trig``: cos and sin (n, N) of ``q`` if known (``_joint_trig``)."""
+    ``ChainFrames`` one. ``trig``: cos and sin (n, N) of ``q`` if known (``_joint_trig``).
+    ``stored`` (with ``by_component``): the motions (joint * 5 + step) whose axis, and whose
+    origin, are stored, the others' left unset: a Jacobian reads the axes of its columns' motions
+    and the origins of its rotations', and storing all 60 was a third of its walk."""
     n_pose, n = q.shape
     if n_pose == 1 and not full:
         return _walk_one(model, q)
@@ -197,8 +209,10 @@ def _walk(model: RobotModel, q: np.ndarray, full: bool = True, joints: bool = Tr
         for s, (m, key, kind, ax, value) in enumerate(steps):
             i = s // len(chain)
             if full and by_component:
-                axes[i, m, :, b] = cols[ax]
-                origins[i, m, :, b] = t
+                if stored is None or s in stored[0]:
+                    axes[i, m, :, b] = cols[ax]
+                if stored is None or s in stored[1]:
+                    origins[i, m, :, b] = t
             elif full:
                 axes[i, m, b] = cols[ax].T
                 origins[i, m, b] = t.T
@@ -293,8 +307,12 @@ def point_positions(model: RobotModel, q: np.ndarray, smr: np.ndarray,
 
 def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
                             pose_of_row: np.ndarray | None = None,
-                            approach: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Points (M, 3) and their Jacobian (M, 3, P), columns in ``model.layout`` order.
+                            approach: np.ndarray | None = None,
+                            columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Points (M, 3) and their Jacobian (M, 3, P), columns in ``model.layout`` order; with
+    ``columns`` (distinct layout indices) only those, (M, 3, len(columns)) in that order: a fit
+    needs only its free parameters' columns, and what it leaves out is neither computed nor
+    stored (``solver.lm``).
 
     Row m is SMR ``smr[m]`` (0-based) at joint readings ``q[m]`` (radians), or at
     ``q[pose_of_row[m]]`` when given (the chain is then walked once per pose, not per reading);
@@ -321,22 +339,34 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     errors = layout.joint_errors
     phi = np.empty((n_pose, model.n_joints, errors.stop - errors.start)) if model.joint_errors else None
     chain = CHAINS[model.convention]
-    columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
-               for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
+    slot = _column_slots(layout.size, columns)         # layout column -> its place in J, or -1
+    chain_columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
+                     for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
     # base columns (motion -1): B · [Exp(r) | t] moves p by base_R t and (base_R r) x (p - base_t)
     base_R, base_t, base_cols = model.base[:3, :3], model.base[:3, 3], layout.base
-    columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
+    chain_columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
+    # the joint errors' columns are made from the theta columns (below): those are computed even
+    # when not asked for, into a buffer of their own
+    theta_cols = layout.joint_columns["theta"]
+    errors_wanted = np.flatnonzero(slot[errors] >= 0) if phi is not None else np.zeros(0, dtype=np.intp)
+    unasked = [int(c) for c in theta_cols if slot[c] < 0] if errors_wanted.size else []
+    chain_columns = [col for col in chain_columns if slot[col[0]] >= 0 or col[0] in unasked]
     # in chain order: consecutive rotations with no translation between share their origin, and
     # so p - origin (alpha_i, beta_i and theta_i+1 turn about the same point)
-    columns.sort(key=lambda col: col[1])
+    chain_columns.sort(key=lambda col: col[1])
+    # the walk stores what these columns read: their motions' axes, their rotations' origins
+    stored = (frozenset(motion for _, motion, _ in chain_columns if motion >= 0),
+              frozenset(motion for _, motion, kind in chain_columns if motion >= 0 and kind == "R"))
     kinds = [kind for _ in range(model.n_joints) for _, kind, _ in chain]
     origin_of = {-1: -1, **{m: sum(k == "T" for k in kinds[:m]) for m in range(len(kinds))}}
-    Jt = _jacobian_buffer((layout.size, n_row, 3), {c for c, _, _ in columns})    # the rest start at zero
+    n_out = int((slot >= 0).sum())
+    Jt = _jacobian_buffer((n_out, n_row, 3), {int(slot[c]) for c, _, _ in chain_columns if slot[c] >= 0})
+    extra = np.empty((len(unasked), n_row, 3))         # the rest of Jt starts at zero
+    dest = {c: Jt[slot[c]] if slot[c] >= 0 else extra[unasked.index(c)] for c, _, _ in chain_columns}
     block = min(BLOCK, max(n_pose, 1))
     grid = np.empty((block, n_smr, 3))                 # a column on the block's grid (off-grid readings)
     # component-major scratch, (3, K, B): the cross products run over the poses, the innermost axis
     p_c, d_c, w_c = np.empty((3, n_smr, block)), np.empty((3, n_smr, block)), np.empty((2, n_smr, block))
-    spread: dict[int, np.ndarray] = {}                  # block size -> translation columns' gather
     if not on_grid:
         order = np.argsort(pose_of_row, kind="stable")     # the readings, block by block
         bounds = np.searchsorted(pose_of_row[order], np.arange(0, n_pose + block, block))
@@ -347,12 +377,14 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
         b = slice(b0, min(b0 + block, n_pose))
         size = b.stop - b0
         f = _frames(model, q[b], None if approach is None else approach[b], True, False, by_component=True,
-                    trig=(trig[0][:, b], trig[1][:, b]))
+                    trig=(trig[0][:, b], trig[1][:, b]), stored=stored)
         flange_R[b] = f.flange_R
         if phi is not None:
             phi[b] = f.error_design
-        # (B, K, 3); R s_k for every pose as one stacked matrix product (2x einsum's time)
-        p_grid = f.flange_t[:, None, :] + (f.flange_R @ model.smrs.T).transpose(0, 2, 1)
+        # (B, K, 3); R s_k for every pose as one matrix product, the rotations' rows stacked:
+        # one BLAS call (a stacked product of 3 x 3 matrices, numpy's own loop, took 4x as long)
+        Rs = (f.flange_R.reshape(-1, 3) @ model.smrs.T).reshape(size, 3, n_smr)
+        p_grid = f.flange_t[:, None, :] + Rs.transpose(0, 2, 1)
         axes = f.motion_axes.reshape(-1, 3, size)       # (motion, component, pose)
         origins = f.motion_origins.reshape(-1, 3, size)
         if on_grid:
@@ -364,17 +396,13 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
             p[rows] = p_grid.reshape(-1, 3)[local]
         pc, d, w = p_c[..., :size], d_c[..., :size], w_c[..., :size]
         pc[...] = p_grid.transpose(2, 1, 0)
-        if size not in spread:
-            # element (pose, SMR, x) of a translation column is element (x, pose) of its axis: a
-            # gather with long loops (a broadcast copy runs numpy's loops three elements long)
-            spread[size] = (np.arange(3)[None, None, :] * size + np.arange(size)[:, None, None]
-                            + np.zeros((1, n_smr, 1), dtype=np.intp)).ravel()
+        spread = _spread(size, n_smr)
         d_origin = None                                 # whose p - origin ``d`` holds
-        for c, motion, kind in columns:
-            out = Jt[c, rows].reshape(size, n_smr, 3) if on_grid else grid[:size]
+        for c, motion, kind in chain_columns:
+            out = dest[c][rows].reshape(size, n_smr, 3) if on_grid else grid[:size]
             if kind == "T":                                                          # d p / d length
                 source = axes[motion] if motion >= 0 else np.repeat(base_R[:, c - base_cols.start], size)
-                np.take(source.reshape(-1), spread[size], out=out.reshape(-1), mode="clip")
+                np.take(source.reshape(-1), spread, out=out.reshape(-1), mode="clip")
             else:                                  # d p / d angle = axis x (p - origin), per component
                 if motion >= 0:
                     a, o = axes[motion][:, None, :], origins[motion][:, None, :]
@@ -389,18 +417,57 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
                     np.multiply(a[z], d[y], out=w[1])
                     np.subtract(w[0], w[1], out=by_x[x])
             if not on_grid:
-                Jt[c, rows] = out.reshape(-1, 3)[local]
+                dest[c][rows] = out.reshape(-1, 3)[local]
         del f, axes, origins                # before the next block's walk: one block's frames at a time
     for k, block in enumerate(layout.smr_blocks):                                 # d p / d s_k
-        if on_grid:             # SMR k's readings are every n_smr-th row, one per pose, in order
-            Jt[block, k::n_smr, :] = flange_R.transpose(2, 0, 1)
-        else:
-            rows = smr == k
-            Jt[block, rows, :] = flange_R[pose_of_row[rows]].transpose(2, 0, 1)
-    if phi is not None:
+        axes_k = [a for a in range(3) if slot[block.start + a] >= 0]     # s_k's coordinates asked for
+        if not axes_k:
+            continue
+        # SMR k's readings: on the grid every n_smr-th row, one per pose, in order
+        rows_k = slice(k, None, n_smr) if on_grid else smr == k
+        R_k = flange_R if on_grid else flange_R[pose_of_row[rows_k]]
+        for a in axes_k:
+            Jt[slot[block.start + a], rows_k, :] = R_k[:, :, a]
+    if phi is not None and errors_wanted.size:
         # dq_i = Phi_i(q) c: d p / d c = (d p / d q_i) Phi_i, and d p / d q_i is joint i's theta column
-        Jt[errors] = np.einsum("imx,mic->cmx", Jt[layout.joint_columns["theta"]], phi[pose_of_row])
+        theta = np.stack([dest[int(c)] for c in theta_cols])
+        Jt[_as_slice(slot[errors][errors_wanted])] = np.einsum(
+            "imx,mic->cmx", theta, phi[pose_of_row][:, :, _as_slice(errors_wanted)])
     return p, Jt.transpose(1, 2, 0)
+
+
+@lru_cache(maxsize=8)
+def _spread(size: int, n_smr: int) -> np.ndarray:
+    """Where element (pose, SMR, x) of a translation column is in its axis (3, size): a gather
+    with long loops (a broadcast copy runs numpy's loops three elements long). Kept: every
+    Jacobian of a fit gathers with the same (half a millisecond each at 10^4 poses)."""
+    index = (np.arange(3)[None, None, :] * size + np.arange(size)[:, None, None]
+             + np.zeros((1, n_smr, 1), dtype=np.intp)).ravel()
+    index.flags.writeable = False
+    return index
+
+
+def _column_slots(size: int, columns: np.ndarray | None) -> np.ndarray:
+    """(size,) where each layout column goes in a Jacobian of ``columns`` (None: all, in layout
+    order), -1 where it is left out."""
+    if columns is None:
+        return np.arange(size)
+    columns = np.asarray(columns)
+    if columns.ndim != 1 or (columns.size and (columns.dtype.kind not in "iu" or columns.min() < 0
+                                                 or columns.max() >= size)):
+        raise ValueError(f"columns must be layout indices 0..{size - 1}")
+    slot = np.full(size, -1)
+    slot[columns] = np.arange(columns.size)
+    if (slot >= 0).sum() != columns.size:
+        raise ValueError("columns must be distinct")
+    return slot
+
+
+def _as_slice(index: np.ndarray) -> slice | np.ndarray:
+    """``index`` as a slice when it is a run of consecutive integers (a view, not a gather)."""
+    if index.size and (np.diff(index) == 1).all():
+        return slice(int(index[0]), int(index[-1]) + 1)
+    return index
 
 
 def smr_view_angles(model: RobotModel, q: np.ndarray, normals: np.ndarray) -> np.ndarray:
