@@ -45,7 +45,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, replace
-from functools import cached_property, lru_cache
+from functools import cached_property
 
 import numpy as np
 from scipy.linalg import cho_factor, cho_solve, lapack, solve_triangular
@@ -232,6 +232,7 @@ def find_hyperparameters(q: np.ndarray, residual_mm: np.ndarray, subset: int = H
     q, residual_mm = q[rows], residual_mm[rows]
     var = float(np.mean(residual_mm ** 2)) or 1e-6
     y = np.asarray(residual_mm, dtype=float)
+    work = _Work(q.shape[0])
     bounds = np.log([AMPLITUDE_BOUNDS_MM2, *[LENGTH_BOUNDS_RAD] * q.shape[1], NOISE_BOUNDS_MM2])
     # a start found white (amplitude at its floor) would hold the optimiser there: start afresh
     if start is not None and start.length_scales_rad.shape == (q.shape[1],) and start.amplitude_mm2 > 10 * AMPLITUDE_BOUNDS_MM2[0]:
@@ -239,9 +240,9 @@ def find_hyperparameters(q: np.ndarray, residual_mm: np.ndarray, subset: int = H
                                         np.clip(start.length_scales_rad, *LENGTH_BOUNDS_RAD),
                                         [np.clip(start.noise_mm2, *NOISE_BOUNDS_MM2)]]))
     else:
-        theta0 = cold_start(q, y, var)
+        theta0 = cold_start(q, y, var, work)
     from scipy.optimize import minimize
-    out = minimize(_negative_log_likelihood, theta0, args=(q, y), method="L-BFGS-B", jac=True, bounds=bounds,
+    out = minimize(_negative_log_likelihood, theta0, args=(q, y, work), method="L-BFGS-B", jac=True, bounds=bounds,
                    options={"ftol": HYPER_FTOL})
     theta = out.x
     # a hyperparameter at its bound (an irrelevant joint's length scale) is an answer here
@@ -261,7 +262,7 @@ def unit_kernel(a: np.ndarray, b: np.ndarray, lengths: np.ndarray) -> np.ndarray
     return np.exp(-0.5 * np.maximum(d2, 0.0))
 
 
-def cold_start(q: np.ndarray, y: np.ndarray, var: float) -> np.ndarray:
+def cold_start(q: np.ndarray, y: np.ndarray, var: float, work: "_Work | None" = None) -> np.ndarray:
     """The cold fit's start, log(amplitude, lengths, noise): half the residual's variance each and
     the one of ``START_LENGTHS_RAD`` (the same for every joint) with the best likelihood. The
     likelihood has several maxima (a white one, smooth ones with a joint's scale short or long),
@@ -274,7 +275,7 @@ def cold_start(q: np.ndarray, y: np.ndarray, var: float) -> np.ndarray:
     339 nats better than unit lengths, and with another noise draw 231 nats worse."""
     n = q.shape[1]
     starts = [np.log(np.concatenate([[var / 2], np.full(n, length), [var / 2]])) for length in START_LENGTHS_RAD]
-    return min(starts, key=lambda theta: _negative_log_likelihood(theta, q, y)[0])
+    return min(starts, key=lambda theta: _negative_log_likelihood(theta, q, y, work)[0])
 
 
 def subset_rows(n_poses: int, subset: int = HYPER_SUBSET, seed: int = HYPER_SEED) -> np.ndarray:
@@ -354,17 +355,40 @@ def _scale_negative_log_likelihood(theta: np.ndarray, values: np.ndarray, z2: np
     return nll, np.array([s2 * float(g @ values), sn2 * float(g.sum())])
 
 
-def _negative_log_likelihood(theta: np.ndarray, q: np.ndarray, y: np.ndarray) -> tuple[float, np.ndarray]:
+class _Work:
+    """The (n, n) buffers one hyperparameter fit's likelihood evaluations reuse: a fresh (n, n)
+    array per temporary costs its page faults on every evaluation (at 400 poses the five
+    temporaries of an evaluation took as long as its factorisation). One per fit, not shared
+    between threads."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.kf = np.empty((n, n))          # the kernel without noise
+        self.k = np.empty((n, n))           # K, factored in place into L, then K^-1's lower triangle
+
+
+def _negative_log_likelihood(theta: np.ndarray, q: np.ndarray, y: np.ndarray,
+                             work: _Work | None = None) -> tuple[float, np.ndarray]:
     """-log marginal likelihood of ``y`` (P, 3) at ``q`` (P, n), the three axes independent with one
     kernel, and its gradient, in ``theta`` = log(amplitude, length scales, noise): scikit-learn's
     objective (its 1e-10 jitter included), with the length-scale gradient as matrix products
     instead of its (P, P, n) kernel-gradient tensor, ~3x faster at 400 poses; the folds of
-    ``--model auto`` each make this fit (``solver.selection``)."""
+    ``--model auto`` each make this fit (``solver.selection``). ``work``: the fit's buffers.
+
+    The gradient is 1/2 sum_pq W_pq dK_pq with W = alpha alpha^T - m K^-1. The alpha alpha^T
+    part is taken through products with the kernel (``kf @ alpha``: no (P, P) matrix), the
+    K^-1 part from the lower triangle LAPACK's potri leaves (K^-1 = T + T^T - diag T, every
+    dK symmetric), so no (P, P) matrix is built beside the kernel and its factor: 13 -> 6 ms an
+    evaluation at 400 poses, the same objective to rounding."""
+    n, m = y.shape
+    if work is None or work.n != n:
+        work = _Work(n)
     s2, inv_l, sn2 = np.exp(theta[0]), np.exp(-theta[1:-1]), np.exp(theta[-1])
     x = q * inv_l
-    sq = (x * x).sum(1)
-    # in place: each (P, P) temporary costs as much as a tenth of the factorisation
-    kf = x @ x.T
+    x2 = x * x
+    sq = x2.sum(1)
+    kf = work.kf
+    np.matmul(x, x.T, out=kf)
     kf *= -2.0
     kf += sq[:, None]
     kf += sq[None, :]
@@ -372,38 +396,35 @@ def _negative_log_likelihood(theta: np.ndarray, q: np.ndarray, y: np.ndarray) ->
     kf *= -0.5
     np.exp(kf, out=kf)
     kf *= s2
-    n, m = y.shape
-    k = kf.copy()
-    k.flat[::n + 1] += sn2 + 1e-10
-    # LAPACK directly: the Cholesky factor, then K^-1 from it (potri, half the work of solving
-    # against the identity). K is symmetric, so its transpose is the Fortran-ordered matrix LAPACK
-    # factors in place (a C-ordered one is copied first: with the temporaries above, 11.5 -> 6.8 ms
-    # an evaluation at 400 poses)
-    L, info = lapack.dpotrf(k.T, lower=1, clean=0, overwrite_a=1)
+    np.copyto(work.k, kf)
+    work.k.flat[::n + 1] += sn2 + 1e-10
+    # LAPACK directly: the Cholesky factor (the other triangle zeroed), then K^-1's lower triangle
+    # from it (potri, half the work of solving against the identity). K is symmetric, so its
+    # transpose is the Fortran-ordered matrix LAPACK factors in place
+    L, info = lapack.dpotrf(work.k.T, lower=1, clean=1, overwrite_a=1)
     if info != 0:
         return np.inf, np.zeros_like(theta)
     alpha = lapack.dpotrs(L, y, lower=1)[0]
     log_likelihood = (-0.5 * float((y * alpha).sum()) - m * float(np.log(np.diag(L)).sum())
                       - 0.5 * n * m * np.log(2 * np.pi))
-    lower = lapack.dpotri(L, lower=1, overwrite_c=1)[0]
-    lower *= _lower_mask(n)                     # K^-1's lower triangle
-    w = alpha @ alpha.T                         # d lml / d K, times 2: alpha alpha^T - m K^-1
-    w -= m * lower
-    w -= m * lower.T
-    w.flat[::n + 1] += m * np.diag(lower)
-    mk = w * kf
+    lower = lapack.dpotri(L, lower=1, overwrite_c=1)[0]      # T: K^-1 on and below the diagonal, 0 above
+    trace = float(np.trace(lower))
+    lower *= kf.T                               # T o kf (kf symmetric: its transpose has T's order)
+    # alpha alpha^T o kf, through kf: its sum, row sums, and its product with x
+    z = np.concatenate([alpha, (alpha[:, :, None] * x[:, None, :]).reshape(n, -1)], axis=1)
+    kz = kf @ z
+    ka = kz[:, :m]
+    a_rows = (alpha * ka).sum(1)
+    a_x = (alpha[:, :, None] * kz[:, m:].reshape(n, m, -1)).sum(1)
+    t_rows = lower.sum(1) + lower.sum(0)         # row sums of T o kf + its transpose
+    t_diag = np.diag(lower)
     grad = np.empty_like(theta)
-    grad[0] = 0.5 * mk.sum()
-    # 0.5 sum_pq mk_pq (x_pj - x_qj)^2 = sum_p x_pj^2 rowsum_p - x_j^T mk x_j (mk symmetric)
-    grad[1:-1] = mk.sum(1) @ (x * x) - (x * (mk @ x)).sum(0)
-    grad[-1] = 0.5 * sn2 * np.trace(w)
+    grad[0] = 0.5 * (a_rows.sum() - m * (t_rows.sum() - t_diag.sum()))
+    # 0.5 sum_pq M_pq (x_pj - x_qj)^2 = sum_p x_pj^2 rowsum(M)_p - x_j^T M x_j, M symmetric; the
+    # diagonal of T + T^T - diag T adds nothing to it
+    grad[1:-1] = (a_rows @ x2 - (x * a_x).sum(0)) - m * (t_rows @ x2 - 2.0 * (x * (lower @ x)).sum(0))
+    grad[-1] = 0.5 * sn2 * (float((alpha * alpha).sum()) - m * trace)
     return -log_likelihood, -grad
-
-
-@lru_cache(maxsize=4)
-def _lower_mask(n: int) -> np.ndarray:
-    """(n, n) ones on and below the diagonal (np.tril builds its mask anew on every call)."""
-    return np.tri(n)
 
 
 def neighbour_correlation(hyper: Hyperparameters, q: np.ndarray) -> float:

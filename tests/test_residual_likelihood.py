@@ -95,3 +95,21 @@ def test_a_cold_fit_starts_where_the_likelihood_is_best_among_the_screened_lengt
     unit = find_hyperparameters(q, y, start=Hyperparameters(var / 2, np.ones(6), var / 2))
     theta_unit = np.log([unit.amplitude_mm2, *unit.length_scales_rad, unit.noise_mm2])
     assert _negative_log_likelihood(theta, q, y)[0] < _negative_log_likelihood(theta_unit, q, y)[0] - 100.0
+
+
+def test_evaluations_that_reuse_one_fits_buffers_are_independent_of_each_other() -> None:
+    """A fit's evaluations share their (P, P) buffers (``_Work``): each one's value and gradient
+    are what a fresh evaluation gives, whatever came before it (a failed factorisation included),
+    and buffers of another size are not used."""
+    from solver.residual import _Work
+    q, y = smooth_sample(90, 4)
+    work = _Work(90)
+    thetas = [np.log([1e-3, *np.full(6, 0.7), 1e-4]), np.log([0.2, 0.05, 0.3, 1.0, 5.0, 20.0, 90.0, 1e-6]),
+              np.log([1e2, *np.full(6, 100.0), 1e-8]), np.log([1e-3, *np.full(6, 0.7), 1e-4])]
+    for theta in thetas:
+        fresh = _negative_log_likelihood(theta, q, y)
+        shared = _negative_log_likelihood(theta, q, y, work)
+        assert shared[0] == fresh[0]
+        np.testing.assert_array_equal(shared[1], fresh[1])
+    other = _negative_log_likelihood(thetas[0], q[:50], y[:50], work)
+    np.testing.assert_allclose(other[0], _negative_log_likelihood(thetas[0], q[:50], y[:50])[0], rtol=0)
