@@ -211,11 +211,16 @@ class ResidualModel:
         return (self.weights[:, :, None] * self.inputs_rad[:, None, :]).reshape(self.inputs_rad.shape[0], -1)
 
 
-def pose_residuals(model: RobotModel, data: Measurements) -> tuple[np.ndarray, np.ndarray]:
+def pose_residuals(model: RobotModel, data: Measurements,
+                   points: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Per pose: joints (P, n) rad and the mean over its SMRs of measured - ``model`` (P, 3) mm,
-    rotated into the robot base frame (the residual's training data)."""
+    rotated into the robot base frame (the residual's training data). ``points``: ``model``'s
+    point positions of ``data``'s readings, where the caller has them (a compliance model's
+    cost tens of milliseconds at 800 poses)."""
     q, rows = data.joints_by_pose()
-    err = (data.xyz - point_positions(model, data.q, data.smr, data.approach)) @ model.base[:3, :3]
+    if points is None:
+        points = point_positions(model, data.q, data.smr, data.approach)
+    err = (data.xyz - points) @ model.base[:3, :3]
     total = np.zeros((q.shape[0], 3))
     np.add.at(total, rows, err)
     return q, total / np.bincount(rows, minlength=q.shape[0])[:, None]

@@ -153,6 +153,15 @@ def _rmse(model: RobotModel, residual: ResidualModel | None, data: Measurements)
     return float(np.sqrt(np.mean((err ** 2).sum(axis=1))))
 
 
+def _rmse_of(points: np.ndarray, model: RobotModel, residual: ResidualModel | None, data: Measurements) -> float:
+    """``_rmse`` from ``model``'s point positions of ``data``'s readings (``corrected_positions``'
+    sum, the same figure)."""
+    if residual is not None:
+        points = points + residual.mean(data.q) @ model.base[:3, :3].T
+    err = points - data.xyz
+    return float(np.sqrt(np.mean((err ** 2).sum(axis=1))))
+
+
 def solve(nominal: RobotModel, data: Measurements, method: str = "minimax",
           holdout: int | Sequence[int] = 0, qp: str = "osqp", distance_tol_mm: float | None = None,
           loss: str = DEFAULT_LOSS, model: str = "geometric",
@@ -381,15 +390,29 @@ def _linearise(nominal: RobotModel, train: Measurements, test: Measurements, ter
 
 @dataclass(frozen=True)
 class _PhysicalFit:
+    """A physical candidate fitted on a fold's training poses. The point positions the fit has
+    computed anyway are kept for what needs them again (its residual's training data, its
+    residual candidate's test RMSE): a compliance model's cost as much as a Gauss-Newton step."""
+
     model: RobotModel
     identified: int
     trusted: Measurements             # the training readings the fit trusts (the residual's)
     seconds: float
+    trusted_points: np.ndarray | None = None    # the model's positions of ``trusted``'s readings
+    test_points: np.ndarray | None = None       # ... and of the fold's test readings, once scored
 
     @cached_property
     def residuals(self) -> tuple[np.ndarray, np.ndarray]:
         """``pose_residuals`` of the fit on its trusted readings (the residual's training data)."""
-        return pose_residuals(self.model, self.trusted)
+        return pose_residuals(self.model, self.trusted, self.trusted_points)
+
+    def scored(self, test: Measurements) -> tuple["_PhysicalFit", float]:
+        """This fit with its positions of the ``test`` readings, and its test RMSE (the time it
+        took counted in its seconds)."""
+        t0 = time.perf_counter()
+        points = point_positions(self.model, test.q, test.smr, test.approach)
+        rmse = _rmse_of(points, self.model, None, test)
+        return replace(self, test_points=points, seconds=self.seconds + time.perf_counter() - t0), rmse
 
 
 def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -> _PhysicalFit:
@@ -429,14 +452,17 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
         model = model.retract(delta)
         if np.linalg.norm(dx) <= CHORD_TOL:
             break
+    points = None
     if fits["loss"] != "linear":
-        norms = np.linalg.norm(point_positions(model, train.q, train.smr, train.approach) - train.xyz, axis=1)
+        points = point_positions(model, train.q, train.smr, train.approach)
+        norms = np.linalg.norm(points - train.xyz, axis=1)
         scale_mm = float(np.median(norms)) / CHI3_MEDIAN
         if not np.array_equal(loss_weights(norms, scale_mm * np.sqrt(3), fits["loss"]) < 1.0, fold.weights < 1.0):
             exact = calibrate(nominal, train, "sum", holdout=0, loss=fits["loss"], model=physical)
             return _PhysicalFit(exact.model, len(exact.identified), _trusted(exact, train), time.perf_counter() - t0)
-    trusted = train if (fold.weights == 1.0).all() else train.select(fold.weights == 1.0)
-    return _PhysicalFit(model, int(free.size), trusted, time.perf_counter() - t0)
+    if (fold.weights == 1.0).all():
+        return _PhysicalFit(model, int(free.size), train, time.perf_counter() - t0, points)
+    return _PhysicalFit(model, int(free.size), train.select(fold.weights == 1.0), time.perf_counter() - t0)
 
 
 def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarray], candidates: tuple[str, ...],
@@ -540,19 +566,12 @@ def _linearise_task(nominal: RobotModel, fit: Measurements, ids: np.ndarray, ter
 def _physical_task(nominal: RobotModel, fold: _Fold, physicals: list[str],
                    fits: dict) -> dict[str, tuple[_PhysicalFit, float]]:
     """Each of ``physicals`` fitted on the fold's training poses, and its test RMSE."""
-    out = {}
-    for p in physicals:
-        fitted = _physical_fit(nominal, fold, p, fits)
-        t0 = time.perf_counter()
-        rmse = _rmse(fitted.model, None, fold.test)
-        out[p] = (replace(fitted, seconds=fitted.seconds + time.perf_counter() - t0), rmse)
-    return out
+    return {p: _physical_fit(nominal, fold, p, fits).scored(fold.test) for p in physicals}
 
 
 def _kernel_task(nominal: RobotModel, fold: _Fold, fits: dict, hyper_seed: int, any_residual: bool) -> "_FoldKernel":
     """The fold's geometric fit (its test RMSE too) and, when a residual candidate needs it, its kernel."""
-    head = _physical_fit(nominal, fold, GEOMETRIC, fits)
-    rmse = _rmse(head.model, None, fold.test)
+    head, rmse = _physical_fit(nominal, fold, GEOMETRIC, fits).scored(fold.test)
     return _FoldKernel.of(head, hyper_seed, rmse) if any_residual else _FoldKernel(head, None, None, hyper_seed, rmse)
 
 
@@ -566,7 +585,8 @@ def _residual_task(kernel: "_FoldKernel", physical_fits: dict[str, _PhysicalFit]
         fitted = physical_fits[physical]
         t0 = time.perf_counter()
         residual = kernel.residual(fitted)
-        rmse = _rmse(fitted.model, residual, test)
+        rmse = (_rmse(fitted.model, residual, test) if fitted.test_points is None
+                else _rmse_of(fitted.test_points, fitted.model, residual, test))
         out.append((name, rmse, fitted.identified, fitted.seconds + time.perf_counter() - t0, residual.hyper,
                     residual.effective_parameters if last else None))
     return out

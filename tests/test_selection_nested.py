@@ -143,6 +143,44 @@ def test_held_out_poses_take_part_in_neither_selection_nor_fitting(
     assert result.metrics["validation"].rmse_mm > 40            # the wild poses judge, never choose
 
 
+def test_positions_a_fold_keeps_are_its_own_models_on_its_own_readings(
+        ur5: RobotModel, world: SimWorld, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The fast search keeps the point positions a fold's physical fit computed anyway
+    (``solver.selection._PhysicalFit``) for its residual's training targets and for its
+    ``+residual`` test RMSE. Recomputed here from scratch, they are that candidate's model on
+    that fold's training readings (no test pose among them) and on its test readings: positions
+    of another fold's readings or of another candidate's model would fail the comparison."""
+    from solver.kinematics import point_positions
+    from solver.residual import pose_residuals
+    data = smooth_readings(world, 60, 3, 0.15)
+    tests = {frozenset(int(p) for p in f) for f in selection.fold_pose_ids(data.pose_ids(), selection.FOLDS)}
+    everything = frozenset(int(p) for p in data.pose_ids())
+    seen = {"targets": 0, "scores": 0}
+    fit, rmse_of = selection.fit_residual, selection._rmse_of
+
+    def fit_spy(model, train, hyper=None, residuals=None):
+        if residuals is not None:
+            assert everything - frozenset(int(p) for p in train.pose) in tests, "a fold's training poses"
+            q, r = pose_residuals(model, train)
+            np.testing.assert_array_equal(residuals[0], q)
+            np.testing.assert_array_equal(residuals[1], r)
+            seen["targets"] += 1
+        return fit(model, train, hyper, residuals)
+
+    def rmse_spy(points, model, residual, test):
+        assert frozenset(int(p) for p in test.pose) in tests, "a fold's test poses"
+        np.testing.assert_array_equal(points, point_positions(model, test.q, test.smr, test.approach))
+        seen["scores"] += 1
+        return rmse_of(points, model, residual, test)
+
+    monkeypatch.setattr(selection, "fit_residual", fit_spy)
+    monkeypatch.setattr(selection, "_rmse_of", rmse_spy)
+    result = selection.calibrate_combined(ur5, data, "auto", method="sum", candidates=CANDIDATES, workers=1)
+    assert result.selection is not None
+    # two +residual candidates per fold train on kept positions; every candidate is scored from them
+    assert seen == {"targets": 2 * selection.FOLDS, "scores": 4 * selection.FOLDS}
+
+
 def test_study_tool_runs_and_counts_the_choices() -> None:
     """Smoke test of tools/study_nested_cv.py (the small-smooth-error study) on two small cases."""
     import subprocess
