@@ -452,7 +452,7 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
         model = model.retract(delta)
         if np.linalg.norm(dx) <= CHORD_TOL:
             break
-    points = None
+    points: np.ndarray | None = None
     if fits["loss"] != "linear":
         points = point_positions(model, train.q, train.smr, train.approach)
         norms = np.linalg.norm(points - train.xyz, axis=1)
