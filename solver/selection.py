@@ -452,16 +452,16 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
         model = model.retract(delta)
         if np.linalg.norm(dx) <= CHORD_TOL:
             break
-    points: np.ndarray | None = None
+    kept: np.ndarray | None = None
     if fits["loss"] != "linear":
-        points = point_positions(model, train.q, train.smr, train.approach)
-        norms = np.linalg.norm(points - train.xyz, axis=1)
+        kept = point_positions(model, train.q, train.smr, train.approach)
+        norms = np.linalg.norm(kept - train.xyz, axis=1)
         scale_mm = float(np.median(norms)) / CHI3_MEDIAN
         if not np.array_equal(loss_weights(norms, scale_mm * np.sqrt(3), fits["loss"]) < 1.0, fold.weights < 1.0):
             exact = calibrate(nominal, train, "sum", holdout=0, loss=fits["loss"], model=physical)
             return _PhysicalFit(exact.model, len(exact.identified), _trusted(exact, train), time.perf_counter() - t0)
     if (fold.weights == 1.0).all():
-        return _PhysicalFit(model, int(free.size), train, time.perf_counter() - t0, points)
+        return _PhysicalFit(model, int(free.size), train, time.perf_counter() - t0, kept)
     return _PhysicalFit(model, int(free.size), train.select(fold.weights == 1.0), time.perf_counter() - t0)
 
 
