@@ -361,10 +361,9 @@ def _scale_negative_log_likelihood(theta: np.ndarray, values: np.ndarray, z2: np
 
 
 class _Work:
-    """The (n, n) buffers one hyperparameter fit's likelihood evaluations reuse: a fresh (n, n)
-    array per temporary costs its page faults on every evaluation (at 400 poses the five
-    temporaries of an evaluation took as long as its factorisation). One per fit, not shared
-    between threads."""
+    """The (n, n) buffers one hyperparameter fit's likelihood evaluations reuse, rather than
+    fresh arrays (and their page faults) on every evaluation. One per fit, not shared between
+    threads."""
 
     def __init__(self, n: int) -> None:
         self.n = n
@@ -383,8 +382,9 @@ def _negative_log_likelihood(theta: np.ndarray, q: np.ndarray, y: np.ndarray,
     The gradient is 1/2 sum_pq W_pq dK_pq with W = alpha alpha^T - m K^-1. The alpha alpha^T
     part is taken through products with the kernel (``kf @ alpha``: no (P, P) matrix), the
     K^-1 part from the lower triangle LAPACK's potri leaves (K^-1 = T + T^T - diag T, every
-    dK symmetric), so no (P, P) matrix is built beside the kernel and its factor: 13 -> 6 ms an
-    evaluation at 400 poses, the same objective to rounding."""
+    dK symmetric), so no (P, P) matrix is built beside the kernel and its factor: the same
+    objective to rounding, ~5 % less time in a fit at 400 poses (the factorisation, the inverse
+    and the kernel's exponentials are the rest, ~5 ms an evaluation)."""
     n, m = y.shape
     if work is None or work.n != n:
         work = _Work(n)
