@@ -211,6 +211,11 @@ def scipy_lm(nominal: RobotModel, data: Measurements, identified_only: bool) -> 
             calls[0])
 
 
+# Our fit takes ~0.1 s at 10^4 poses, scipy's ~10 s: ours runs this many times in each round, so
+# its median is not that of two samples a passing load can pull (scipy's are 10 s long each).
+OURS_PER_ROUND = 5
+
+
 def scipy_row(table: Table, world, n: int, args: argparse.Namespace, console: Console) -> None:
     """Our ``sum`` against scipy's LM on the same n x 3 readings, alternated, medians."""
     data, _ = world.dataset(n, args.seed + 7 * n)
@@ -220,9 +225,11 @@ def scipy_row(table: Table, world, n: int, args: argparse.Namespace, console: Co
     with threadpool_limits(limits=1, user_api="blas"):
         calibrate(nominal, data.of_poses(data.pose_ids()[:100]), "sum")          # caches warm
         for _ in range(max(1, args.repeat // 2)):
-            console.log(f"sum on {n:,} poses: ours, then scipy's LM (all parameters, then our identified ones)")
-            result = calibrate(nominal, data, "sum")
-            ours.append(result.solver.time_s)
+            console.log(f"sum on {n:,} poses: ours {OURS_PER_ROUND} times, then scipy's LM (all parameters, "
+                        "then our identified ones)")
+            for _ in range(OURS_PER_ROUND):
+                result = calibrate(nominal, data, "sum")
+                ours.append(result.solver.time_s)
             for identified_only in (False, True):
                 theirs[identified_only].append(scipy_lm(nominal, data, identified_only))
     mine = statistics.median(ours)
