@@ -63,7 +63,7 @@ def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
     P = jacobian.shape[1]
     rank_of = np.arange(P) if preference is None else np.asarray(preference)
     weights = scale * (1.0 - TIE_BREAK * rank_of / max(P, 1))
-    import scipy.linalg    # here, not at import: loading a robot file (cell check, cell run) needs no scipy
+    # (scipy is imported by each way, not at import: loading a robot file needs no scipy)
     pivoted = (_by_normal_equations if tol >= GRAM_RESOLVES else _by_qr)(jacobian, weights, tol)
     rank, perm, p0 = pivoted.rank, pivoted.perm, pivoted.p0
     order = np.argsort(perm[:rank])                    # pivot order -> vector order
@@ -168,7 +168,7 @@ def _by_normal_equations(jacobian: np.ndarray, weights: np.ndarray, tol: float) 
     whole = np.sqrt(scaled.diagonal()[held])
     coefs, left = np.zeros((rank, held.size)), whole.copy()
     if rank and held.size:
-        # the fits from the Gram (rows past the rank of dpstrf's factor are not finished)
+        # the fits from the scaled Gram itself: dpstrf leaves its factor's rows past the rank unfinished
         coefs = solve_triangular(R11, solve_triangular(R11, scaled[np.ix_(perm[:rank], held)], trans="T"))
         # E maps the columns to each held column minus its fit; r^T = E^T J^T, on the Jacobian
         # itself (in this orientation BLAS streams J once: 4 ms at 10^4 poses, J E took 6)
