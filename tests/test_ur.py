@@ -504,6 +504,36 @@ def test_hundred_configuration_ur_campaign_finishes_and_resumes_identically(proc
     assert resumed == reference
 
 
+def test_a_pulled_cable_drops_the_connections_of_one_instant(make_cell, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The simulated disconnect drops every port's connections as they were at one instant: a
+    client that reconnects when it notices the first drop keeps its new connection. Severed a
+    port at a time, the driver's reconnect after the secondary port's drop was sometimes cut by
+    the RTDE port's turn on a busy machine, and the faulty cell paused as disconnected (CI)."""
+    sim, robot, _ = make_cell()
+    _, secondary_port, rtde_port = sim.ports
+    rtde_server = sim._servers[2]
+    reconnected: list[socket.socket] = []
+    shutdown = socket.socket.shutdown
+
+    def reconnect_on_the_first_drop(conn: socket.socket, how: int) -> None:
+        # the secondary port's drop is the first a client notices: it reconnects before the rest go
+        if not reconnected and conn.getsockname()[1] == secondary_port:
+            before = len(rtde_server.clients)
+            reconnected.append(socket.create_connection((sim.host, rtde_port), timeout=5.0))
+            assert wait_until(lambda: len(rtde_server.clients) > before, 5.0)
+        shutdown(conn, how)
+
+    monkeypatch.setattr(socket.socket, "shutdown", reconnect_on_the_first_drop)
+    sim.sever_connections()
+    monkeypatch.undo()
+    [late] = reconnected
+    late.settimeout(0.5)
+    with pytest.raises(socket.timeout):         # still open: RTDE sends nothing unasked
+        late.recv(1)
+    late.close()
+    assert wait_until(lambda: robot.status().state is RobotState.DISCONNECTED, 5.0)   # the others dropped
+
+
 def test_the_shipped_faulty_ur_cell_pauses_on_its_protective_stop_and_resumes(tmp_path: Path) -> None:
     campaign = tmp_path / "campaign"
     result = in_process(UR_PLAN, campaign, REPO / "plans" / "cells" / "sim-ur-faulty.yaml")

@@ -141,6 +141,14 @@ class UrSimulatorOptions(SimulatorOptions):
     max_accel_deg_s2: Annotated[float, Ge(1)] = 800.0
 
 
+def _shut(connections: list[socket.socket]) -> None:
+    for conn in connections:
+        try:
+            conn.shutdown(socket.SHUT_RDWR)
+        except OSError:
+            pass
+
+
 class _Server:
     """One listening port: accepts up to MAX_CONNECTIONS sessions, each on its own thread."""
 
@@ -184,15 +192,14 @@ class _Server:
                 self.clients.discard(conn)
             conn.close()
 
+    def connections(self) -> list[socket.socket]:
+        """The client connections open now."""
+        with self._lock:
+            return list(self.clients)
+
     def sever(self) -> None:
         """Drop every client connection (a cable pulled); keep listening."""
-        with self._lock:
-            clients = list(self.clients)
-        for conn in clients:
-            try:
-                conn.shutdown(socket.SHUT_RDWR)
-            except OSError:
-                pass
+        _shut(self.connections())
 
     def close(self) -> None:
         self._closing.set()
@@ -312,8 +319,11 @@ class UrSimulator(DeviceSimulator):
                 self.robot_mode = RUNNING
 
     def sever_connections(self) -> None:
-        for server in self._servers:
-            server.sever()
+        """Drop every client connection of every port at one instant (a cable pulled): all are
+        taken before any is shut, so a client that reconnects when it notices the first drop
+        keeps its new connections (severed a port at a time, a reconnect on a busy machine was
+        sometimes cut by the later ports' turn, and the campaign paused as disconnected)."""
+        _shut([conn for server in self._servers for conn in server.connections()])
 
     # ----------------------------------------------------------------------- state
     def _values(self) -> dict[str, Any]:
