@@ -458,10 +458,12 @@ def fit_residual(model: RobotModel, data: Measurements, hyper: Hyperparameters |
 
 
 def corrected_positions(model: RobotModel, residual: ResidualModel | None, q: np.ndarray,
-                        smr: np.ndarray, approach: np.ndarray | None = None) -> np.ndarray:
+                        smr: np.ndarray, approach: np.ndarray | None = None,
+                        points: np.ndarray | None = None) -> np.ndarray:
     """Point positions (N, 3) mm, tracker frame: the physical model (approached from
-    ``approach``, for a backlash term) plus the residual's mean."""
-    out = point_positions(model, q, smr, approach)
+    ``approach``, for a backlash term) plus the residual's mean. ``points``: the physical
+    model's positions of these readings, where the caller has them (``pose_residuals``)."""
+    out = point_positions(model, q, smr, approach) if points is None else points
     if residual is None:
         return out
     return out + residual.mean(q) @ model.base[:3, :3].T

@@ -148,17 +148,11 @@ def with_residual(physical: CalibrationResult, data: Measurements, held: np.ndar
                    model_name=model_name((*parse_model(physical.model_name), RESIDUAL)))
 
 
-def _rmse(model: RobotModel, residual: ResidualModel | None, data: Measurements) -> float:
-    err = corrected_positions(model, residual, data.q, data.smr, data.approach) - data.xyz
-    return float(np.sqrt(np.mean((err ** 2).sum(axis=1))))
-
-
-def _rmse_of(points: np.ndarray, model: RobotModel, residual: ResidualModel | None, data: Measurements) -> float:
-    """``_rmse`` from ``model``'s point positions of ``data``'s readings (``corrected_positions``'
-    sum, the same figure)."""
-    if residual is not None:
-        points = points + residual.mean(data.q) @ model.base[:3, :3].T
-    err = points - data.xyz
+def _rmse(model: RobotModel, residual: ResidualModel | None, data: Measurements,
+          points: np.ndarray | None = None) -> float:
+    """RMSE of model + residual on ``data``; ``points``: the model's positions of its readings,
+    where the caller has them."""
+    err = corrected_positions(model, residual, data.q, data.smr, data.approach, points) - data.xyz
     return float(np.sqrt(np.mean((err ** 2).sum(axis=1))))
 
 
@@ -411,7 +405,7 @@ class _PhysicalFit:
         took counted in its seconds)."""
         t0 = time.perf_counter()
         points = point_positions(self.model, test.q, test.smr, test.approach)
-        rmse = _rmse_of(points, self.model, None, test)
+        rmse = _rmse(self.model, None, test, points)
         return replace(self, test_points=points, seconds=self.seconds + time.perf_counter() - t0), rmse
 
 
@@ -585,8 +579,7 @@ def _residual_task(kernel: "_FoldKernel", physical_fits: dict[str, _PhysicalFit]
         fitted = physical_fits[physical]
         t0 = time.perf_counter()
         residual = kernel.residual(fitted)
-        rmse = (_rmse(fitted.model, residual, test) if fitted.test_points is None
-                else _rmse_of(fitted.test_points, fitted.model, residual, test))
+        rmse = _rmse(fitted.model, residual, test, fitted.test_points)
         out.append((name, rmse, fitted.identified, fitted.seconds + time.perf_counter() - t0, residual.hyper,
                     residual.effective_parameters if last else None))
     return out

@@ -156,7 +156,7 @@ def test_positions_a_fold_keeps_are_its_own_models_on_its_own_readings(
     tests = {frozenset(int(p) for p in f) for f in selection.fold_pose_ids(data.pose_ids(), selection.FOLDS)}
     everything = frozenset(int(p) for p in data.pose_ids())
     seen = {"targets": 0, "scores": 0}
-    fit, rmse_of = selection.fit_residual, selection._rmse_of
+    fit, rmse = selection.fit_residual, selection._rmse
 
     def fit_spy(model, train, hyper=None, residuals=None):
         if residuals is not None:
@@ -167,14 +167,15 @@ def test_positions_a_fold_keeps_are_its_own_models_on_its_own_readings(
             seen["targets"] += 1
         return fit(model, train, hyper, residuals)
 
-    def rmse_spy(points, model, residual, test):
-        assert frozenset(int(p) for p in test.pose) in tests, "a fold's test poses"
-        np.testing.assert_array_equal(points, point_positions(model, test.q, test.smr, test.approach))
-        seen["scores"] += 1
-        return rmse_of(points, model, residual, test)
+    def rmse_spy(model, residual, test, points=None):
+        if points is not None:                   # a score from kept positions
+            assert frozenset(int(p) for p in test.pose) in tests, "a fold's test poses"
+            np.testing.assert_array_equal(points, point_positions(model, test.q, test.smr, test.approach))
+            seen["scores"] += 1
+        return rmse(model, residual, test, points)
 
     monkeypatch.setattr(selection, "fit_residual", fit_spy)
-    monkeypatch.setattr(selection, "_rmse_of", rmse_spy)
+    monkeypatch.setattr(selection, "_rmse", rmse_spy)
     result = selection.calibrate_combined(ur5, data, "auto", method="sum", candidates=CANDIDATES, workers=1)
     assert result.selection is not None
     # two +residual candidates per fold train on kept positions; every candidate is scored from them
