@@ -15,8 +15,8 @@ from typing import TYPE_CHECKING, Annotated, Any, Callable, Literal, Sequence
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictFloat, StrictInt, StrictStr, model_serializer
 from pydantic.types import AllowInfNan
-from threadpoolctl import threadpool_limits
 
+from solver.blas import one_blas_thread
 from solver.compliance import compliance_for
 from solver.joint_errors import backlash_for, periodic_for
 from solver.identifiability import FixedParameter, Identifiability, analyse
@@ -272,13 +272,8 @@ def calibrate(nominal: RobotModel, data: Measurements, method: str = "minimax",
     imports the selection (no circle)."""
     if model == AUTO or RESIDUAL in parse_model(model):
         raise ValueError(f"model {model!r}: the residual and auto are fitted by solver.selection.solve")
-    # The matrices here are small (readings x ~40); threaded BLAS only adds wake-up latency,
-    # measured 10x slower QR and lstsq on two cores. The limit covers only the BLAS libraries
-    # loaded when it is set, and scipy's is its own (scipy.libs), loaded by the first
-    # ``import scipy.linalg``: so that import comes first, or the first calibration in a process
-    # (``cell solve``'s only one) ran its QR on every core.
-    import scipy.linalg  # noqa: F401
-    with threadpool_limits(limits=1, user_api="blas"):
+    # minimax's QP is scipy's; the sum fit is numpy's alone (solver.blas)
+    with one_blas_thread(uses_scipy=method == "minimax"):
         nominal = with_model(nominal, data, parse_model(model), holdout)
         return replace(_calibrate(nominal, data, method, holdout, qp, distance_tol_mm, loss),
                        model_name=model_name(parse_model(model)))

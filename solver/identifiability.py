@@ -63,7 +63,7 @@ def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
     P = jacobian.shape[1]
     rank_of = np.arange(P) if preference is None else np.asarray(preference)
     weights = scale * (1.0 - TIE_BREAK * rank_of / max(P, 1))
-    # (scipy is imported by each way, not at import: loading a robot file needs no scipy)
+    # (the default way needs numpy alone; the finer one imports scipy: loading a robot file needs none)
     pivoted = (_by_normal_equations if tol >= GRAM_RESOLVES else _by_qr)(jacobian, weights, tol)
     rank, perm, p0 = pivoted.rank, pivoted.perm, pivoted.p0
     order = np.argsort(perm[:rank])                    # pivot order -> vector order
@@ -137,7 +137,7 @@ def _by_qr(jacobian: np.ndarray, weights: np.ndarray, tol: float) -> _Pivoted:
 
 
 def _by_normal_equations(jacobian: np.ndarray, weights: np.ndarray, tol: float) -> _Pivoted:
-    """The same from J^T J, which LM needs anyway: pivoted Cholesky (LAPACK dpstrf) of the scaled
+    """The same from J^T J, which LM needs anyway: pivoted Cholesky (``pivoted_cholesky``) of the scaled
     normal equations picks, step by step, the column with the most left after projection on
     those picked, as the pivoted QR does, and so the same pivots, rank and R11 (to rounding;
     GRAM_RESOLVES). The held columns' least-squares fits come from the Gram too, but not what
@@ -147,8 +147,8 @@ def _by_normal_equations(jacobian: np.ndarray, weights: np.ndarray, tol: float) 
     fit is off by ~cond^2 rounding, but along the directions the Jacobian maps smallest, so
     what it leaves is the least-squares residual to ~cond x 1e-16 of the largest pivot (at the
     cut-off's cond <= ~1e4, far below EXACT_DEPENDENCE). At 10^4 poses x 3 SMRs the normal
-    equations and that product take 11 ms where the row-blocked QR took 32."""
-    from scipy.linalg import lapack, solve_triangular
+    equations and that product take 11 ms where the row-blocked QR took 32. numpy alone: the
+    sum fit imports no scipy (``pivoted_cholesky``)."""
     P = jacobian.shape[1]
     gram = jacobian.T @ jacobian                       # syrk: one pass over the Jacobian
     if not np.isfinite(gram).all():
@@ -158,18 +158,16 @@ def _by_normal_equations(jacobian: np.ndarray, weights: np.ndarray, tol: float) 
     if p0 == 0.0:
         return _Pivoted(0, np.arange(P), 0.0, np.zeros((0, 0)), np.zeros((0, P)),
                         np.zeros(P), np.zeros(P), gram)
-    # dpstrf stops at the first pivot whose square is at most its tol: the rank test of _by_qr
-    U, piv, rank, info = lapack.dpstrf(scaled, tol=(tol * p0) ** 2, lower=0)
-    if info < 0:
-        raise ValueError(f"pivoted Cholesky of the normal equations failed (LAPACK info {info})")
-    perm = piv.astype(np.intp) - 1
-    R11 = np.triu(U[:rank, :rank])
+    # it stops at the first pivot whose square is at most (tol p0)^2: the rank test of _by_qr
+    R11, perm = pivoted_cholesky(scaled, (tol * p0) ** 2)
+    rank = R11.shape[0]
     held = perm[rank:]
     whole = np.sqrt(scaled.diagonal()[held])
     coefs, left = np.zeros((rank, held.size)), whole.copy()
     if rank and held.size:
-        # the fits from the scaled Gram itself: dpstrf leaves its factor's rows past the rank unfinished
-        coefs = solve_triangular(R11, solve_triangular(R11, scaled[np.ix_(perm[:rank], held)], trans="T"))
+        # the fits from the scaled Gram itself, R11^-1 R11^-T G12 (R11 is rank x rank: numpy's
+        # LU of a triangle is the triangle, so its solve is the triangular solve)
+        coefs = np.linalg.solve(R11, np.linalg.solve(R11.T, scaled[np.ix_(perm[:rank], held)]))
         # E maps the columns to each held column minus its fit; r^T = E^T J^T, on the Jacobian
         # itself (in this orientation BLAS streams J once: 4 ms at 10^4 poses, J E took 6)
         E = np.zeros((P, held.size))
@@ -178,6 +176,39 @@ def _by_normal_equations(jacobian: np.ndarray, weights: np.ndarray, tol: float) 
         rt = E.T @ jacobian.T
         left = np.sqrt(np.einsum("ji,ji->j", rt, rt))
     return _Pivoted(int(rank), perm, p0, R11, coefs, whole, left, gram)
+
+
+def pivoted_cholesky(a: np.ndarray, stop: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pivoted Cholesky of the symmetric positive semi-definite ``a`` (P, P), as LAPACK's dpstrf
+    (unblocked, dpstf2): each step takes the column with the largest diagonal left after the
+    columns taken, until that is at most ``stop``. Returns ``R`` (rank, rank), upper, and ``perm``
+    (P,) with R^T R = a[perm[:rank]][:, perm[:rank]] and perm[rank:] the columns left.
+
+    Written with numpy, P steps of vector work (~1 ms at 45 parameters, against dpstrf's 15 µs;
+    a fit calls it once): dpstrf is scipy's, and importing scipy costs a 100-pose `cell solve
+    --method sum` more than everything else it does (docs/solver.md, "What a command imports").
+    The pivots, ties and stop are dpstf2's: the first of equal diagonals, in the order its swaps
+    leave them (tests/test_solver.py compares the two)."""
+    P = a.shape[0]
+    U = np.zeros((P, P))                    # R, its columns in pivot order as the steps swap them
+    left = a.diagonal().astype(float)       # in the same order: the diagonal the steps taken leave
+    perm = np.arange(P)
+    for k in range(P):
+        j = k + int(np.argmax(left[k:]))
+        pivot = left[j]
+        if not pivot > stop:                # also a NaN: what is left is not positive
+            return U[:k, :k], perm
+        if j != k:
+            perm[k], perm[j] = perm[j], perm[k]
+            left[k], left[j] = left[j], left[k]
+            U[:k, [k, j]] = U[:k, [j, k]]
+        U[k, k] = np.sqrt(pivot)
+        row = U[k, k + 1:]                  # a view: step k's row of R, filled in place
+        np.take(a[perm[k]], perm[k + 1:], out=row)
+        row -= U[:k, k] @ U[:k, k + 1:]
+        row /= U[k, k]
+        left[k + 1:] -= row * row
+    return U, perm
 
 
 def _compressed(jacobian: np.ndarray, weights: np.ndarray) -> np.ndarray:

@@ -48,7 +48,6 @@ from dataclasses import dataclass, replace
 from functools import cached_property
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, lapack, solve_triangular
 
 from solver.kinematics import point_positions
 from solver.measurements import Measurements
@@ -130,6 +129,7 @@ class ResidualModel:
         return self._factor_of(unit_kernel(self.inputs_rad, self.inputs_rad, self.hyper.length_scales_rad))
 
     def _factor_of(self, unit: np.ndarray) -> tuple[np.ndarray, bool]:
+        from scipy.linalg import cho_factor    # scipy in the functions: solver.blas says why
         K = self.hyper.amplitude_mm2 * unit
         K[np.diag_indices_from(K)] += self.hyper.noise_mm2
         return cho_factor(K.T, lower=True, overwrite_a=True)    # symmetric: its transpose is Fortran-ordered, no copy
@@ -159,12 +159,14 @@ class ResidualModel:
     @cached_property
     def weights(self) -> np.ndarray:
         """(P, 3) K^-1 y: the prediction is k(q, inputs) @ weights."""
+        from scipy.linalg import cho_solve
         return cho_solve(self._factor, self.targets_mm)
 
     @cached_property
     def effective_parameters(self) -> float:
         """Degrees of freedom the residual uses, trace of its smoother K_f (K_f + s_n^2 I)^-1 =
         P - s_n^2 tr((K_f + s_n^2 I)^-1): 0 when it predicts nothing, P when it interpolates."""
+        from scipy.linalg import lapack
         L = self._factor[0]
         inverse, info = lapack.dpotri(L, lower=1)       # K^-1 from its factor; only the diagonal counts
         if info != 0:
@@ -178,6 +180,7 @@ class ResidualModel:
     def predict(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Mean correction (N, 3) mm, base frame, and its 1-sigma per axis (N,) mm at joints ``q``
         (N, n) rad: the uncertainty of the correction itself, without the noise of a reading."""
+        from scipy.linalg import solve_triangular
         means, stds = [], []
         for q_block in self._blocks(q):
             ks = self._k(q_block, self.inputs_rad)
@@ -385,6 +388,7 @@ def _negative_log_likelihood(theta: np.ndarray, q: np.ndarray, y: np.ndarray,
     dK symmetric), so no (P, P) matrix is built beside the kernel and its factor: the same
     objective to rounding, ~5 % less time in a fit at 400 poses (the factorisation, the inverse
     and the kernel's exponentials are the rest, ~5 ms an evaluation)."""
+    from scipy.linalg import lapack
     n, m = y.shape
     if work is None or work.n != n:
         work = _Work(n)

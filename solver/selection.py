@@ -59,9 +59,9 @@ from functools import cached_property
 from typing import Any, Callable, Sequence
 
 import numpy as np
-import scipy.linalg
 from threadpoolctl import threadpool_limits
 
+from solver.blas import one_blas_thread
 from solver.calibrate import CandidateScore, CalibrationResult, Selection, calibrate, held_out, with_model
 from solver.identifiability import analyse
 from solver.kinematics import identification_jacobian, point_positions
@@ -189,9 +189,8 @@ def calibrate_combined(nominal: RobotModel, data: Measurements, model: str, *, m
     if search not in SEARCHES:
         raise ValueError(f"unknown search {search!r}; expected one of {', '.join(SEARCHES)}")
     candidates, left_out = auto_candidates(tuple(candidates), data) if model == AUTO else (tuple(candidates), "")
-    # one BLAS thread, as in solver.calibrate: the kernel matrices are small (<= 1,000 square) and
-    # on a busy two-core machine threaded BLAS measured 2-3x slower for the hyperparameter fit
-    with threadpool_limits(limits=1, user_api="blas"):
+    # one BLAS thread (solver.blas), scipy's too: the residual's kernels and the folds' QRs are scipy's
+    with one_blas_thread(uses_scipy=True):
         result = _combined(nominal, data, model, method, holdout, qp, distance_tol_mm, loss, folds, candidates,
                            on_step or (lambda _: None), hyper_seed, search,
                            workers or max(1, min(WORKERS, os.cpu_count() or 1)))
@@ -362,6 +361,7 @@ class _Fold:
 
 def _linearise(nominal: RobotModel, train: Measurements, test: Measurements, terms: tuple[str, ...],
                fits: dict) -> _Fold:
+    import scipy.linalg             # here: `cell solve --method sum` imports no scipy (solver.blas)
     geometric = calibrate(nominal, train, "sum", holdout=0, loss=fits["loss"], model=GEOMETRIC)
     weights = np.ones(len(train))
     robust = geometric.solver.robust
@@ -412,6 +412,7 @@ class _PhysicalFit:
 def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -> _PhysicalFit:
     """``physical``'s least-squares fit on the fold's training poses, from the fold's factor
     (module docstring, 1), or by ``solver.calibrate`` where the robust weights would differ."""
+    import scipy.linalg
     t0 = time.perf_counter()
     train = fold.train
     start = with_model(fold.geometric.model, train, parse_model(physical))

@@ -19,10 +19,11 @@ from cell.cli import main
 REPO = Path(__file__).resolve().parents[1]
 ROBOT = REPO / "plans" / "robots" / "irb2600.yaml"
 
-# Packages (and scipy subpackages) `cell solve --method sum` has no use for; and the bus's
-# messages (`cell ctl`'s, the daemon's), which the parser of every command once loaded.
-NOT_FOR_SUM = ("sklearn", "matplotlib", "jinja2", "osqp", "pinocchio", "zenoh", "mcap", "websockets",
-               "scipy.spatial", "scipy.sparse", "scipy.optimize", "scipy.special", "scipy.stats", "cell.record")
+# Packages `cell solve --method sum` has no use for; and the bus's messages (`cell ctl`'s, the
+# daemon's), which the parser of every command once loaded. scipy among them: the sum fit of a
+# physical model is numpy's alone, and scipy's import cost the command more than all else it does.
+NOT_FOR_SUM = ("scipy", "sklearn", "matplotlib", "jinja2", "osqp", "pinocchio", "zenoh", "mcap", "websockets",
+               "cell.record")
 
 # Runs the command as `cell` does, then reports which of NOT_FOR_SUM were loaded, and which
 # entry-point groups were looked up (pydantic's plugin search reads every installed

@@ -178,6 +178,32 @@ def test_an_exact_dependence_on_a_barely_resolved_set_is_told_from_the_jacobian(
     assert [f.reason.split(":")[0] for f in ways[0].fixed] == ["linearly dependent"]
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_pivoted_cholesky_is_lapacks(seed: int) -> None:
+    """numpy's pivoted Cholesky (the sum fit imports no scipy) takes LAPACK dpstrf's pivots in its
+    order, stops at the same rank and gives its R to rounding: on full-rank, rank-deficient and
+    badly scaled Gram matrices, with a near tie, an exact zero column and the stop at the
+    identifiability cut-off."""
+    from scipy.linalg import lapack
+    from solver.identifiability import pivoted_cholesky
+    rng = np.random.default_rng(seed)
+    for P, r in ((1, 1), (8, 8), (40, 33), (45, 45), (30, 12), (60, 59)):
+        X = rng.normal(size=(300, r)) @ rng.normal(size=(r, P)) * rng.lognormal(0, 2, size=P)
+        if P > 3:
+            X[:, 1] = X[:, 0] * (1 - 1e-9)       # a near tie: the larger is taken first
+            X[:, 2] = 0.0                        # a column that moves nothing
+        a = X.T @ X
+        stop = (1e-4 * np.sqrt(a.diagonal().max())) ** 2
+        U, piv, rank, _ = lapack.dpstrf(a, tol=stop, lower=0)
+        R, perm = pivoted_cholesky(a, stop)
+        assert R.shape == (rank, rank)
+        assert perm.tolist() == (piv - 1).tolist()[:rank] + perm[rank:].tolist()
+        assert sorted(perm.tolist()) == list(range(P))
+        assert np.abs(R - np.triu(U[:rank, :rank])).max() <= 1e-13 * np.abs(R).max()
+        assert np.abs(R.T @ R - a[np.ix_(perm[:rank], perm[:rank])]).max() <= 1e-12 * np.abs(a).max()
+    assert pivoted_cholesky(np.array([[np.nan]]), 0.0)[0].shape == (0, 0)     # nothing positive is left
+
+
 def test_single_smr_observes_no_other_smr(nominal: RobotModel) -> None:
     world = make_world(nominal, seed=5)
     data, _ = world.dataset(60, 5)
@@ -329,15 +355,17 @@ import solver.calibrate
 solver.calibrate.analyse = recording
 nominal = load_robot(Path(sys.argv[1]))
 data, _ = make_world(nominal, seed=1).dataset(30, 1)
-calibrate(nominal, data, "sum")
+calibrate(nominal, data, "minimax")
 print(max(seen, default=-1))
 """
 
 
 @pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="one core: BLAS runs one thread anyway")
-def test_the_first_calibration_in_a_process_runs_scipy_on_one_thread() -> None:
-    """threadpool_limits covers the BLAS libraries loaded when it is set; scipy's own is loaded
-    by the identifiability test's first ``import scipy.linalg``, inside the limit."""
+def test_the_first_minimax_calibration_in_a_process_runs_scipy_on_one_thread() -> None:
+    """threadpool_limits covers the BLAS libraries loaded when it is set, and scipy's own is loaded
+    by the first ``import scipy.linalg``: a minimax fit (scipy's QP) loads it before the limit
+    (solver.blas), so the recorder's import inside the limit finds it limited. (The sum fit loads
+    no scipy: tests/test_import_cost.py.)"""
     out = subprocess.run([sys.executable, "-c", SCIPY_THREADS, str(ROBOT)], capture_output=True, text=True,
                          check=True, env=dict(os.environ, OPENBLAS_NUM_THREADS="", OMP_NUM_THREADS=""))
     assert out.stdout.split()[-1] == "1", out.stdout + out.stderr

@@ -24,7 +24,8 @@ parameters only. In this process with one BLAS thread; the ratio is its time ove
 run (the issue's target: >= 100x).
 
 What a user waits for: the process wall time of ``cell solve --method sum`` on 100 poses beside
-the bare ``python -c "import numpy, scipy.linalg"`` it cannot do without, alternated in the same
+the bare ``python -c "import numpy, scipy.linalg"`` (the issue's yardstick, the numerics a solver
+needs; the sum fit itself now imports numpy's alone, docs/solver.md), alternated in the same
 run, medians (target: within 1.5x), with the solver's own time from the calibration it wrote, and
 the ratio of the two processes' CPU times (user + system), which a loaded machine disturbs less.
 
