@@ -283,7 +283,8 @@ def cold_start(q: np.ndarray, y: np.ndarray, var: float, work: "_Work | None" = 
     339 nats better than unit lengths, and with another noise draw 231 nats worse."""
     n = q.shape[1]
     starts = [np.log(np.concatenate([[var / 2], np.full(n, length), [var / 2]])) for length in START_LENGTHS_RAD]
-    return min(starts, key=lambda theta: _negative_log_likelihood(theta, q, y, work)[0])
+    # the screen compares values only: no gradient (the inverse and its products, half an evaluation)
+    return min(starts, key=lambda theta: _negative_log_likelihood(theta, q, y, work, gradient=False)[0])
 
 
 def subset_rows(n_poses: int, subset: int = HYPER_SUBSET, seed: int = HYPER_SEED) -> np.ndarray:
@@ -375,7 +376,7 @@ class _Work:
 
 
 def _negative_log_likelihood(theta: np.ndarray, q: np.ndarray, y: np.ndarray,
-                             work: _Work | None = None) -> tuple[float, np.ndarray]:
+                             work: _Work | None = None, gradient: bool = True) -> tuple[float, np.ndarray]:
     """-log marginal likelihood of ``y`` (P, 3) at ``q`` (P, n), the three axes independent with one
     kernel, and its gradient, in ``theta`` = log(amplitude, length scales, noise): scikit-learn's
     objective (its 1e-10 jitter included), with the length-scale gradient as matrix products
@@ -387,7 +388,9 @@ def _negative_log_likelihood(theta: np.ndarray, q: np.ndarray, y: np.ndarray,
     K^-1 part from the lower triangle LAPACK's potri leaves (K^-1 = T + T^T - diag T, every
     dK symmetric), so no (P, P) matrix is built beside the kernel and its factor: the same
     objective to rounding, ~5 % less time in a fit at 400 poses (the factorisation, the inverse
-    and the kernel's exponentials are the rest, ~5 ms an evaluation)."""
+    and the kernel's exponentials are the rest, ~5 ms an evaluation). ``gradient=False``: the
+    value alone (the same bits), the gradient returned empty: no inverse, ~45 % of an evaluation
+    (``cold_start``'s screen)."""
     from scipy.linalg import lapack
     n, m = y.shape
     if work is None or work.n != n:
@@ -416,6 +419,8 @@ def _negative_log_likelihood(theta: np.ndarray, q: np.ndarray, y: np.ndarray,
     alpha = lapack.dpotrs(L, y, lower=1)[0]
     log_likelihood = (-0.5 * float((y * alpha).sum()) - m * float(np.log(np.diag(L)).sum())
                       - 0.5 * n * m * np.log(2 * np.pi))
+    if not gradient:
+        return -log_likelihood, np.empty(0)
     lower = lapack.dpotri(L, lower=1, overwrite_c=1)[0]      # T: K^-1 on and below the diagonal, 0 above
     trace = float(np.trace(lower))
     lower *= kf.T                               # T o kf (kf symmetric: its transpose has T's order)

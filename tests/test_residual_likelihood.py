@@ -113,3 +113,21 @@ def test_evaluations_that_reuse_one_fits_buffers_are_independent_of_each_other()
         np.testing.assert_array_equal(shared[1], fresh[1])
     other = _negative_log_likelihood(thetas[0], q[:50], y[:50], work)
     np.testing.assert_allclose(other[0], _negative_log_likelihood(thetas[0], q[:50], y[:50])[0], rtol=0)
+
+
+def test_the_cold_starts_screen_takes_values_alone_the_same_bits_and_the_same_start() -> None:
+    """``cold_start`` compares likelihood values only, so its evaluations skip the gradient
+    (``gradient=False``): each value is the full evaluation's bit for bit, on a fit's shared
+    buffers too, and the screen picks the start the full evaluations pick."""
+    from solver.residual import START_LENGTHS_RAD, _Work
+    q, y = smooth_sample(90, 4)
+    work = _Work(90)
+    var = float(np.mean(y ** 2))
+    full = []
+    for length in START_LENGTHS_RAD:
+        theta = np.log([var / 2, *np.full(6, length), var / 2])
+        value = _negative_log_likelihood(theta, q, y)[0]
+        assert _negative_log_likelihood(theta, q, y, work, gradient=False)[0] == value
+        assert _negative_log_likelihood(theta, q, y, gradient=False)[0] == value
+        full.append((value, length))
+    np.testing.assert_array_equal(cold_start(q, y, var, work), np.log([var / 2, *np.full(6, min(full)[1]), var / 2]))
