@@ -357,6 +357,19 @@ class _Fold:
     r_start: np.ndarray               # (S, S) R of the superset's Jacobian where the fits start
     root: np.ndarray                  # (3 n_train,) square roots of the geometric fit's weights
     weights: np.ndarray               # (n_train,) those weights, per reading
+    start_qtr: np.ndarray             # (S,) Q^T of the weighted residual where every candidate starts
+
+    def start(self, physical: str) -> RobotModel:
+        """Where ``physical``'s fit starts: the fold's geometric fit with a zero term for each of
+        its parts, a compliance term the superset's (the same joints, chosen from the same
+        training configurations: ``default_compliant_joints`` costs a chain walk and a design).
+        Its terms being zero, its points are the geometric fit's, bit for bit (tested): the
+        first chord step's projected residual, ``start_qtr``, is every candidate's."""
+        parts = parse_model(physical)
+        model = self.geometric.model
+        if "compliance" in parts and model.compliance is None:
+            model = replace(model, compliance=self.superset.compliance)
+        return with_model(model, self.train, parts)
 
 
 def _linearise(nominal: RobotModel, train: Measurements, test: Measurements, terms: tuple[str, ...],
@@ -379,7 +392,8 @@ def _linearise(nominal: RobotModel, train: Measurements, test: Measurements, ter
     _, start = identification_jacobian(with_model(geometric.nominal, train, terms), q_pose, train.smr, rows,
                                        train.approach_by_pose())
     r_start = scipy.linalg.qr(start.reshape(-1, start.shape[2]), mode="r", overwrite_a=True, check_finite=False)[0]
-    return _Fold(train, test, geometric, superset, q, r, r_start[:r.shape[0]], root, weights)
+    residual = (point_positions(geometric.model, train.q, train.smr, train.approach) - train.xyz).ravel() * root
+    return _Fold(train, test, geometric, superset, q, r, r_start[:r.shape[0]], root, weights, q.T @ residual)
 
 
 @dataclass(frozen=True)
@@ -415,7 +429,7 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
     import scipy.linalg
     t0 = time.perf_counter()
     train = fold.train
-    start = with_model(fold.geometric.model, train, parse_model(physical))
+    start = fold.start(physical)
     names = start.layout.names
     index = fold.superset.layout.index
     cols = np.array([index[n] for n in names])
@@ -424,9 +438,13 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
     free = ident.identified
     block = fold.r[:, cols[free]] * scale[free]
     model = start
-    for _ in range(CHORD_STEPS):
-        residual = (point_positions(model, train.q, train.smr, train.approach) - train.xyz).ravel() * fold.root
-        dx = scipy.linalg.lstsq(block, -(fold.q.T @ residual), check_finite=False)[0]
+    for step in range(CHORD_STEPS):
+        if step == 0:
+            qtr = fold.start_qtr            # at the start: the fold's (``_Fold.start``)
+        else:
+            qtr = fold.q.T @ ((point_positions(model, train.q, train.smr, train.approach) - train.xyz).ravel()
+                              * fold.root)
+        dx = scipy.linalg.lstsq(block, -qtr, check_finite=False)[0]
         delta = np.zeros(len(names))
         delta[free] = dx * scale[free]
         model = model.retract(delta)
@@ -479,9 +497,11 @@ def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarr
         # per fold: its linearisation; then its physical candidates and its kernel, two tasks (so two
         # workers share five folds evenly); then its residual candidates. No task waits for
         # another fold's. Every task is deterministic: the result does not depend on the number
-        # of workers or their timing
+        # of workers or their timing. The last fold first: its residual task, which also finds the
+        # table's effective parameters (an inverse per candidate), is the longest, and run last it
+        # left the other worker idle while it ran
         pending: dict[Future[Any], tuple[str, int]] = {
-            pool.submit(_linearise_task, nominal, fit, fold_ids[f], terms, fits): ("fold", f) for f in range(n)}
+            pool.submit(_linearise_task, nominal, fit, fold_ids[f], terms, fits): ("fold", f) for f in reversed(range(n))}
         left = [2] * n
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)

@@ -227,3 +227,36 @@ def test_accuracy_real_reports_auto_per_hyperparameter_seed(world: SimWorld, tmp
     assert [r[0] for r in rows] == ["0", "3"]
     for r in rows:
         assert r[1] in CANDIDATES_ALL and float(r[3]) > 0 and float(r[5]) > 0
+
+
+def test_a_folds_shared_start_is_every_candidates_own_start_on_its_own_training_readings(
+        ur5: RobotModel, world: SimWorld) -> None:
+    """Every physical candidate of a fold starts from the fold's geometric fit with its terms at
+    zero (``solver.selection._Fold.start``), so the first chord step's projected residual is
+    computed once per fold (``start_qtr``) and the compliance joints are the superset's. Here
+    each candidate's start is rebuilt as ``solver.calibrate.with_model`` builds it, and its
+    projected residual recomputed from its own points on that fold's own training readings: bit
+    for bit the shared one; another fold's, or one at another model (the registered nominal,
+    the superset before the fit), would fail."""
+    from solver.calibrate import with_model
+    from solver.kinematics import point_positions
+    from solver.methods import parse_model
+    data = smooth_readings(world, 60, 3, 0.15)
+    physicals = ("geometric", "periodic1", "compliance", "periodic", "compliance+periodic1", "compliance+periodic")
+    terms = tuple(dict.fromkeys(t for p in physicals for t in selection._term_parts(p)))
+    fits = dict(method="sum", qp="osqp", distance_tol_mm=None, loss="outlier")
+    folds = [selection._linearise_task(ur5, data, ids, terms, fits)
+             for ids in selection.fold_pose_ids(data.pose_ids(), selection.FOLDS)]
+    for fold in folds:
+        train = fold.train
+        for p in physicals:
+            start = fold.start(p)
+            built = with_model(fold.geometric.model, train, parse_model(p))
+            assert start.layout.names == built.layout.names
+            np.testing.assert_array_equal(start.parameter_vector(), built.parameter_vector())
+            if built.compliance is not None:
+                assert start.compliance is not None and start.compliance.joints == built.compliance.joints
+            own = fold.q.T @ ((point_positions(built, train.q, train.smr, train.approach) - train.xyz).ravel()
+                              * fold.root)
+            np.testing.assert_array_equal(own, fold.start_qtr)
+    assert not any(np.allclose(a.start_qtr, b.start_qtr) for i, a in enumerate(folds) for b in folds[:i])
