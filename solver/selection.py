@@ -456,9 +456,11 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
     q_pose, rows = train.joints_by_pose()
     approach = train.approach_by_pose()
     for _ in range(EXACT_STEPS):
-        points, jac = identification_jacobian(model, q_pose, train.smr, rows, approach)
+        # the identified columns alone (the others, 12-42 of 35-119 on the UR5 folds, are not
+        # computed: each column is the full Jacobian's, bit for bit)
+        points, jac = identification_jacobian(model, q_pose, train.smr, rows, approach, columns=free)
         residual = (points - train.xyz).ravel() * fold.root
-        a = jac.reshape(-1, jac.shape[2])[:, free] * (scale[free] * fold.root[:, None])
+        a = jac.reshape(-1, free.size) * (scale[free] * fold.root[:, None])
         dx = scipy.linalg.lstsq(a, -residual, check_finite=False, lapack_driver="gelsy")[0]
         delta = np.zeros(len(names))
         delta[free] = dx * scale[free]
