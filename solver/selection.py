@@ -28,8 +28,9 @@ fold by ``solver.calibrate``, as before):
    poses and QR-factored once (and once more at the registered nominal, where
    ``solver.calibrate`` decides the identifiable set). Each physical candidate is then its
    columns of these factors: pivoted QR of a small (P x p) block decides its identifiable set
-   (the tall Jacobian's R: the same decision), chord Gauss-Newton steps with the fixed factor,
-   each residual evaluated exactly at the new parameters, bring it near its own least-squares
+   (the tall Jacobian's R: the same decision), chord Gauss-Newton steps with the fixed factor
+   (the first from the fold's projected residual at the geometric fit, where every candidate
+   starts), each residual evaluated exactly at the new parameters, bring it near its own least-squares
    fit, and a step with the Jacobian at the point closes what the fixed Jacobian leaves. A test
    compares every fold's RMSE with a full LM fit's (within 0.2 %, the compliance Jacobian being
    approximate; 1e-5 without compliance). A robust fit that would down-weight other readings
