@@ -133,12 +133,15 @@ def _trusted(result: CalibrationResult, fit: Measurements) -> Measurements:
 
 
 def with_residual(physical: CalibrationResult, data: Measurements, held: np.ndarray,
-                  hyper: Hyperparameters | None = None) -> CalibrationResult:
+                  hyper: Hyperparameters | None = None,
+                  residuals: tuple[np.ndarray, np.ndarray] | None = None) -> CalibrationResult:
     """``physical`` plus a residual fitted on its calibration readings; the metrics are those of the
-    whole model (calibrated: the fit readings, validation: the held-out poses)."""
+    whole model (calibrated: the fit readings, validation: the held-out poses). ``residuals``:
+    ``pose_residuals`` of ``physical`` on its trusted calibration readings, where the caller has
+    them (its hyperparameters were fitted to them)."""
     fit = data.select(~np.isin(data.pose, held))
     start = time.perf_counter()
-    residual = fit_residual(physical.model, _trusted(physical, fit), hyper)
+    residual = fit_residual(physical.model, _trusted(physical, fit), hyper, residuals)
     model = physical.model
     metrics = dict(physical.metrics)
     metrics["calibrated"] = evaluate(model, corrected_readings(model, residual, fit))
@@ -269,8 +272,8 @@ def _combined(nominal: RobotModel, data: Measurements, model: str, method: str, 
         step(f"{physical}: fit on the calibration poses")
         full = calibrate(nominal, data, method, holdout=held.tolist(), qp=qp, distance_tol_mm=distance_tol_mm,
                          loss=loss, model=physical)
-        hyper = find_hyperparameters(*pose_residuals(full.model, _trusted(full, fit)), seed=hyper_seed)
-        return with_residual(full, data, held, hyper)
+        residuals = pose_residuals(full.model, _trusted(full, fit))
+        return with_residual(full, data, held, find_hyperparameters(*residuals, seed=hyper_seed), residuals)
     fold_ids = fold_pose_ids(fit.pose_ids(), folds)
     fits = dict(method=method, qp=qp, distance_tol_mm=distance_tol_mm, loss=loss)
     if search == "fast" and _linearisable(method, loss, nominal):
@@ -285,9 +288,9 @@ def _combined(nominal: RobotModel, data: Measurements, model: str, method: str, 
                      loss=loss, model=physical)
     if with_res:
         # starts from the last fold's (80 % of these poses): the folds are scored already
-        hyper = find_hyperparameters(*pose_residuals(full.model, _trusted(full, fit)), seed=hyper_seed,
-                                     start=scores.hyper.get(chosen))
-        full = with_residual(full, data, held, hyper)
+        residuals = pose_residuals(full.model, _trusted(full, fit))
+        hyper = find_hyperparameters(*residuals, seed=hyper_seed, start=scores.hyper.get(chosen))
+        full = with_residual(full, data, held, hyper, residuals)
     selection = Selection(folds=folds, n_poses=len(fit.pose_ids()), candidates=table, chosen=chosen,
                           reason=reason, time_s=time.perf_counter() - started)
     return replace(full, model_name=chosen, selection=selection)

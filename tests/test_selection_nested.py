@@ -260,3 +260,22 @@ def test_a_folds_shared_start_is_every_candidates_own_start_on_its_own_training_
                               * fold.root)
             np.testing.assert_array_equal(own, fold.start_qtr)
     assert not any(np.allclose(a.start_qtr, b.start_qtr) for i, a in enumerate(folds) for b in folds[:i])
+
+
+def test_the_final_residual_is_trained_on_the_final_physical_fits_own_residuals(
+        ur5: RobotModel, world: SimWorld) -> None:
+    """The final fit's residual reuses the pose residuals its hyperparameters were fitted to
+    (``solver.selection.with_residual``'s ``residuals``): its training targets are, bit for bit,
+    those of the returned physical model on the calibration readings (the held-out poses out),
+    for a named model and for ``auto``'s choice; a fold's, or another model's, would differ."""
+    from solver.residual import pose_residuals
+    data = smooth_readings(world, 60, 5, 0.15)
+    held = data.pose_ids()[::10]
+    fit = data.select(~np.isin(data.pose, held))
+    for model in ("periodic1+residual", "auto"):
+        result = selection.calibrate_combined(ur5, data, model, method="sum", holdout=held, workers=1,
+                                              candidates=("geometric+residual", "periodic1+residual"))
+        assert result.residual is not None, model
+        q, r = pose_residuals(result.model, fit)
+        np.testing.assert_array_equal(result.residual.inputs_rad, q)
+        np.testing.assert_array_equal(result.residual.targets_mm, r)
