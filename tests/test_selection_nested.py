@@ -160,11 +160,13 @@ def test_positions_a_fold_keeps_are_its_own_models_on_its_own_readings(
 
     def fit_spy(model, train, hyper=None, residuals=None):
         if residuals is not None:
-            assert everything - frozenset(int(p) for p in train.pose) in tests, "a fold's training poses"
+            poses = frozenset(int(p) for p in train.pose)
+            # a fold's training poses, or (the final fit's, given what its hyperparameters saw) all
+            assert poses == everything or everything - poses in tests, "a fold's training poses"
             q, r = pose_residuals(model, train)
             np.testing.assert_array_equal(residuals[0], q)
             np.testing.assert_array_equal(residuals[1], r)
-            seen["targets"] += 1
+            seen["targets"] += poses != everything
         return fit(model, train, hyper, residuals)
 
     def rmse_spy(model, residual, test, points=None):
