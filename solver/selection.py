@@ -28,8 +28,9 @@ fold by ``solver.calibrate``, as before):
    poses and QR-factored once (and once more at the registered nominal, where
    ``solver.calibrate`` decides the identifiable set). Each physical candidate is then its
    columns of these factors: pivoted QR of a small (P x p) block decides its identifiable set
-   (the tall Jacobian's R: the same decision), chord Gauss-Newton steps with the fixed factor,
-   each residual evaluated exactly at the new parameters, bring it near its own least-squares
+   (the tall Jacobian's R: the same decision), chord Gauss-Newton steps with the fixed factor
+   (the first from the fold's projected residual at the geometric fit, where every candidate
+   starts), each residual evaluated exactly at the new parameters, bring it near its own least-squares
    fit, and a step with the Jacobian at the point closes what the fixed Jacobian leaves. A test
    compares every fold's RMSE with a full LM fit's (within 0.2 %, the compliance Jacobian being
    approximate; 1e-5 without compliance). A robust fit that would down-weight other readings
@@ -132,12 +133,15 @@ def _trusted(result: CalibrationResult, fit: Measurements) -> Measurements:
 
 
 def with_residual(physical: CalibrationResult, data: Measurements, held: np.ndarray,
-                  hyper: Hyperparameters | None = None) -> CalibrationResult:
+                  hyper: Hyperparameters | None = None,
+                  residuals: tuple[np.ndarray, np.ndarray] | None = None) -> CalibrationResult:
     """``physical`` plus a residual fitted on its calibration readings; the metrics are those of the
-    whole model (calibrated: the fit readings, validation: the held-out poses)."""
+    whole model (calibrated: the fit readings, validation: the held-out poses). ``residuals``:
+    ``pose_residuals`` of ``physical`` on its trusted calibration readings, where the caller has
+    them (its hyperparameters were fitted to them)."""
     fit = data.select(~np.isin(data.pose, held))
     start = time.perf_counter()
-    residual = fit_residual(physical.model, _trusted(physical, fit), hyper)
+    residual = fit_residual(physical.model, _trusted(physical, fit), hyper, residuals)
     model = physical.model
     metrics = dict(physical.metrics)
     metrics["calibrated"] = evaluate(model, corrected_readings(model, residual, fit))
@@ -268,8 +272,8 @@ def _combined(nominal: RobotModel, data: Measurements, model: str, method: str, 
         step(f"{physical}: fit on the calibration poses")
         full = calibrate(nominal, data, method, holdout=held.tolist(), qp=qp, distance_tol_mm=distance_tol_mm,
                          loss=loss, model=physical)
-        hyper = find_hyperparameters(*pose_residuals(full.model, _trusted(full, fit)), seed=hyper_seed)
-        return with_residual(full, data, held, hyper)
+        residuals = pose_residuals(full.model, _trusted(full, fit))
+        return with_residual(full, data, held, find_hyperparameters(*residuals, seed=hyper_seed), residuals)
     fold_ids = fold_pose_ids(fit.pose_ids(), folds)
     fits = dict(method=method, qp=qp, distance_tol_mm=distance_tol_mm, loss=loss)
     if search == "fast" and _linearisable(method, loss, nominal):
@@ -284,9 +288,9 @@ def _combined(nominal: RobotModel, data: Measurements, model: str, method: str, 
                      loss=loss, model=physical)
     if with_res:
         # starts from the last fold's (80 % of these poses): the folds are scored already
-        hyper = find_hyperparameters(*pose_residuals(full.model, _trusted(full, fit)), seed=hyper_seed,
-                                     start=scores.hyper.get(chosen))
-        full = with_residual(full, data, held, hyper)
+        residuals = pose_residuals(full.model, _trusted(full, fit))
+        hyper = find_hyperparameters(*residuals, seed=hyper_seed, start=scores.hyper.get(chosen))
+        full = with_residual(full, data, held, hyper, residuals)
     selection = Selection(folds=folds, n_poses=len(fit.pose_ids()), candidates=table, chosen=chosen,
                           reason=reason, time_s=time.perf_counter() - started)
     return replace(full, model_name=chosen, selection=selection)
@@ -357,6 +361,19 @@ class _Fold:
     r_start: np.ndarray               # (S, S) R of the superset's Jacobian where the fits start
     root: np.ndarray                  # (3 n_train,) square roots of the geometric fit's weights
     weights: np.ndarray               # (n_train,) those weights, per reading
+    start_qtr: np.ndarray             # (S,) Q^T of the weighted residual where every candidate starts
+
+    def start(self, physical: str) -> RobotModel:
+        """Where ``physical``'s fit starts: the fold's geometric fit with a zero term for each of
+        its parts, a compliance term the superset's (the same joints, chosen from the same
+        training configurations: ``default_compliant_joints`` costs a chain walk and a design).
+        Its terms being zero, its points are the geometric fit's, bit for bit (tested): the
+        first chord step's projected residual, ``start_qtr``, is every candidate's."""
+        parts = parse_model(physical)
+        model = self.geometric.model
+        if "compliance" in parts and model.compliance is None:
+            model = replace(model, compliance=self.superset.compliance)
+        return with_model(model, self.train, parts)
 
 
 def _linearise(nominal: RobotModel, train: Measurements, test: Measurements, terms: tuple[str, ...],
@@ -379,7 +396,8 @@ def _linearise(nominal: RobotModel, train: Measurements, test: Measurements, ter
     _, start = identification_jacobian(with_model(geometric.nominal, train, terms), q_pose, train.smr, rows,
                                        train.approach_by_pose())
     r_start = scipy.linalg.qr(start.reshape(-1, start.shape[2]), mode="r", overwrite_a=True, check_finite=False)[0]
-    return _Fold(train, test, geometric, superset, q, r, r_start[:r.shape[0]], root, weights)
+    residual = (point_positions(geometric.model, train.q, train.smr, train.approach) - train.xyz).ravel() * root
+    return _Fold(train, test, geometric, superset, q, r, r_start[:r.shape[0]], root, weights, q.T @ residual)
 
 
 @dataclass(frozen=True)
@@ -415,7 +433,7 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
     import scipy.linalg
     t0 = time.perf_counter()
     train = fold.train
-    start = with_model(fold.geometric.model, train, parse_model(physical))
+    start = fold.start(physical)
     names = start.layout.names
     index = fold.superset.layout.index
     cols = np.array([index[n] for n in names])
@@ -424,9 +442,13 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
     free = ident.identified
     block = fold.r[:, cols[free]] * scale[free]
     model = start
-    for _ in range(CHORD_STEPS):
-        residual = (point_positions(model, train.q, train.smr, train.approach) - train.xyz).ravel() * fold.root
-        dx = scipy.linalg.lstsq(block, -(fold.q.T @ residual), check_finite=False)[0]
+    for step in range(CHORD_STEPS):
+        if step == 0:
+            qtr = fold.start_qtr            # at the start: the fold's (``_Fold.start``)
+        else:
+            qtr = fold.q.T @ ((point_positions(model, train.q, train.smr, train.approach) - train.xyz).ravel()
+                              * fold.root)
+        dx = scipy.linalg.lstsq(block, -qtr, check_finite=False)[0]
         delta = np.zeros(len(names))
         delta[free] = dx * scale[free]
         model = model.retract(delta)
@@ -438,9 +460,11 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
     q_pose, rows = train.joints_by_pose()
     approach = train.approach_by_pose()
     for _ in range(EXACT_STEPS):
-        points, jac = identification_jacobian(model, q_pose, train.smr, rows, approach)
+        # the identified columns alone (the others, 12-42 of 35-119 on the UR5 folds, are not
+        # computed: each column is the full Jacobian's, bit for bit)
+        points, jac = identification_jacobian(model, q_pose, train.smr, rows, approach, columns=free)
         residual = (points - train.xyz).ravel() * fold.root
-        a = jac.reshape(-1, jac.shape[2])[:, free] * (scale[free] * fold.root[:, None])
+        a = jac.reshape(-1, free.size) * (scale[free] * fold.root[:, None])
         dx = scipy.linalg.lstsq(a, -residual, check_finite=False, lapack_driver="gelsy")[0]
         delta = np.zeros(len(names))
         delta[free] = dx * scale[free]
@@ -479,9 +503,11 @@ def _fast_scores(nominal: RobotModel, fit: Measurements, fold_ids: list[np.ndarr
         # per fold: its linearisation; then its physical candidates and its kernel, two tasks (so two
         # workers share five folds evenly); then its residual candidates. No task waits for
         # another fold's. Every task is deterministic: the result does not depend on the number
-        # of workers or their timing
+        # of workers or their timing. The last fold first: its residual task, which also finds the
+        # table's effective parameters (an inverse per candidate), is the longest, and run last it
+        # left the other worker idle while it ran
         pending: dict[Future[Any], tuple[str, int]] = {
-            pool.submit(_linearise_task, nominal, fit, fold_ids[f], terms, fits): ("fold", f) for f in range(n)}
+            pool.submit(_linearise_task, nominal, fit, fold_ids[f], terms, fits): ("fold", f) for f in reversed(range(n))}
         left = [2] * n
         while pending:
             done, _ = wait(pending, return_when=FIRST_COMPLETED)

@@ -160,11 +160,13 @@ def test_positions_a_fold_keeps_are_its_own_models_on_its_own_readings(
 
     def fit_spy(model, train, hyper=None, residuals=None):
         if residuals is not None:
-            assert everything - frozenset(int(p) for p in train.pose) in tests, "a fold's training poses"
+            poses = frozenset(int(p) for p in train.pose)
+            # a fold's training poses, or (the final fit's, given what its hyperparameters saw) all
+            assert poses == everything or everything - poses in tests, "a fold's training poses"
             q, r = pose_residuals(model, train)
             np.testing.assert_array_equal(residuals[0], q)
             np.testing.assert_array_equal(residuals[1], r)
-            seen["targets"] += 1
+            seen["targets"] += poses != everything
         return fit(model, train, hyper, residuals)
 
     def rmse_spy(model, residual, test, points=None):
@@ -227,3 +229,55 @@ def test_accuracy_real_reports_auto_per_hyperparameter_seed(world: SimWorld, tmp
     assert [r[0] for r in rows] == ["0", "3"]
     for r in rows:
         assert r[1] in CANDIDATES_ALL and float(r[3]) > 0 and float(r[5]) > 0
+
+
+def test_a_folds_shared_start_is_every_candidates_own_start_on_its_own_training_readings(
+        ur5: RobotModel, world: SimWorld) -> None:
+    """Every physical candidate of a fold starts from the fold's geometric fit with its terms at
+    zero (``solver.selection._Fold.start``), so the first chord step's projected residual is
+    computed once per fold (``start_qtr``) and the compliance joints are the superset's. Here
+    each candidate's start is rebuilt as ``solver.calibrate.with_model`` builds it, and its
+    projected residual recomputed from its own points on that fold's own training readings: bit
+    for bit the shared one; another fold's, or one at another model (the registered nominal,
+    the superset before the fit), would fail."""
+    from solver.calibrate import with_model
+    from solver.kinematics import point_positions
+    from solver.methods import parse_model
+    data = smooth_readings(world, 60, 3, 0.15)
+    physicals = ("geometric", "periodic1", "compliance", "periodic", "compliance+periodic1", "compliance+periodic")
+    terms = tuple(dict.fromkeys(t for p in physicals for t in selection._term_parts(p)))
+    fits = dict(method="sum", qp="osqp", distance_tol_mm=None, loss="outlier")
+    folds = [selection._linearise_task(ur5, data, ids, terms, fits)
+             for ids in selection.fold_pose_ids(data.pose_ids(), selection.FOLDS)]
+    for fold in folds:
+        train = fold.train
+        for p in physicals:
+            start = fold.start(p)
+            built = with_model(fold.geometric.model, train, parse_model(p))
+            assert start.layout.names == built.layout.names
+            np.testing.assert_array_equal(start.parameter_vector(), built.parameter_vector())
+            if built.compliance is not None:
+                assert start.compliance is not None and start.compliance.joints == built.compliance.joints
+            own = fold.q.T @ ((point_positions(built, train.q, train.smr, train.approach) - train.xyz).ravel()
+                              * fold.root)
+            np.testing.assert_array_equal(own, fold.start_qtr)
+    assert not any(np.allclose(a.start_qtr, b.start_qtr) for i, a in enumerate(folds) for b in folds[:i])
+
+
+def test_the_final_residual_is_trained_on_the_final_physical_fits_own_residuals(
+        ur5: RobotModel, world: SimWorld) -> None:
+    """The final fit's residual reuses the pose residuals its hyperparameters were fitted to
+    (``solver.selection.with_residual``'s ``residuals``): its training targets are, bit for bit,
+    those of the returned physical model on the calibration readings (the held-out poses out),
+    for a named model and for ``auto``'s choice; a fold's, or another model's, would differ."""
+    from solver.residual import pose_residuals
+    data = smooth_readings(world, 60, 5, 0.15)
+    held = data.pose_ids()[::10]
+    fit = data.select(~np.isin(data.pose, held))
+    for model in ("periodic1+residual", "auto"):
+        result = selection.calibrate_combined(ur5, data, model, method="sum", holdout=held, workers=1,
+                                              candidates=("geometric+residual", "periodic1+residual"))
+        assert result.residual is not None, model
+        q, r = pose_residuals(result.model, fit)
+        np.testing.assert_array_equal(result.residual.inputs_rad, q)
+        np.testing.assert_array_equal(result.residual.targets_mm, r)
