@@ -28,7 +28,7 @@ from solver.metrics import Metrics, evaluate
 from solver.model import MAX_SMRS, RobotModel
 from solver.objectives import point_residuals, pose_residuals
 from solver.registration import locate_smrs, register
-from solver.uncertainty import covariance
+from solver.uncertainty import gram_covariance
 
 if TYPE_CHECKING:
     from solver.residual import ResidualModel
@@ -240,17 +240,17 @@ def _robust_report(method: str, fit: Measurements, fitted: RobustFit, loss: str)
                         outer_iterations=int(fitted.outer_iterations), downweighted=listed)
 
 
-def _std(jacobian: np.ndarray, residuals: np.ndarray, free: np.ndarray,
+def _std(gram: np.ndarray, residuals: np.ndarray, free: np.ndarray,
          names: list[str]) -> tuple[dict[str, float], np.ndarray, float]:
-    """1-sigma from sigma^2 (J^T J)^-1 on the free columns (``jacobian``, (m, len(free)), as
-    LM leaves it), sigma^2 estimated from the residuals; with the parameters' correlation matrix
-    and that sigma (a reading's scatter per axis, mm), what a prediction's 1-sigma needs
+    """1-sigma from sigma^2 (J^T J)^-1 on the free columns (``gram``, J^T J of the (m, len(free))
+    Jacobian: LM's own), sigma^2 estimated from the residuals; with the parameters' correlation
+    matrix and that sigma (a reading's scatter per axis, mm), what a prediction's 1-sigma needs
     (``solver.uncertainty.reading_sigma_mm``)."""
-    cov = covariance(jacobian, residuals)
+    cov = gram_covariance(gram, residuals)
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     unit = np.where(sd > 0, sd, 1.0)
     correlation = np.clip(cov / np.outer(unit, unit), -1.0, 1.0)
-    noise = float(np.sqrt(residuals @ residuals / max(jacobian.shape[0] - free.size, 1)))
+    noise = float(np.sqrt(residuals @ residuals / max(residuals.size - free.size, 1)))
     return {names[j]: float(sd[c]) for c, j in enumerate(free)}, correlation, noise
 
 
@@ -344,7 +344,7 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
         fitted = robust_fit(initial, objective, free, group, loss, start=first,    # empties ``first``
                             gram=ident.gram)
     lm = fitted.lm
-    model, jac, res = lm.model, lm.jacobian, lm.residuals          # jac: the free columns
+    model, gram, res = lm.model, lm.gram, lm.residuals             # gram: of the free columns
     if method.startswith("single-") or method == "pose":
         # These fits cannot place every SMR: single-k sees one, pose sees only the triangle's
         # centroid and orientation. The SMRs they cannot see are then located on the calibrated
@@ -363,7 +363,7 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
         from solver.minimax import DistanceConstraints, minimax_sqp   # here: only minimax needs its QP stack
         cons = DistanceConstraints.from_data(trusted, model.n_smrs, tau_mm=distance_tol_mm)
         mm = minimax_sqp(model, trusted, free, cons, qp_solver=qp)
-        model, jac, res = mm.model, mm.jacobian, mm.residuals      # jac: every column
+        model, res = mm.model, mm.residuals
         iterations += mm.iterations
         converged = converged and mm.converged
         reason = mm.reason
@@ -381,7 +381,10 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
     metrics = {"nominal": evaluate(initial, fit), "calibrated": evaluate(model, fit)}
     if held.size:
         metrics["validation"] = evaluate(model, data.of_poses(held))
-    std, correlation, noise = _std(jac if minimax is None else jac[:, free], res, free, names)
+    if minimax is not None:         # its Jacobian has every column
+        jf = mm.jacobian[:, free]
+        gram = jf.T @ jf
+    std, correlation, noise = _std(gram, res, free, names)
     return CalibrationResult(
         method=method, model=model, nominal=initial, identified=[names[j] for j in free],
         fixed=ident.fixed, std=std, correlation=correlation, noise_mm=noise, metrics=metrics,

@@ -479,3 +479,125 @@ def smr_view_angles(model: RobotModel, q: np.ndarray, normals: np.ndarray) -> np
     n = np.einsum("nij,kj->nki", f.flange_R, normals / np.linalg.norm(normals, axis=1, keepdims=True))
     to_tracker = -p / np.linalg.norm(p, axis=2, keepdims=True)
     return np.arccos(np.clip(np.sum(n * to_tracker, axis=2), -1.0, 1.0))
+
+
+
+def grid_normal_equations(model: RobotModel, q: np.ndarray, target: np.ndarray,
+                          columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Residuals r (N K 3,) of every SMR at every pose against ``target`` (N, K, 3), in the
+    (pose, SMR) grid order of ``identification_jacobian``, with the normal equations J^T J and
+    J^T r of that Jacobian's ``columns`` (None: all, in layout order), J (N K 3 x P) never formed.
+
+    A pose moves its K points as one rigid body. With c the SMRs' centroid and d_k = p_k - c, a
+    chain column is dp_k = v + w x d_k (a rotation about axis a at o: v = a x (c - o), w = a; a
+    translation: v = a, w = 0), and as sum_k d_k = 0, a pose adds K v v'^T + (L^T R^T w)(L^T R^T w')^T
+    to J^T J: L L^T = sum_k (|s_k - s|^2 I - (s_k - s)(s_k - s)^T) is the SMRs' inertia about their
+    centroid s on the flange, R the flange rotation. So the Gram is two products over 3 rows a
+    pose, each column laid along the poses (every operation contiguous over the poses, where
+    the Jacobian writes its columns three values apart), the second over the rotations only. An
+    SMR offset s_k moves p_k by R s_k: its blocks are sums over the poses (sum R^T v +
+    (sum R^T w) x (s_k - s) against a chain column, sum R^T R against itself), and J^T r comes
+    from each pose's sum_k r_k and sum_k d_k x r_k. Equal to J^T J and J^T r to rounding
+    (tested). Joint-error models (their columns mix the theta columns per pose) are not covered:
+    ValueError."""
+    if model.joint_errors:
+        raise ValueError("grid_normal_equations: joint-error models are not covered")
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    n_pose, n_smr = q.shape[0], model.n_smrs
+    if target.shape != (n_pose, n_smr, 3):
+        raise ValueError(f"target must be ({n_pose}, {n_smr}, 3), got {target.shape}")
+    layout = model.layout
+    slot = _column_slots(layout.size, columns)
+    n_out = int((slot >= 0).sum())
+    smr_cols = [(k, a, int(slot[blk.start + a])) for k, blk in enumerate(layout.smr_blocks)
+                for a in range(3) if slot[blk.start + a] >= 0]
+    chain = CHAINS[model.convention]
+    chain_columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
+                     for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
+    base_R, base_t, base_cols = model.base[:3, :3], model.base[:3, 3], layout.base
+    chain_columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
+    asked = [col for col in chain_columns if slot[col[0]] >= 0]
+    # rotations first (w rows), then translations; the chain's motions before the base's
+    rot = [col for col in asked if col[2] == "R"]
+    tra = [col for col in asked if col[2] == "T"]
+    kin = [int(slot[c]) for c, _, _ in rot + tra]              # their places in the output
+    n_rot, n_kin = len(rot), len(rot) + len(tra)
+    rot_m = np.array([m for _, m, _ in rot if m >= 0], dtype=np.intp)     # chain motions, then base
+    tra_m = np.array([m for _, m, _ in tra if m >= 0], dtype=np.intp)
+    rot_base = [c - base_cols.start - 3 for c, m, _ in rot if m < 0]
+    tra_base = [c - base_cols.start for c, m, _ in tra if m < 0]
+    stored = (frozenset(int(m) for m in np.concatenate([rot_m, tra_m])), frozenset(int(m) for m in rot_m))
+    # the SMRs about their centroid on the flange: inertia Q diag(lam) Q^T, L = Q sqrt(lam)
+    s_bar = model.smrs.mean(axis=0)
+    dev = model.smrs - s_bar
+    lam, Q = np.linalg.eigh((dev * dev).sum() * np.eye(3) - dev.T @ dev)
+    flange_terms = np.hstack([model.smrs.T, s_bar[:, None], Q * np.sqrt(np.maximum(lam, 0.0))])   # (3, K + 4)
+    V = np.empty((n_kin, 3, n_pose))            # v per column, along the poses
+    W = np.empty((n_rot, 3, n_pose))            # w = a (rotations)
+    EW = np.empty((n_rot, 3, n_pose))           # L^T R^T w
+    Rc = np.empty((3, 3, n_pose))               # Rc[x, a, n] = R_n[x, a]
+    r_grid = np.empty((n_pose, n_smr, 3))
+    r_bar, moment = np.empty((3, n_pose)), np.empty((3, n_pose))
+    target_c = target.transpose(2, 1, 0)        # (3, K, N)
+    n_jr, n_jt = rot_m.size, tra_m.size
+    block = min(BLOCK, max(n_pose, 1))
+    trig = _readings_trig(q)
+    for b0 in range(0, n_pose, block):
+        b = slice(b0, min(b0 + block, n_pose))
+        size = b.stop - b0
+        f = _frames(model, q[b], None, True, False, by_component=True, trig=(trig[0][:, b], trig[1][:, b]),
+                    stored=stored)
+        R, t = f.flange_R, f.flange_t.T                              # (B, 3, 3), (3, B)
+        Rc[:, :, b] = R.transpose(1, 2, 0)
+        # R s_k, R s, R L for every pose as one BLAS product over the stacked rotation rows
+        M = np.ascontiguousarray((R.reshape(-1, 3) @ flange_terms).reshape(size, 3, n_smr + 4).transpose(1, 2, 0))  # [x, j, n]
+        pc = M[:, :n_smr] + t[:, None, :]                           # (3, K, B)
+        centre = M[:, n_smr] + t                                    # (3, B)
+        E = M[:, n_smr + 1:]                                        # E[x, i, n] = (R L)[x, i]
+        rc = pc - target_c[:, :, b]
+        r_grid[b] = rc.transpose(2, 1, 0)
+        r_bar[:, b] = rc.sum(axis=1)
+        dc = pc - centre[:, None, :]
+        for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):       # sum_k d_k x r_k
+            np.multiply(dc[y], rc[z], out=pc[x])
+            pc[x] -= dc[z] * rc[y]
+        np.add.reduce(pc, axis=1, out=moment[:, b])
+        axes = f.motion_axes.reshape(-1, 3, size)
+        origins = f.motion_origins.reshape(-1, 3, size)
+        Wb, Vb = W[:, :, b], V[:, :, b]
+        Wb[:n_jr] = axes[rot_m]
+        Wb[n_jr:] = base_R.T[rot_base][:, :, None]
+        D = np.empty((n_rot, 3, size))
+        np.subtract(centre, origins[rot_m], out=D[:n_jr])
+        D[n_jr:] = (centre - base_t[:, None])[None]
+        for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):       # v = a x (c - o)
+            np.multiply(Wb[:, y], D[:, z], out=Vb[:n_rot, x])
+            Vb[:n_rot, x] -= Wb[:, z] * D[:, y]
+        Vb[n_rot:n_rot + n_jt] = axes[tra_m]
+        Vb[n_rot + n_jt:] = base_R.T[tra_base][:, :, None]
+        for i in range(3):                                           # (R L)_i . w
+            np.multiply(Wb[:, 0], E[0, i], out=EW[:, i, b])
+            EW[:, i, b] += Wb[:, 1] * E[1, i]
+            EW[:, i, b] += Wb[:, 2] * E[2, i]
+        del f, axes, origins
+    JtJ, Jtr = np.zeros((n_out, n_out)), np.zeros(n_out)
+    Vm, Wm, EWm = V.reshape(n_kin, -1), W.reshape(n_rot, -1), EW.reshape(n_rot, -1)
+    A = n_smr * (Vm @ Vm.T)
+    A[:n_rot, :n_rot] += EWm @ EWm.T
+    JtJ[np.ix_(kin, kin)] = A
+    g = Vm @ r_bar.reshape(-1)
+    g[:n_rot] += Wm @ moment.reshape(-1)
+    Jtr[kin] = g
+    if smr_cols:
+        RtR = np.einsum("xan,xbn->ab", Rc, Rc)                        # sum R^T R
+        SV = np.einsum("cxn,xan->ca", V, Rc)                         # (n_kin, 3): sum R^T v
+        SW = np.einsum("cxn,xan->ca", W, Rc)                         # (n_rot, 3): sum R^T w
+        for k, a, out in smr_cols:
+            column = SV[:, a].copy()
+            column[:n_rot] += np.cross(SW, dev[k])[:, a]
+            JtJ[kin, out] = JtJ[out, kin] = column
+            for k2, a2, out2 in smr_cols:
+                if k2 == k:
+                    JtJ[out, out2] = RtR[a, a2]
+            Jtr[out] = float(np.einsum("xn,nx->", Rc[:, a, :], r_grid[:, k, :]))
+    return r_grid.reshape(-1), JtJ, Jtr

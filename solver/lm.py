@@ -26,8 +26,9 @@ are an error rather than a fit, and a trial whose residuals or Jacobian are not 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Protocol
+from dataclasses import dataclass, field
+from functools import cached_property
+from typing import Callable, Protocol
 
 import numpy as np
 
@@ -56,15 +57,33 @@ class ResidualFn(Protocol):
     def __call__(self, model: RobotModel, columns: np.ndarray | None = None, /) -> tuple[np.ndarray, np.ndarray]: ...
 
 
+class NormalEquationsFn(Protocol):
+    """What a ``ResidualFn`` may offer as its ``normal_equations`` attribute: at ``model``, the
+    residuals (m,) with J^T J and J^T r of the ``columns`` of its Jacobian, to rounding what
+    ``residuals(model, columns)`` gives, without J; or None where it cannot (LM then asks for J).
+    LM's trials need only these: at 10^4 poses x 3 SMRs J (90,000 x 33) and its J^T J were 19 ms
+    of a trial (``kinematics.grid_normal_equations``)."""
+
+    def __call__(self, model: RobotModel, columns: np.ndarray, /) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None: ...
+
+
 @dataclass(frozen=True)
 class LMResult:
     model: RobotModel
     residuals: np.ndarray
-    jacobian: np.ndarray        # (m, len(free)) at the solution: the free columns, in ``free`` order
+    gram: np.ndarray            # J^T J of the free columns at the solution
     cost: float                 # sum of squared residuals
     iterations: int
     converged: bool
     reason: str                 # which test stopped it (BY_*)
+    _jacobian: Callable[[], np.ndarray] = field(repr=False, compare=False)
+
+    @cached_property
+    def jacobian(self) -> np.ndarray:
+        """(m, len(free)) at the solution, the free columns in ``free`` order: the iterate's, or,
+        when its normal equations came without it, evaluated on first use (the covariance needs
+        only ``gram``)."""
+        return self._jacobian()
 
 
 def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarray,
@@ -117,21 +136,30 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
     del J0
     cost = float(r @ r)
 
-    def jacobian() -> np.ndarray:
-        """The iterate's free columns for the result: evaluated again if a trial took its memory."""
-        if J is None:
-            return evaluate(model)[1]
-        return J[:, free] if whole else J
+    normal: NormalEquationsFn | None = getattr(residuals, "normal_equations", None)
+    Jtr: np.ndarray | None = None        # J^T r of the iterate when its J was not formed
+
+    def result(m: RobotModel, r_: np.ndarray, J_: np.ndarray | None, cost_: float, gram_: np.ndarray,
+               it_: int, converged: bool, reason: str, whole_: bool) -> LMResult:
+        """The fit at iterate ``m``; its free columns (of ``J_``, else evaluated) on first use."""
+        def jac() -> np.ndarray:
+            if J_ is None:
+                return evaluate(m)[1]
+            return J_[:, free] if whole_ else J_
+        return LMResult(m, r_, gram_, cost_, it_, converged, reason, jac)
 
     mu, nu = None, 2.0
     it = 0
     for it in range(1, max_iterations + 1):
-        assert J is not None            # every accepted trial brings its Jacobian
         A = JtJ * np.outer(scale, scale)
-        g = ((J.T @ r)[free] if whole else J.T @ r) * scale
+        if J is None:
+            assert Jtr is not None      # every accepted trial brings its J, or its J^T r
+            g = Jtr * scale
+        else:
+            g = ((J.T @ r)[free] if whole else J.T @ r) * scale
         norms = np.sqrt(np.diag(A)) * np.sqrt(cost)
         if cost == 0.0 or (np.abs(g) <= gtol * np.maximum(norms, 1e-300)).all():
-            return LMResult(model, r, jacobian(), cost, it - 1, True, BY_GRADIENT)
+            return result(model, r, J, cost, JtJ, it - 1, True, BY_GRADIENT, whole)
         diag = np.maximum(np.diag(A), 1e-12 * np.diag(A).max())
         if mu is None:
             mu = TAU
@@ -141,10 +169,11 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
         # often as not)
         x_norm = float(np.linalg.norm(model.parameter_vector()[free] / scale))
         J_new: np.ndarray | None = None
+        Jtr_new: np.ndarray | None = None
         for _ in range(MAX_REJECTIONS):
             step_s = -np.linalg.solve(A + mu * np.diag(diag), g)
             if np.linalg.norm(step_s) <= xtol * (xtol + x_norm):
-                return LMResult(model, r, jacobian(), cost, it, True, BY_STEP)
+                return result(model, r, J, cost, JtJ, it, True, BY_STEP, whole)
             full = np.zeros(n_params)
             full[free] = step_s * scale
             trial = model.retract(full)
@@ -152,25 +181,35 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
             # trial's) is let go before the trial is evaluated: the trial is written into its
             # memory (``reusing_jacobians``), not into fresh pages, and the fit holds one
             # Jacobian, not two. Should the fit then stop at this iterate, it is evaluated again.
+            # Where the objective gives the normal equations without J, the trial is those.
             J = J_new = None
-            r_new, J_new = evaluate(trial)
+            solved = normal(trial, free) if normal is not None else None
+            if solved is not None:
+                r_new, JtJ_new, Jtr_new = solved
+                if JtJ_new.shape != (free.size, free.size) or Jtr_new.shape != (free.size,):
+                    raise ValueError(f"the normal equations came {JtJ_new.shape}, {Jtr_new.shape} for "
+                                     f"{free.size} columns asked for")
+            else:
+                r_new, J_new = evaluate(trial)
+                Jtr_new = None
             cost_new = float(r_new @ r_new)
             predicted = -(step_s @ g) - 0.5 * step_s @ A @ step_s   # > 0 for a descent step
             rho = (cost - cost_new) / max(2.0 * predicted, 1e-300)  # cost = |r|^2, model 2x
             if cost_new < cost:
-                JtJ_new = J_new.T @ J_new
-                if np.isfinite(JtJ_new).all():
+                if J_new is not None:
+                    JtJ_new = J_new.T @ J_new
+                if np.isfinite(JtJ_new).all() and (Jtr_new is None or np.isfinite(Jtr_new).all()):
                     mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                     nu = 2.0
                     break
             mu *= nu
             nu *= 2.0
             if mu > 1e30:
-                return LMResult(model, r, jacobian(), cost, it, True, BY_DAMPING)
+                return result(model, r, None, cost, JtJ, it, True, BY_DAMPING, False)
         else:
-            return LMResult(model, r, jacobian(), cost, it, False, BY_REJECTIONS)
+            return result(model, r, None, cost, JtJ, it, False, BY_REJECTIONS, False)
         small_gain = cost - cost_new <= ftol * cost and 2.0 * predicted <= ftol * cost and rho <= 2.0
-        model, r, J, cost, JtJ, whole = trial, r_new, J_new, cost_new, JtJ_new, False
+        model, r, J, Jtr, cost, JtJ, whole = trial, r_new, J_new, Jtr_new, cost_new, JtJ_new, False
         if small_gain:
-            return LMResult(model, r, J, cost, it, True, BY_COST)
-    return LMResult(model, r, jacobian(), cost, it, False, BY_CAP)
+            return result(model, r, J, cost, JtJ, it, True, BY_COST, False)
+    return result(model, r, J, cost, JtJ, it, False, BY_CAP, whole)

@@ -9,21 +9,44 @@ from __future__ import annotations
 
 import numpy as np
 
-from solver.kinematics import identification_jacobian
+from solver.kinematics import grid_normal_equations, identification_jacobian
 from solver.lm import ResidualFn
 from solver.measurements import Measurements
 from solver.model import RobotModel
 from solver.orientation import frame_rotation_jacobian, log_vector, triangle_frames
 
 
-def point_residuals(data: Measurements) -> ResidualFn:
-    q_pose, pose_of_row = data.joints_by_pose()
-    approach = data.approach_by_pose()
+class _PointResiduals:
+    """``point_residuals``' function, with ``normal_equations`` for LM's trials (``solver.lm``)."""
 
-    def fn(model: RobotModel, columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        p, J = identification_jacobian(model, q_pose, data.smr, pose_of_row, approach, columns)
-        return (p - data.xyz).ravel(), J.reshape(-1, J.shape[2])
-    return fn
+    def __init__(self, data: Measurements) -> None:
+        self.data = data
+        self.q_pose, self.pose_of_row = data.joints_by_pose()
+        self.approach = data.approach_by_pose()
+        self._grid: dict[int, np.ndarray | None] = {}    # SMR count -> the readings as a grid, or None
+
+    def __call__(self, model: RobotModel, columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        p, J = identification_jacobian(model, self.q_pose, self.data.smr, self.pose_of_row, self.approach, columns)
+        return (p - self.data.xyz).ravel(), J.reshape(-1, J.shape[2])
+
+    def normal_equations(self, model: RobotModel, columns: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """The residuals (as ``self(model, columns)``'s), J^T J and J^T r of the ``columns`` without
+        J (``kinematics.grid_normal_equations``), or None where that does not cover the case: a
+        model with joint errors, or readings that are not every SMR at every pose in pose order."""
+        if model.joint_errors:
+            return None
+        k = model.n_smrs
+        if k not in self._grid:
+            n_pose, d = self.q_pose.shape[0], self.data
+            on_grid = len(d) == n_pose * k and bool((self.pose_of_row * k + d.smr == np.arange(len(d))).all())
+            self._grid[k] = d.xyz.reshape(n_pose, k, 3) if on_grid else None
+        target = self._grid[k]
+        return None if target is None else grid_normal_equations(model, self.q_pose, target, columns)
+
+
+def point_residuals(data: Measurements) -> ResidualFn:
+    return _PointResiduals(data)
 
 
 def complete_poses(data: Measurements, n_smrs: int) -> tuple[np.ndarray, np.ndarray]:

@@ -22,8 +22,14 @@ def covariance(jacobian: np.ndarray, residuals: np.ndarray | None = None,
         return np.linalg.pinv((jacobian * w[:, None]).T @ jacobian)
     if residuals is None:
         raise ValueError("give residuals or sigma")
-    dof = max(jacobian.shape[0] - jacobian.shape[1], 1)
-    return float(residuals @ residuals) / dof * np.linalg.pinv(jacobian.T @ jacobian)
+    return gram_covariance(jacobian.T @ jacobian, residuals)
+
+
+def gram_covariance(gram: np.ndarray, residuals: np.ndarray) -> np.ndarray:
+    """``covariance`` from J^T J (``gram``) and the residuals, sigma^2 (J^T J)^-1 with sigma^2
+    from the residuals (rows - p dof): what a fit that has the normal equations needs, no J."""
+    dof = max(residuals.size - gram.shape[0], 1)
+    return float(residuals @ residuals) / dof * np.linalg.pinv(gram)
 
 
 def predicted_rms_mm(model: RobotModel, free: np.ndarray, cov: np.ndarray, data: Measurements) -> float:

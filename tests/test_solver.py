@@ -15,7 +15,7 @@ from solver.calibrate import calibrate, holdout_poses, with_model
 from solver.compliance import compliance_for
 from solver.identifiability import analyse
 from solver.joint_errors import backlash_for, periodic_for
-from solver.kinematics import identification_jacobian, point_positions
+from solver.kinematics import grid_normal_equations, identification_jacobian, point_positions
 from solver.lm import levenberg_marquardt
 from solver.measurements import Measurements
 from solver.metrics import evaluate
@@ -24,6 +24,7 @@ from solver.model import RobotModel, se3_exp
 from solver.objectives import point_residuals, pose_residuals
 from solver.qp import kkt_residual, solve_osqp, solve_primal_dual
 from solver.registration import register
+from solver.robotfile import load_robot
 from solver.uncertainty import covariance, predicted_rms_mm
 
 ROBOT = Path(__file__).resolve().parent.parent / "plans" / "robots" / "irb2600.yaml"
@@ -312,6 +313,68 @@ def test_lm_on_the_free_columns_is_the_fit_on_whole_jacobians(nominal: RobotMode
     assert fit.jacobian.shape == (r.size, free.size)
     np.testing.assert_allclose(fit.jacobian, J[:, free], rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(fit.residuals, r, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("robot", ["irb2600.yaml", "tx2-90.yaml"])
+def test_grid_normal_equations_are_those_of_the_jacobian(robot: str) -> None:
+    """``kinematics.grid_normal_equations`` (J^T J and J^T r from 6 rows a pose, no J) equals the
+    identification Jacobian's, to rounding: every column, SMR offsets and base included, and a
+    shuffled subset (SMR coordinates and base rotations among them), on the DH and the MDH chain,
+    at a model away from nominal (so no length or angle is zero), with the same residuals."""
+    nominal = load_robot(ROBOT.parent / robot)
+    rng = np.random.default_rng(11)
+    model = perturbed(nominal, rng)
+    world = make_world(nominal, seed=3)
+    data, _ = world.dataset(2500, 3)              # two walk blocks and a part
+    q_pose, pose_of_row = data.joints_by_pose()
+    n_smr = model.n_smrs
+    assert np.array_equal(pose_of_row * n_smr + data.smr, np.arange(len(data)))
+    target = data.xyz.reshape(-1, n_smr, 3)
+    size = model.layout.size
+    for columns in (None, rng.permutation(size)[: size - 6], np.array([size - 1, 3, size - 5, model.layout.base.start + 4])):
+        p, J = identification_jacobian(model, q_pose, data.smr, pose_of_row, None, columns)
+        J = J.reshape(-1, J.shape[2])
+        r = (p - data.xyz).ravel()
+        r_ne, gram, jtr = grid_normal_equations(model, q_pose, target, columns)
+        assert np.array_equal(r_ne, r)
+        reference = J.T @ J
+        np.testing.assert_allclose(gram, reference, rtol=0, atol=1e-13 * np.abs(reference).max())
+        np.testing.assert_allclose(jtr, J.T @ r, rtol=0, atol=1e-13 * np.abs(J.T @ r).max())
+
+
+def test_lm_on_normal_equations_is_the_fit_on_jacobians(nominal: RobotModel) -> None:
+    """The sum objective hands LM its trials' normal equations without J (``normal_equations``):
+    the same iterations, stop and fit, to rounding, as LM on the Jacobians of the same objective
+    (its ``normal_equations`` hidden), SMR offsets free; the result's Jacobian, evaluated when
+    asked for, is the Jacobian at the solution, and its J^T J the result's ``gram``. Readings
+    that are not every SMR at every pose, and joint-error models, are left to the Jacobians."""
+    world = make_world(nominal, seed=6)
+    data, _ = world.dataset(300, 6)
+    initial = register(nominal, data)
+    objective = point_residuals(data)
+    first = objective(initial)
+    ident = analyse(first[1], initial.parameter_scale(), initial.parameter_names(),
+                    preference=initial.layout.preference)
+    free = ident.identified
+    assert len(set(range(initial.layout.smr_blocks[0].start, initial.layout.size)) & set(free.tolist())) >= 6
+    calls: list[int] = []
+
+    def jacobians_only(model: RobotModel, columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        calls.append(1)
+        return objective(model, columns)
+    fit = levenberg_marquardt(initial, objective, free, start=[first], gram=ident.gram)
+    reference = levenberg_marquardt(initial, jacobians_only, free, start=[objective(initial)], gram=ident.gram)
+    assert calls and fit.iterations == reference.iterations >= 2 and fit.reason == reference.reason
+    np.testing.assert_allclose(fit.model.parameter_vector(), reference.model.parameter_vector(), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fit.cost, reference.cost, rtol=1e-12)
+    r, J = objective(fit.model, free)
+    np.testing.assert_allclose(fit.jacobian, J, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(fit.gram, J.T @ J, rtol=1e-12, atol=1e-9)
+    # off the grid (an SMR's reading missing) and with joint errors: no normal equations
+    assert objective.normal_equations(initial, free) is not None                 # type: ignore[attr-defined]
+    assert point_residuals(data.select(np.arange(1, len(data)))).normal_equations(initial, free) is None   # type: ignore[attr-defined]
+    with_errors = register(with_model(nominal, data, ("periodic",)), data)
+    assert objective.normal_equations(with_errors, free) is None                  # type: ignore[attr-defined]
 
 
 def test_lm_refuses_a_jacobian_without_the_columns_it_asked_for(nominal: RobotModel) -> None:
