@@ -20,7 +20,7 @@ from solver.blas import one_blas_thread
 from solver.compliance import compliance_for
 from solver.joint_errors import backlash_for, periodic_for
 from solver.identifiability import FixedParameter, Identifiability, analyse
-from solver.kinematics import reusing_jacobians
+from solver.kinematics import GridJacobian, reusing_jacobians
 from solver.robust import RobustFit, robust_fit
 from solver.measurements import Measurements
 from solver.methods import AUTO, DEFAULT_LOSS, METHODS, PERIODIC1, RESIDUAL, model_name, parse_model
@@ -337,9 +337,16 @@ def _calibrate(nominal: RobotModel, data: Measurements, method: str, holdout: in
         names = initial.parameter_names()
         objective = _objective(method, fit, initial)      # minimax starts from the sum fit
         group = 6 if method == "pose" else 3        # residual rows per weighted unit
-        first = [objective(initial)]                      # the identifiability test's and LM's start
+        # the identifiability test's and LM's start: its normal equations and products where the
+        # objective has them (the sum's, on a full grid: no 90,000 x 40 J at 10^4 poses), else J
+        grid = getattr(objective, "grid", None)
+        at_start = grid(initial) if grid is not None else None
+        first: list[tuple[np.ndarray, np.ndarray | GridJacobian]] = [
+            objective(initial) if at_start is None else (at_start.residuals, at_start)]
+        del at_start
         ident: Identifiability = analyse(first[0][1], initial.parameter_scale(), names,
-                                         preference=initial.layout.preference)
+                                         preference=initial.layout.preference,
+                                         dense=lambda: objective(initial)[1])
         free = ident.identified
         fitted = robust_fit(initial, objective, free, group, loss, start=first,    # empties ``first``
                             gram=ident.gram)

@@ -17,8 +17,24 @@ axes, a base rotation about joint 1's axis) sit at ~1e-16 and are held either wa
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Callable, Protocol, Union
 
 import numpy as np
+
+
+class JacobianProducts(Protocol):
+    """A Jacobian known by its normal equations and its products (``kinematics.GridJacobian``):
+    what the default cut-off's test needs of it, without the (rows, P) matrix. ``dense``: the
+    matrix, for a finer cut-off (the QR's), or None."""
+
+    @property
+    def shape(self) -> tuple[int, int]: ...
+    @property
+    def gram(self) -> np.ndarray: ...
+    def product_norms(self, E: np.ndarray) -> np.ndarray: ...
+
+
+Jacobian = Union[np.ndarray, JacobianProducts]
 
 
 RESOLVABLE_PIVOT = 1e-4     # relative pivot on the scaled Jacobian below which a column is held
@@ -55,16 +71,26 @@ class Identifiability:
         return int(self.identified.size)
 
 
-def analyse(jacobian: np.ndarray, scale: np.ndarray, names: list[str],
-            tol: float = RESOLVABLE_PIVOT, preference: np.ndarray | None = None) -> Identifiability:
-    """Identifiable parameter set of ``jacobian`` (rows, P) whose columns are in ``names`` order.
-    ``preference``: (P,) ranks, lower kept first among columns the readings cannot tell apart
-    (``ParameterLayout.preference``); None: the earlier column."""
+def analyse(jacobian: Jacobian, scale: np.ndarray, names: list[str],
+            tol: float = RESOLVABLE_PIVOT, preference: np.ndarray | None = None,
+            dense: Callable[[], np.ndarray] | None = None) -> Identifiability:
+    """Identifiable parameter set of ``jacobian`` (rows, P) whose columns are in ``names`` order,
+    the matrix or its normal equations and products (``JacobianProducts``; a cut-off below
+    GRAM_RESOLVES then takes the matrix from ``dense``). ``preference``: (P,) ranks, lower kept
+    first among columns the readings cannot tell apart (``ParameterLayout.preference``); None:
+    the earlier column."""
     P = jacobian.shape[1]
     rank_of = np.arange(P) if preference is None else np.asarray(preference)
     weights = scale * (1.0 - TIE_BREAK * rank_of / max(P, 1))
     # (the default way needs numpy alone; the finer one imports scipy: loading a robot file needs none)
-    pivoted = (_by_normal_equations if tol >= GRAM_RESOLVES else _by_qr)(jacobian, weights, tol)
+    if tol >= GRAM_RESOLVES:
+        pivoted = _by_normal_equations(jacobian, weights, tol)
+    elif isinstance(jacobian, np.ndarray):
+        pivoted = _by_qr(jacobian, weights, tol)
+    elif dense is not None:
+        pivoted = _by_qr(dense(), weights, tol)
+    else:
+        raise ValueError(f"a cut-off of {tol:g} is decided on the Jacobian itself; none given")
     rank, perm, p0 = pivoted.rank, pivoted.perm, pivoted.p0
     order = np.argsort(perm[:rank])                    # pivot order -> vector order
     keep = perm[:rank][order]
@@ -136,7 +162,7 @@ def _by_qr(jacobian: np.ndarray, weights: np.ndarray, tol: float) -> _Pivoted:
                     np.linalg.norm(R12, axis=0), np.linalg.norm(R12[rank:], axis=0), gram)
 
 
-def _by_normal_equations(jacobian: np.ndarray, weights: np.ndarray, tol: float) -> _Pivoted:
+def _by_normal_equations(jacobian: Jacobian, weights: np.ndarray, tol: float) -> _Pivoted:
     """The same from J^T J, which LM needs anyway: pivoted Cholesky (``pivoted_cholesky``) of the scaled
     normal equations picks, step by step, the column with the most left after projection on
     those picked, as the pivoted QR does, and so the same pivots, rank and R11 (to rounding;
@@ -150,7 +176,8 @@ def _by_normal_equations(jacobian: np.ndarray, weights: np.ndarray, tol: float) 
     equations and that product take 11 ms where the row-blocked QR took 32. numpy alone: the
     sum fit imports no scipy (``pivoted_cholesky``)."""
     P = jacobian.shape[1]
-    gram = jacobian.T @ jacobian                       # syrk: one pass over the Jacobian
+    # syrk: one pass over the Jacobian; or the normal equations it came as
+    gram = jacobian.T @ jacobian if isinstance(jacobian, np.ndarray) else jacobian.gram
     if not np.isfinite(gram).all():
         raise ValueError("the identification Jacobian is not finite")
     scaled = gram * np.outer(weights, weights)
@@ -173,8 +200,11 @@ def _by_normal_equations(jacobian: np.ndarray, weights: np.ndarray, tol: float) 
         E = np.zeros((P, held.size))
         E[held, np.arange(held.size)] = weights[held]
         E[perm[:rank]] = -weights[perm[:rank], None] * coefs
-        rt = E.T @ jacobian.T
-        left = np.sqrt(np.einsum("ji,ji->j", rt, rt))
+        if isinstance(jacobian, np.ndarray):
+            rt = E.T @ jacobian.T
+            left = np.sqrt(np.einsum("ji,ji->j", rt, rt))
+        else:                                   # |J E| from the products, each row formed before a square
+            left = jacobian.product_norms(E)
     return _Pivoted(int(rank), perm, p0, R11, coefs, whole, left, gram)
 
 

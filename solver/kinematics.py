@@ -14,7 +14,7 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
@@ -482,11 +482,12 @@ def smr_view_angles(model: RobotModel, q: np.ndarray, normals: np.ndarray) -> np
 
 
 
-def grid_normal_equations(model: RobotModel, q: np.ndarray, target: np.ndarray,
-                          columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
+                  columns: np.ndarray | None = None) -> "GridJacobian":
     """Residuals r (N K 3,) of every SMR at every pose against ``target`` (N, K, 3), in the
     (pose, SMR) grid order of ``identification_jacobian``, with the normal equations J^T J and
-    J^T r of that Jacobian's ``columns`` (None: all, in layout order), J (N K 3 x P) never formed.
+    J^T r of that Jacobian's ``columns`` (None: all, in layout order) and products J E
+    (``GridJacobian``), J (N K 3 x P) never formed.
 
     A pose moves its K points as one rigid body. With c the SMRs' centroid and d_k = p_k - c, a
     chain column is dp_k = v + w x d_k (a rotation about axis a at o: v = a x (c - o), w = a; a
@@ -501,7 +502,7 @@ def grid_normal_equations(model: RobotModel, q: np.ndarray, target: np.ndarray,
     (tested). Joint-error models (their columns mix the theta columns per pose) are not covered:
     ValueError."""
     if model.joint_errors:
-        raise ValueError("grid_normal_equations: joint-error models are not covered")
+        raise ValueError("grid_jacobian: joint-error models are not covered")
     q = np.atleast_2d(np.asarray(q, dtype=float))
     n_pose, n_smr = q.shape[0], model.n_smrs
     if target.shape != (n_pose, n_smr, 3):
@@ -535,8 +536,9 @@ def grid_normal_equations(model: RobotModel, q: np.ndarray, target: np.ndarray,
     V = np.empty((n_kin, 3, n_pose))            # v per column, along the poses
     W = np.empty((n_rot, 3, n_pose))            # w = a (rotations)
     EW = np.empty((n_rot, 3, n_pose))           # L^T R^T w
-    Rc = np.empty((3, 3, n_pose))               # Rc[x, a, n] = R_n[x, a]
+    Rt = np.empty((3, n_pose, 3))               # Rt[x, n, a] = R_n[x, a]: (3 N, 3) stacks each R's rows by component
     r_grid = np.empty((n_pose, n_smr, 3))
+    r_c = np.empty((3, n_smr, n_pose))          # the same, component-major
     r_bar, moment = np.empty((3, n_pose)), np.empty((3, n_pose))
     target_c = target.transpose(2, 1, 0)        # (3, K, N)
     n_jr, n_jt = rot_m.size, tra_m.size
@@ -548,13 +550,14 @@ def grid_normal_equations(model: RobotModel, q: np.ndarray, target: np.ndarray,
         f = _frames(model, q[b], None, True, False, by_component=True, trig=(trig[0][:, b], trig[1][:, b]),
                     stored=stored)
         R, t = f.flange_R, f.flange_t.T                              # (B, 3, 3), (3, B)
-        Rc[:, :, b] = R.transpose(1, 2, 0)
+        Rt[:, b] = R.transpose(1, 0, 2)
         # R s_k, R s, R L for every pose as one BLAS product over the stacked rotation rows
         M = np.ascontiguousarray((R.reshape(-1, 3) @ flange_terms).reshape(size, 3, n_smr + 4).transpose(1, 2, 0))  # [x, j, n]
         pc = M[:, :n_smr] + t[:, None, :]                           # (3, K, B)
         centre = M[:, n_smr] + t                                    # (3, B)
         E = M[:, n_smr + 1:]                                        # E[x, i, n] = (R L)[x, i]
-        rc = pc - target_c[:, :, b]
+        rc = r_c[:, :, b]
+        np.subtract(pc, target_c[:, :, b], out=rc)
         r_grid[b] = rc.transpose(2, 1, 0)
         r_bar[:, b] = rc.sum(axis=1)
         dc = pc - centre[:, None, :]
@@ -589,15 +592,75 @@ def grid_normal_equations(model: RobotModel, q: np.ndarray, target: np.ndarray,
     g[:n_rot] += Wm @ moment.reshape(-1)
     Jtr[kin] = g
     if smr_cols:
-        RtR = np.einsum("xan,xbn->ab", Rc, Rc)                        # sum R^T R
-        SV = np.einsum("cxn,xan->ca", V, Rc)                         # (n_kin, 3): sum R^T v
-        SW = np.einsum("cxn,xan->ca", W, Rc)                         # (n_rot, 3): sum R^T w
-        for k, a, out in smr_cols:
-            column = SV[:, a].copy()
-            column[:n_rot] += np.cross(SW, dev[k])[:, a]
-            JtJ[kin, out] = JtJ[out, kin] = column
-            for k2, a2, out2 in smr_cols:
+        Rm = Rt.reshape(-1, 3)
+        RtR = Rm.T @ Rm                                               # sum R^T R
+        SV = Vm @ Rm                                                  # (n_kin, 3): sum R^T v
+        SW = Wm @ Rm                                                  # (n_rot, 3): sum R^T w
+        for k in {k for k, _, _ in smr_cols}:
+            block = SV.copy()
+            block[:n_rot] += np.cross(SW, dev[k])                     # + (sum R^T w) x d_k
+            Rr = Rm.T @ r_c[:, k].reshape(-1)                         # sum R^T r_k
+            for k2, a, out in smr_cols:
                 if k2 == k:
-                    JtJ[out, out2] = RtR[a, a2]
-            Jtr[out] = float(np.einsum("xn,nx->", Rc[:, a, :], r_grid[:, k, :]))
-    return r_grid.reshape(-1), JtJ, Jtr
+                    JtJ[kin, out] = JtJ[out, kin] = block[:, a]
+                    Jtr[out] = Rr[a]
+                    for k3, a3, out3 in smr_cols:
+                        if k3 == k:
+                            JtJ[out, out3] = RtR[a, a3]
+    return GridJacobian(r_grid.reshape(-1), JtJ, Jtr, (r_grid.size, n_out), kin, n_rot, V, W, Rt, dev, smr_cols)
+
+
+@dataclass(frozen=True)
+class GridJacobian:
+    """``grid_jacobian``'s: the residuals, J^T J (``gram``) and J^T r (``gradient``) of the
+    (rows, P) Jacobian ``shape`` never formed, and what its products J E take: each chain
+    column's v and w per pose (``V``, ``W``, rotations first), the flange rotations, the SMRs
+    about their centroid on the flange, and the SMR coordinates' places."""
+
+    residuals: np.ndarray
+    gram: np.ndarray
+    gradient: np.ndarray
+    shape: tuple[int, int]
+    kin: list[int]
+    n_rot: int
+    V: np.ndarray = field(repr=False)
+    W: np.ndarray = field(repr=False)
+    Rt: np.ndarray = field(repr=False)
+    dev: np.ndarray = field(repr=False)
+    smr_cols: list[tuple[int, int, int]] = field(repr=False)
+
+    def product_norms(self, E: np.ndarray) -> np.ndarray:
+        """The column norms (h,) of J E for E (P, h): each reading's v_E + w_E x d_k + R sigma_k,
+        the columns' combination formed per pose before any square (so an exact dependence comes
+        out at rounding, ~1e-16, as from J itself)."""
+        h, n_pose = E.shape[1], self.V.shape[2]
+        n_smr = self.dev.shape[0]
+        Rm = self.Rt.reshape(-1, 3)
+        vE = (E[self.kin].T @ self.V.reshape(len(self.kin), -1)).reshape(h, 3, n_pose)
+        wE = (E[self.kin[:self.n_rot]].T @ self.W.reshape(self.n_rot, -1)).reshape(h, 3, n_pose)
+        d_all = (Rm @ self.dev.T).T.reshape(n_smr, 3, n_pose)           # R d_k
+        squares = np.zeros(h)
+        moved, work = np.empty((h, 3, n_pose)), np.empty((h, n_pose))
+        for k in range(n_smr):
+            d = d_all[k]
+            sigma = np.zeros((h, 3))
+            for k2, a, place in self.smr_cols:
+                if k2 == k:
+                    sigma[:, a] = E[place]
+            np.matmul(sigma, Rm.T, out=moved.reshape(h, -1))          # R sigma_k
+            moved += vE
+            for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):
+                np.multiply(wE[:, y], d[z], out=work)
+                moved[:, x] += work
+                np.multiply(wE[:, z], d[y], out=work)
+                moved[:, x] -= work
+            flat = moved.reshape(h, -1)
+            squares += np.einsum("ij,ij->i", flat, flat)
+        return np.sqrt(squares)
+
+
+def grid_normal_equations(model: RobotModel, q: np.ndarray, target: np.ndarray,
+                          columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``grid_jacobian``'s residuals, J^T J and J^T r."""
+    g = grid_jacobian(model, q, target, columns)
+    return g.residuals, g.gram, g.gradient

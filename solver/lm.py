@@ -32,7 +32,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from solver.kinematics import reusing_jacobians
+from solver.kinematics import GridJacobian, reusing_jacobians
 from solver.model import RobotModel
 
 MAX_REJECTIONS = 64
@@ -88,15 +88,16 @@ class LMResult:
 
 def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarray,
                         max_iterations: int = 100, ftol: float = FTOL, xtol: float = XTOL,
-                        gtol: float = GTOL, start: list[tuple[np.ndarray, np.ndarray]] | None = None,
+                        gtol: float = GTOL, start: list[tuple[np.ndarray, np.ndarray | GridJacobian]] | None = None,
                         gram: np.ndarray | None = None) -> LMResult:
     """Minimise |r(model)|^2 over the parameters at indices ``free``. ``start``: a one-item list
     holding ``residuals(model)`` when the caller has it already (the identifiability test needs
     the same Jacobian; at 10^4 poses one evaluation is a tenth of the fit). The list is emptied:
     the arrays are handed over, so the caller's reference does not keep a 300 MB Jacobian (at
     10^5 poses) alive beside the fit's own; its Jacobian has every column (P), and ``gram`` is
-    its J^T J if the caller has it (``Identifiability.gram``). Every other evaluation asks
-    ``residuals`` for the ``free`` columns alone."""
+    its J^T J if the caller has it (``Identifiability.gram``), or it is a ``GridJacobian`` (its
+    normal equations, J never formed). Every other evaluation asks ``residuals`` for the
+    ``free`` columns alone."""
     with reusing_jacobians():        # a dropped trial's or iterate's Jacobian memory serves the next
         return _levenberg_marquardt(model, residuals, free, max_iterations, ftol, xtol, gtol, start,
                                     gram if start else None)
@@ -104,7 +105,7 @@ def levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarr
 
 def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndarray,
                          max_iterations: int, ftol: float, xtol: float, gtol: float,
-                         start: list[tuple[np.ndarray, np.ndarray]] | None, gram: np.ndarray | None) -> LMResult:
+                         start: list[tuple[np.ndarray, np.ndarray | GridJacobian]] | None, gram: np.ndarray | None) -> LMResult:
     free = np.asarray(free)
     scale = model.parameter_scale()[free]
     n_params = model.layout.size
@@ -120,14 +121,24 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
 
     # ``whole``: the iterate's Jacobian has every column (the caller's start), else only the free
     given = bool(start)
-    r, J0 = start.pop() if start else evaluate(model)
+    r, first = start.pop() if start else evaluate(model)
     whole = given and not np.array_equal(free, np.arange(n_params))
+    Jtr: np.ndarray | None = None        # J^T r of the iterate when its J was not formed
+    J0: np.ndarray | None
+    if isinstance(first, GridJacobian):  # the start's normal equations, every column
+        gram, Jtr, J0 = first.gram, first.gradient[free], None
+    else:
+        J0 = first
+    del first
     # the normal equations (of the free columns; the caller's start's are restricted below: at
     # 10^5 readings gathering the free columns cost more than the products). The scaled system's
     # condition is the identified set's, ~10^2-10^4, so squaring it loses nothing that counts.
     # They are formed once per Jacobian, when it comes, and tell whether it is finite: a NaN or
     # inf anywhere in J makes its column's sum of squares one (no pass over J of its own).
-    JtJ = J0.T @ J0 if gram is None else gram
+    if gram is None:
+        assert J0 is not None
+        gram = J0.T @ J0
+    JtJ = gram
     if whole:
         JtJ = JtJ[np.ix_(free, free)]
     if not (np.isfinite(r).all() and np.isfinite(JtJ).all()):
@@ -137,7 +148,6 @@ def _levenberg_marquardt(model: RobotModel, residuals: ResidualFn, free: np.ndar
     cost = float(r @ r)
 
     normal: NormalEquationsFn | None = getattr(residuals, "normal_equations", None)
-    Jtr: np.ndarray | None = None        # J^T r of the iterate when its J was not formed
 
     def result(m: RobotModel, r_: np.ndarray, J_: np.ndarray | None, cost_: float, gram_: np.ndarray,
                it_: int, converged: bool, reason: str, whole_: bool) -> LMResult:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from solver.kinematics import grid_normal_equations, identification_jacobian
+from solver.kinematics import GridJacobian, grid_jacobian, identification_jacobian
 from solver.lm import ResidualFn
 from solver.measurements import Measurements
 from solver.model import RobotModel
@@ -29,11 +29,11 @@ class _PointResiduals:
         p, J = identification_jacobian(model, self.q_pose, self.data.smr, self.pose_of_row, self.approach, columns)
         return (p - self.data.xyz).ravel(), J.reshape(-1, J.shape[2])
 
-    def normal_equations(self, model: RobotModel, columns: np.ndarray | None = None
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """The residuals (as ``self(model, columns)``'s), J^T J and J^T r of the ``columns`` without
-        J (``kinematics.grid_normal_equations``), or None where that does not cover the case: a
-        model with joint errors, or readings that are not every SMR at every pose in pose order."""
+    def grid(self, model: RobotModel, columns: np.ndarray | None = None) -> GridJacobian | None:
+        """The residuals (as ``self(model, columns)``'s) with J^T J, J^T r and the products of
+        the ``columns``' Jacobian, J never formed (``kinematics.grid_jacobian``), or None where
+        that does not cover the case: a model with joint errors, or readings that are not every
+        SMR at every pose in pose order."""
         if model.joint_errors:
             return None
         k = model.n_smrs
@@ -42,7 +42,13 @@ class _PointResiduals:
             on_grid = len(d) == n_pose * k and bool((self.pose_of_row * k + d.smr == np.arange(len(d))).all())
             self._grid[k] = d.xyz.reshape(n_pose, k, 3) if on_grid else None
         target = self._grid[k]
-        return None if target is None else grid_normal_equations(model, self.q_pose, target, columns)
+        return None if target is None else grid_jacobian(model, self.q_pose, target, columns)
+
+    def normal_equations(self, model: RobotModel, columns: np.ndarray | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """``grid``'s residuals, J^T J and J^T r (``solver.lm.NormalEquationsFn``), or None."""
+        g = self.grid(model, columns)
+        return None if g is None else (g.residuals, g.gram, g.gradient)
 
 
 def point_residuals(data: Measurements) -> ResidualFn:

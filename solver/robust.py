@@ -20,6 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from solver.kinematics import GridJacobian
 from solver.lm import LMResult, ResidualFn, levenberg_marquardt
 from solver.methods import LOSSES
 from solver.model import RobotModel
@@ -66,7 +67,7 @@ def row_norms(r: np.ndarray) -> np.ndarray:
 
 def robust_fit(model: RobotModel, residuals: ResidualFn, free: np.ndarray, group: int, loss: str,
                max_outer: int = 25, tol: float = 1e-4,
-               start: list[tuple[np.ndarray, np.ndarray]] | None = None,
+               start: list[tuple[np.ndarray, np.ndarray | GridJacobian]] | None = None,
                gram: np.ndarray | None = None) -> RobustFit:
     """Fit with ``loss``; residual rows come in groups of ``group`` (a reading's x y z).
     ``start``: ``[residuals(model)]`` if evaluated already, handed over, and ``gram`` its

@@ -15,7 +15,7 @@ from solver.calibrate import calibrate, holdout_poses, with_model
 from solver.compliance import compliance_for
 from solver.identifiability import analyse
 from solver.joint_errors import backlash_for, periodic_for
-from solver.kinematics import grid_normal_equations, identification_jacobian, point_positions
+from solver.kinematics import grid_jacobian, grid_normal_equations, identification_jacobian, point_positions
 from solver.lm import levenberg_marquardt
 from solver.measurements import Measurements
 from solver.metrics import evaluate
@@ -320,7 +320,8 @@ def test_grid_normal_equations_are_those_of_the_jacobian(robot: str) -> None:
     """``kinematics.grid_normal_equations`` (J^T J and J^T r from 6 rows a pose, no J) equals the
     identification Jacobian's, to rounding: every column, SMR offsets and base included, and a
     shuffled subset (SMR coordinates and base rotations among them), on the DH and the MDH chain,
-    at a model away from nominal (so no length or angle is zero), with the same residuals."""
+    at a model away from nominal (so no length or angle is zero), with the same residuals and
+    column norms of products J E; and the identifiability test on them is the Jacobian's."""
     nominal = load_robot(ROBOT.parent / robot)
     rng = np.random.default_rng(11)
     model = perturbed(nominal, rng)
@@ -340,6 +341,26 @@ def test_grid_normal_equations_are_those_of_the_jacobian(robot: str) -> None:
         reference = J.T @ J
         np.testing.assert_allclose(gram, reference, rtol=0, atol=1e-13 * np.abs(reference).max())
         np.testing.assert_allclose(jtr, J.T @ r, rtol=0, atol=1e-13 * np.abs(J.T @ r).max())
+        E = rng.standard_normal((J.shape[1], 4))
+        E[:, 0] = 0.0
+        E[:2, 0] = 1.0, -1.0                       # a near-cancelling combination
+        grid = grid_jacobian(model, q_pose, target, columns)
+        np.testing.assert_allclose(grid.product_norms(E), np.linalg.norm(J @ E, axis=0), rtol=1e-12)
+    # the identifiability test on the grid's normal equations and products: the Jacobian's, an
+    # exact dependence (held at ~1e-16) among them
+    start = register(nominal, data)
+    p, J = identification_jacobian(start, q_pose, data.smr, pose_of_row)
+    J = J.reshape(-1, J.shape[2])
+    args = (start.parameter_scale(), start.parameter_names())
+    by_matrix = analyse(J, *args, preference=start.layout.preference)
+    by_grid = analyse(grid_jacobian(start, q_pose, target), *args, preference=start.layout.preference)
+    assert any("linearly dependent" in f.reason for f in by_matrix.fixed)
+    assert np.array_equal(by_grid.identified, by_matrix.identified) and by_grid.fixed == by_matrix.fixed
+    assert by_grid.condition_number == pytest.approx(by_matrix.condition_number, rel=1e-9)
+    with pytest.raises(ValueError, match="decided on the Jacobian"):
+        analyse(grid_jacobian(start, q_pose, target), *args, tol=1e-8)
+    finer = analyse(grid_jacobian(start, q_pose, target), *args, tol=1e-8, dense=lambda: J)
+    assert np.array_equal(finer.identified, analyse(J, *args, tol=1e-8).identified)
 
 
 def test_lm_on_normal_equations_is_the_fit_on_jacobians(nominal: RobotModel) -> None:
@@ -365,6 +386,10 @@ def test_lm_on_normal_equations_is_the_fit_on_jacobians(nominal: RobotModel) -> 
     fit = levenberg_marquardt(initial, objective, free, start=[first], gram=ident.gram)
     reference = levenberg_marquardt(initial, jacobians_only, free, start=[objective(initial)], gram=ident.gram)
     assert calls and fit.iterations == reference.iterations >= 2 and fit.reason == reference.reason
+    grid = objective.grid(initial)                                               # type: ignore[attr-defined]
+    from_grid = levenberg_marquardt(initial, objective, free, start=[(grid.residuals, grid)])
+    assert from_grid.iterations == fit.iterations and from_grid.reason == fit.reason
+    np.testing.assert_allclose(from_grid.model.parameter_vector(), fit.model.parameter_vector(), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(fit.model.parameter_vector(), reference.model.parameter_vector(), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(fit.cost, reference.cost, rtol=1e-12)
     r, J = objective(fit.model, free)
