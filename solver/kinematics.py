@@ -543,6 +543,7 @@ def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
     target_c = target.transpose(2, 1, 0)        # (3, K, N)
     n_jr, n_jt = rot_m.size, tra_m.size
     block = min(BLOCK, max(n_pose, 1))
+    D_buf, work_buf = np.empty((n_rot, 3, block)), np.empty((n_rot, block))     # c - o; scratch
     trig = _readings_trig(q)
     for b0 in range(0, n_pose, block):
         b = slice(b0, min(b0 + block, n_pose))
@@ -567,21 +568,26 @@ def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
         np.add.reduce(pc, axis=1, out=moment[:, b])
         axes = f.motion_axes.reshape(-1, 3, size)
         origins = f.motion_origins.reshape(-1, 3, size)
-        Wb, Vb = W[:, :, b], V[:, :, b]
-        Wb[:n_jr] = axes[rot_m]
+        Wb, Vb, D, work = W[:, :, b], V[:, :, b], D_buf[..., :size], work_buf[:, :size]
+        for j, m in enumerate(rot_m):                               # column by column: no gather's copy
+            Wb[j] = axes[m]
+            np.subtract(centre, origins[m], out=D[j])
         Wb[n_jr:] = base_R.T[rot_base][:, :, None]
-        D = np.empty((n_rot, 3, size))
-        np.subtract(centre, origins[rot_m], out=D[:n_jr])
         D[n_jr:] = (centre - base_t[:, None])[None]
         for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):       # v = a x (c - o)
             np.multiply(Wb[:, y], D[:, z], out=Vb[:n_rot, x])
-            Vb[:n_rot, x] -= Wb[:, z] * D[:, y]
-        Vb[n_rot:n_rot + n_jt] = axes[tra_m]
+            np.multiply(Wb[:, z], D[:, y], out=work)
+            Vb[:n_rot, x] -= work
+        for j, m in enumerate(tra_m):
+            Vb[n_rot + j] = axes[m]
         Vb[n_rot + n_jt:] = base_R.T[tra_base][:, :, None]
         for i in range(3):                                           # (R L)_i . w
-            np.multiply(Wb[:, 0], E[0, i], out=EW[:, i, b])
-            EW[:, i, b] += Wb[:, 1] * E[1, i]
-            EW[:, i, b] += Wb[:, 2] * E[2, i]
+            ew = EW[:, i, b]
+            np.multiply(Wb[:, 0], E[0, i], out=ew)
+            np.multiply(Wb[:, 1], E[1, i], out=work)
+            ew += work
+            np.multiply(Wb[:, 2], E[2, i], out=work)
+            ew += work
         del f, axes, origins
     JtJ, Jtr = np.zeros((n_out, n_out)), np.zeros(n_out)
     Vm, Wm, EWm = V.reshape(n_kin, -1), W.reshape(n_rot, -1), EW.reshape(n_rot, -1)
@@ -598,7 +604,8 @@ def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
         SW = Wm @ Rm                                                  # (n_rot, 3): sum R^T w
         for k in {k for k, _, _ in smr_cols}:
             block = SV.copy()
-            block[:n_rot] += np.cross(SW, dev[k])                     # + (sum R^T w) x d_k
+            for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):   # + (sum R^T w) x d_k
+                block[:n_rot, x] += SW[:, y] * dev[k, z] - SW[:, z] * dev[k, y]
             Rr = Rm.T @ r_c[:, k].reshape(-1)                         # sum R^T r_k
             for k2, a, out in smr_cols:
                 if k2 == k:
