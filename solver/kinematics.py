@@ -483,11 +483,12 @@ def smr_view_angles(model: RobotModel, q: np.ndarray, normals: np.ndarray) -> np
 
 
 def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
-                  columns: np.ndarray | None = None) -> "GridJacobian":
+                  columns: np.ndarray | None = None, products: bool = True) -> "GridJacobian":
     """Residuals r (N K 3,) of every SMR at every pose against ``target`` (N, K, 3), in the
     (pose, SMR) grid order of ``identification_jacobian``, with the normal equations J^T J and
     J^T r of that Jacobian's ``columns`` (None: all, in layout order) and products J E
-    (``GridJacobian``), J (N K 3 x P) never formed.
+    (``GridJacobian``; ``products=False``: without them, what LM's trials need), J (N K 3 x P)
+    never formed.
 
     A pose moves its K points as one rigid body. With c the SMRs' centroid and d_k = p_k - c, a
     chain column is dp_k = v + w x d_k (a rotation about axis a at o: v = a x (c - o), w = a; a
@@ -533,10 +534,16 @@ def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
     dev = model.smrs - s_bar
     lam, Q = np.linalg.eigh((dev * dev).sum() * np.eye(3) - dev.T @ dev)
     flange_terms = np.hstack([model.smrs.T, s_bar[:, None], Q * np.sqrt(np.maximum(lam, 0.0))])   # (3, K + 4)
-    V = np.empty((n_kin, 3, n_pose))            # v per column, along the poses
-    W = np.empty((n_rot, 3, n_pose))            # w = a (rotations)
-    EW = np.empty((n_rot, 3, n_pose))           # L^T R^T w
-    Rt = np.empty((3, n_pose, 3))               # Rt[x, n, a] = R_n[x, a]: (3 N, 3) stacks each R's rows by component
+    # v and w per column along the poses, and R's rows by component (Rt[x, n, a] = R_n[x, a]), kept
+    # whole for the products J E only; the normal equations are summed block by block, each
+    # block's v, w and L^T R^T w written into memory that stays in cache (kept whole, at 10^5
+    # poses their fresh pages cost as much as the rest)
+    V = np.empty((n_kin, 3, n_pose)) if products else None
+    W = np.empty((n_rot, 3, n_pose)) if products else None
+    Rt = np.empty((3, n_pose, 3)) if products else None
+    A, A_ew, g = np.zeros((n_kin, n_kin)), np.zeros((n_rot, n_rot)), np.zeros(n_kin)
+    SV, SW, RtR = np.zeros((n_kin, 3)), np.zeros((n_rot, 3)), np.zeros((3, 3))
+    Rr = np.zeros((n_smr, 3))                   # sum R^T r_k
     r_grid = np.empty((n_pose, n_smr, 3))
     r_c = np.empty((3, n_smr, n_pose))          # the same, component-major
     r_bar, moment = np.empty((3, n_pose)), np.empty((3, n_pose))
@@ -544,6 +551,7 @@ def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
     n_jr, n_jt = rot_m.size, tra_m.size
     block = min(BLOCK, max(n_pose, 1))
     D_buf, work_buf = np.empty((n_rot, 3, block)), np.empty((n_rot, block))     # c - o; scratch
+    V_buf, W_buf, EW_buf = np.empty((n_kin, 3, block)), np.empty((n_rot, 3, block)), np.empty((n_rot, 3, block))
     trig = _readings_trig(q)
     for b0 in range(0, n_pose, block):
         b = slice(b0, min(b0 + block, n_pose))
@@ -551,7 +559,9 @@ def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
         f = _frames(model, q[b], None, True, False, by_component=True, trig=(trig[0][:, b], trig[1][:, b]),
                     stored=stored)
         R, t = f.flange_R, f.flange_t.T                              # (B, 3, 3), (3, B)
-        Rt[:, b] = R.transpose(1, 0, 2)
+        Rm = np.ascontiguousarray(R.transpose(1, 0, 2)).reshape(-1, 3)   # (3 B, 3)
+        if Rt is not None:
+            Rt[:, b] = Rm.reshape(3, size, 3)
         # R s_k, R s, R L for every pose as one BLAS product over the stacked rotation rows
         M = np.ascontiguousarray((R.reshape(-1, 3) @ flange_terms).reshape(size, 3, n_smr + 4).transpose(1, 2, 0))  # [x, j, n]
         pc = M[:, :n_smr] + t[:, None, :]                           # (3, K, B)
@@ -568,7 +578,11 @@ def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
         np.add.reduce(pc, axis=1, out=moment[:, b])
         axes = f.motion_axes.reshape(-1, 3, size)
         origins = f.motion_origins.reshape(-1, 3, size)
-        Wb, Vb, D, work = W[:, :, b], V[:, :, b], D_buf[..., :size], work_buf[:, :size]
+        if size == block:
+            Vb, Wb, EWb, D, work = V_buf, W_buf, EW_buf, D_buf, work_buf
+        else:                                   # the last block: contiguous buffers of its size
+            Vb, Wb, EWb = np.empty((n_kin, 3, size)), np.empty((n_rot, 3, size)), np.empty((n_rot, 3, size))
+            D, work = D_buf[..., :size], work_buf[:, :size]
         for j, m in enumerate(rot_m):                               # column by column: no gather's copy
             Wb[j] = axes[m]
             np.subtract(centre, origins[m], out=D[j])
@@ -582,35 +596,40 @@ def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
             Vb[n_rot + j] = axes[m]
         Vb[n_rot + n_jt:] = base_R.T[tra_base][:, :, None]
         for i in range(3):                                           # (R L)_i . w
-            ew = EW[:, i, b]
+            ew = EWb[:, i]
             np.multiply(Wb[:, 0], E[0, i], out=ew)
             np.multiply(Wb[:, 1], E[1, i], out=work)
             ew += work
             np.multiply(Wb[:, 2], E[2, i], out=work)
             ew += work
+        Vm, Wm, EWm = Vb.reshape(n_kin, -1), Wb.reshape(n_rot, -1), EWb.reshape(n_rot, -1)
+        A += Vm @ Vm.T
+        A_ew += EWm @ EWm.T
+        g += Vm @ r_bar[:, b].reshape(-1)
+        g[:n_rot] += Wm @ moment[:, b].reshape(-1)
+        if smr_cols:
+            RtR += Rm.T @ Rm                                          # sum R^T R
+            SV += Vm @ Rm                                             # (n_kin, 3): sum R^T v
+            SW += Wm @ Rm                                             # (n_rot, 3): sum R^T w
+            for k in range(n_smr):
+                Rr[k] += Rm.T @ r_c[:, k, b].reshape(-1)
+        if V is not None and W is not None:
+            V[:, :, b], W[:, :, b] = Vb, Wb
         del f, axes, origins
     JtJ, Jtr = np.zeros((n_out, n_out)), np.zeros(n_out)
-    Vm, Wm, EWm = V.reshape(n_kin, -1), W.reshape(n_rot, -1), EW.reshape(n_rot, -1)
-    A = n_smr * (Vm @ Vm.T)
-    A[:n_rot, :n_rot] += EWm @ EWm.T
+    A *= n_smr
+    A[:n_rot, :n_rot] += A_ew
     JtJ[np.ix_(kin, kin)] = A
-    g = Vm @ r_bar.reshape(-1)
-    g[:n_rot] += Wm @ moment.reshape(-1)
     Jtr[kin] = g
     if smr_cols:
-        Rm = Rt.reshape(-1, 3)
-        RtR = Rm.T @ Rm                                               # sum R^T R
-        SV = Vm @ Rm                                                  # (n_kin, 3): sum R^T v
-        SW = Wm @ Rm                                                  # (n_rot, 3): sum R^T w
         for k in {k for k, _, _ in smr_cols}:
             block = SV.copy()
             for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):   # + (sum R^T w) x d_k
                 block[:n_rot, x] += SW[:, y] * dev[k, z] - SW[:, z] * dev[k, y]
-            Rr = Rm.T @ r_c[:, k].reshape(-1)                         # sum R^T r_k
             for k2, a, out in smr_cols:
                 if k2 == k:
                     JtJ[kin, out] = JtJ[out, kin] = block[:, a]
-                    Jtr[out] = Rr[a]
+                    Jtr[out] = Rr[k, a]
                     for k3, a3, out3 in smr_cols:
                         if k3 == k:
                             JtJ[out, out3] = RtR[a, a3]
@@ -630,9 +649,9 @@ class GridJacobian:
     shape: tuple[int, int]
     kin: list[int]
     n_rot: int
-    V: np.ndarray = field(repr=False)
-    W: np.ndarray = field(repr=False)
-    Rt: np.ndarray = field(repr=False)
+    V: np.ndarray | None = field(repr=False)       # None: made without products
+    W: np.ndarray | None = field(repr=False)
+    Rt: np.ndarray | None = field(repr=False)
     dev: np.ndarray = field(repr=False)
     smr_cols: list[tuple[int, int, int]] = field(repr=False)
 
@@ -640,6 +659,8 @@ class GridJacobian:
         """The column norms (h,) of J E for E (P, h): each reading's v_E + w_E x d_k + R sigma_k,
         the columns' combination formed per pose before any square (so an exact dependence comes
         out at rounding, ~1e-16, as from J itself)."""
+        if self.V is None or self.W is None or self.Rt is None:
+            raise ValueError("grid_jacobian(products=False) keeps no products")
         h, n_pose = E.shape[1], self.V.shape[2]
         n_smr = self.dev.shape[0]
         Rm = self.Rt.reshape(-1, 3)
@@ -669,5 +690,5 @@ class GridJacobian:
 def grid_normal_equations(model: RobotModel, q: np.ndarray, target: np.ndarray,
                           columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``grid_jacobian``'s residuals, J^T J and J^T r."""
-    g = grid_jacobian(model, q, target, columns)
+    g = grid_jacobian(model, q, target, columns, products=False)
     return g.residuals, g.gram, g.gradient

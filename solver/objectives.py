@@ -29,7 +29,8 @@ class _PointResiduals:
         p, J = identification_jacobian(model, self.q_pose, self.data.smr, self.pose_of_row, self.approach, columns)
         return (p - self.data.xyz).ravel(), J.reshape(-1, J.shape[2])
 
-    def grid(self, model: RobotModel, columns: np.ndarray | None = None) -> GridJacobian | None:
+    def grid(self, model: RobotModel, columns: np.ndarray | None = None,
+             products: bool = True) -> GridJacobian | None:
         """The residuals (as ``self(model, columns)``'s) with J^T J, J^T r and the products of
         the ``columns``' Jacobian, J never formed (``kinematics.grid_jacobian``), or None where
         that does not cover the case: a model with joint errors, or readings that are not every
@@ -42,12 +43,12 @@ class _PointResiduals:
             on_grid = len(d) == n_pose * k and bool((self.pose_of_row * k + d.smr == np.arange(len(d))).all())
             self._grid[k] = d.xyz.reshape(n_pose, k, 3) if on_grid else None
         target = self._grid[k]
-        return None if target is None else grid_jacobian(model, self.q_pose, target, columns)
+        return None if target is None else grid_jacobian(model, self.q_pose, target, columns, products)
 
     def normal_equations(self, model: RobotModel, columns: np.ndarray | None = None
                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """``grid``'s residuals, J^T J and J^T r (``solver.lm.NormalEquationsFn``), or None."""
-        g = self.grid(model, columns)
+        g = self.grid(model, columns, products=False)
         return None if g is None else (g.residuals, g.gram, g.gradient)
 
 
