@@ -14,7 +14,7 @@ import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 from contextvars import ContextVar
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 
 import numpy as np
@@ -479,3 +479,216 @@ def smr_view_angles(model: RobotModel, q: np.ndarray, normals: np.ndarray) -> np
     n = np.einsum("nij,kj->nki", f.flange_R, normals / np.linalg.norm(normals, axis=1, keepdims=True))
     to_tracker = -p / np.linalg.norm(p, axis=2, keepdims=True)
     return np.arccos(np.clip(np.sum(n * to_tracker, axis=2), -1.0, 1.0))
+
+
+
+def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
+                  columns: np.ndarray | None = None, products: bool = True) -> "GridJacobian":
+    """Residuals r (N K 3,) of every SMR at every pose against ``target`` (N, K, 3), in the
+    (pose, SMR) grid order of ``identification_jacobian``, with the normal equations J^T J and
+    J^T r of that Jacobian's ``columns`` (None: all, in layout order) and products J E
+    (``GridJacobian``; ``products=False``: without them, what LM's trials need), J (N K 3 x P)
+    never formed.
+
+    A pose moves its K points as one rigid body. With c the SMRs' centroid and d_k = p_k - c, a
+    chain column is dp_k = v + w x d_k (a rotation about axis a at o: v = a x (c - o), w = a; a
+    translation: v = a, w = 0), and as sum_k d_k = 0, a pose adds K v v'^T + (L^T R^T w)(L^T R^T w')^T
+    to J^T J: L L^T = sum_k (|s_k - s|^2 I - (s_k - s)(s_k - s)^T) is the SMRs' inertia about their
+    centroid s on the flange, R the flange rotation. So the Gram is two products over 3 rows a
+    pose, each column laid along the poses (every operation contiguous over the poses, where
+    the Jacobian writes its columns three values apart), the second over the rotations only. An
+    SMR offset s_k moves p_k by R s_k: its blocks are sums over the poses (sum R^T v +
+    (sum R^T w) x (s_k - s) against a chain column, sum R^T R against itself), and J^T r comes
+    from each pose's sum_k r_k and sum_k d_k x r_k. Equal to J^T J and J^T r to rounding
+    (tested). Joint-error models (their columns mix the theta columns per pose) are not covered:
+    ValueError."""
+    if model.joint_errors:
+        raise ValueError("grid_jacobian: joint-error models are not covered")
+    q = np.atleast_2d(np.asarray(q, dtype=float))
+    n_pose, n_smr = q.shape[0], model.n_smrs
+    if target.shape != (n_pose, n_smr, 3):
+        raise ValueError(f"target must be ({n_pose}, {n_smr}, 3), got {target.shape}")
+    layout = model.layout
+    slot = _column_slots(layout.size, columns)
+    n_out = int((slot >= 0).sum())
+    smr_cols = [(k, a, int(slot[blk.start + a])) for k, blk in enumerate(layout.smr_blocks)
+                for a in range(3) if slot[blk.start + a] >= 0]
+    chain = CHAINS[model.convention]
+    chain_columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
+                     for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
+    base_R, base_t, base_cols = model.base[:3, :3], model.base[:3, 3], layout.base
+    chain_columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
+    asked = [col for col in chain_columns if slot[col[0]] >= 0]
+    # rotations first (w rows), then translations; the chain's motions before the base's
+    rot = [col for col in asked if col[2] == "R"]
+    tra = [col for col in asked if col[2] == "T"]
+    kin = [int(slot[c]) for c, _, _ in rot + tra]              # their places in the output
+    n_rot, n_kin = len(rot), len(rot) + len(tra)
+    rot_m = np.array([m for _, m, _ in rot if m >= 0], dtype=np.intp)     # chain motions, then base
+    tra_m = np.array([m for _, m, _ in tra if m >= 0], dtype=np.intp)
+    rot_base = [c - base_cols.start - 3 for c, m, _ in rot if m < 0]
+    tra_base = [c - base_cols.start for c, m, _ in tra if m < 0]
+    stored = (frozenset(int(m) for m in np.concatenate([rot_m, tra_m])), frozenset(int(m) for m in rot_m))
+    # the SMRs about their centroid on the flange: inertia Q diag(lam) Q^T, L = Q sqrt(lam)
+    s_bar = model.smrs.mean(axis=0)
+    dev = model.smrs - s_bar
+    lam, Q = np.linalg.eigh((dev * dev).sum() * np.eye(3) - dev.T @ dev)
+    flange_terms = np.hstack([model.smrs.T, s_bar[:, None], Q * np.sqrt(np.maximum(lam, 0.0))])   # (3, K + 4)
+    # v and w per column along the poses, and R's rows by component (Rt[x, n, a] = R_n[x, a]), kept
+    # whole for the products J E only; the normal equations are summed block by block, each
+    # block's v, w and L^T R^T w written into memory that stays in cache (kept whole, at 10^5
+    # poses their fresh pages cost as much as the rest)
+    V = np.empty((n_kin, 3, n_pose)) if products else None
+    W = np.empty((n_rot, 3, n_pose)) if products else None
+    Rt = np.empty((3, n_pose, 3)) if products else None
+    A, A_ew, g = np.zeros((n_kin, n_kin)), np.zeros((n_rot, n_rot)), np.zeros(n_kin)
+    SV, SW, RtR = np.zeros((n_kin, 3)), np.zeros((n_rot, 3)), np.zeros((3, 3))
+    Rr = np.zeros((n_smr, 3))                   # sum R^T r_k
+    r_grid = np.empty((n_pose, n_smr, 3))
+    r_c = np.empty((3, n_smr, n_pose))          # the same, component-major
+    r_bar, moment = np.empty((3, n_pose)), np.empty((3, n_pose))
+    target_c = target.transpose(2, 1, 0)        # (3, K, N)
+    n_jr, n_jt = rot_m.size, tra_m.size
+    block = min(BLOCK, max(n_pose, 1))
+    D_buf, work_buf = np.empty((n_rot, 3, block)), np.empty((n_rot, block))     # c - o; scratch
+    V_buf, W_buf, EW_buf = np.empty((n_kin, 3, block)), np.empty((n_rot, 3, block)), np.empty((n_rot, 3, block))
+    trig = _readings_trig(q)
+    for b0 in range(0, n_pose, block):
+        b = slice(b0, min(b0 + block, n_pose))
+        size = b.stop - b0
+        f = _frames(model, q[b], None, True, False, by_component=True, trig=(trig[0][:, b], trig[1][:, b]),
+                    stored=stored)
+        R, t = f.flange_R, f.flange_t.T                              # (B, 3, 3), (3, B)
+        Rm = np.ascontiguousarray(R.transpose(1, 0, 2)).reshape(-1, 3)   # (3 B, 3)
+        if Rt is not None:
+            Rt[:, b] = Rm.reshape(3, size, 3)
+        # R s_k, R s, R L for every pose as one BLAS product over the stacked rotation rows
+        M = np.ascontiguousarray((R.reshape(-1, 3) @ flange_terms).reshape(size, 3, n_smr + 4).transpose(1, 2, 0))  # [x, j, n]
+        pc = M[:, :n_smr] + t[:, None, :]                           # (3, K, B)
+        centre = M[:, n_smr] + t                                    # (3, B)
+        E = M[:, n_smr + 1:]                                        # E[x, i, n] = (R L)[x, i]
+        rc = r_c[:, :, b]
+        np.subtract(pc, target_c[:, :, b], out=rc)
+        r_grid[b] = rc.transpose(2, 1, 0)
+        r_bar[:, b] = rc.sum(axis=1)
+        dc = pc - centre[:, None, :]
+        for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):       # sum_k d_k x r_k
+            np.multiply(dc[y], rc[z], out=pc[x])
+            pc[x] -= dc[z] * rc[y]
+        np.add.reduce(pc, axis=1, out=moment[:, b])
+        axes = f.motion_axes.reshape(-1, 3, size)
+        origins = f.motion_origins.reshape(-1, 3, size)
+        if size == block:
+            Vb, Wb, EWb, D, work = V_buf, W_buf, EW_buf, D_buf, work_buf
+        else:                                   # the last block: contiguous buffers of its size
+            Vb, Wb, EWb = np.empty((n_kin, 3, size)), np.empty((n_rot, 3, size)), np.empty((n_rot, 3, size))
+            D, work = D_buf[..., :size], work_buf[:, :size]
+        for j, m in enumerate(rot_m):                               # column by column: no gather's copy
+            Wb[j] = axes[m]
+            np.subtract(centre, origins[m], out=D[j])
+        Wb[n_jr:] = base_R.T[rot_base][:, :, None]
+        D[n_jr:] = (centre - base_t[:, None])[None]
+        for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):       # v = a x (c - o)
+            np.multiply(Wb[:, y], D[:, z], out=Vb[:n_rot, x])
+            np.multiply(Wb[:, z], D[:, y], out=work)
+            Vb[:n_rot, x] -= work
+        for j, m in enumerate(tra_m):
+            Vb[n_rot + j] = axes[m]
+        Vb[n_rot + n_jt:] = base_R.T[tra_base][:, :, None]
+        for i in range(3):                                           # (R L)_i . w
+            ew = EWb[:, i]
+            np.multiply(Wb[:, 0], E[0, i], out=ew)
+            np.multiply(Wb[:, 1], E[1, i], out=work)
+            ew += work
+            np.multiply(Wb[:, 2], E[2, i], out=work)
+            ew += work
+        Vm, Wm, EWm = Vb.reshape(n_kin, -1), Wb.reshape(n_rot, -1), EWb.reshape(n_rot, -1)
+        A += Vm @ Vm.T
+        A_ew += EWm @ EWm.T
+        g += Vm @ r_bar[:, b].reshape(-1)
+        g[:n_rot] += Wm @ moment[:, b].reshape(-1)
+        if smr_cols:
+            RtR += Rm.T @ Rm                                          # sum R^T R
+            SV += Vm @ Rm                                             # (n_kin, 3): sum R^T v
+            SW += Wm @ Rm                                             # (n_rot, 3): sum R^T w
+            for k in range(n_smr):
+                Rr[k] += Rm.T @ r_c[:, k, b].reshape(-1)
+        if V is not None and W is not None:
+            V[:, :, b], W[:, :, b] = Vb, Wb
+        del f, axes, origins
+    JtJ, Jtr = np.zeros((n_out, n_out)), np.zeros(n_out)
+    A *= n_smr
+    A[:n_rot, :n_rot] += A_ew
+    JtJ[np.ix_(kin, kin)] = A
+    Jtr[kin] = g
+    if smr_cols:
+        for k in {k for k, _, _ in smr_cols}:
+            block = SV.copy()
+            for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):   # + (sum R^T w) x d_k
+                block[:n_rot, x] += SW[:, y] * dev[k, z] - SW[:, z] * dev[k, y]
+            for k2, a, out in smr_cols:
+                if k2 == k:
+                    JtJ[kin, out] = JtJ[out, kin] = block[:, a]
+                    Jtr[out] = Rr[k, a]
+                    for k3, a3, out3 in smr_cols:
+                        if k3 == k:
+                            JtJ[out, out3] = RtR[a, a3]
+    return GridJacobian(r_grid.reshape(-1), JtJ, Jtr, (r_grid.size, n_out), kin, n_rot, V, W, Rt, dev, smr_cols)
+
+
+@dataclass(frozen=True)
+class GridJacobian:
+    """``grid_jacobian``'s: the residuals, J^T J (``gram``) and J^T r (``gradient``) of the
+    (rows, P) Jacobian ``shape`` never formed, and what its products J E take: each chain
+    column's v and w per pose (``V``, ``W``, rotations first), the flange rotations, the SMRs
+    about their centroid on the flange, and the SMR coordinates' places."""
+
+    residuals: np.ndarray
+    gram: np.ndarray
+    gradient: np.ndarray
+    shape: tuple[int, int]
+    kin: list[int]
+    n_rot: int
+    V: np.ndarray | None = field(repr=False)       # None: made without products
+    W: np.ndarray | None = field(repr=False)
+    Rt: np.ndarray | None = field(repr=False)
+    dev: np.ndarray = field(repr=False)
+    smr_cols: list[tuple[int, int, int]] = field(repr=False)
+
+    def product_norms(self, E: np.ndarray) -> np.ndarray:
+        """The column norms (h,) of J E for E (P, h): each reading's v_E + w_E x d_k + R sigma_k,
+        the columns' combination formed per pose before any square (so an exact dependence comes
+        out at rounding, ~1e-16, as from J itself)."""
+        if self.V is None or self.W is None or self.Rt is None:
+            raise ValueError("grid_jacobian(products=False) keeps no products")
+        h, n_pose = E.shape[1], self.V.shape[2]
+        n_smr = self.dev.shape[0]
+        Rm = self.Rt.reshape(-1, 3)
+        vE = (E[self.kin].T @ self.V.reshape(len(self.kin), -1)).reshape(h, 3, n_pose)
+        wE = (E[self.kin[:self.n_rot]].T @ self.W.reshape(self.n_rot, -1)).reshape(h, 3, n_pose)
+        d_all = (Rm @ self.dev.T).T.reshape(n_smr, 3, n_pose)           # R d_k
+        squares = np.zeros(h)
+        moved, work = np.empty((h, 3, n_pose)), np.empty((h, n_pose))
+        for k in range(n_smr):
+            d = d_all[k]
+            sigma = np.zeros((h, 3))
+            for k2, a, place in self.smr_cols:
+                if k2 == k:
+                    sigma[:, a] = E[place]
+            np.matmul(sigma, Rm.T, out=moved.reshape(h, -1))          # R sigma_k
+            moved += vE
+            for x, (y, z) in enumerate(((1, 2), (2, 0), (0, 1))):
+                np.multiply(wE[:, y], d[z], out=work)
+                moved[:, x] += work
+                np.multiply(wE[:, z], d[y], out=work)
+                moved[:, x] -= work
+            flat = moved.reshape(h, -1)
+            squares += np.einsum("ij,ij->i", flat, flat)
+        return np.sqrt(squares)
+
+
+def grid_normal_equations(model: RobotModel, q: np.ndarray, target: np.ndarray,
+                          columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``grid_jacobian``'s residuals, J^T J and J^T r."""
+    g = grid_jacobian(model, q, target, columns, products=False)
+    return g.residuals, g.gram, g.gradient
