@@ -481,7 +481,6 @@ def smr_view_angles(model: RobotModel, q: np.ndarray, normals: np.ndarray) -> np
     return np.arccos(np.clip(np.sum(n * to_tracker, axis=2), -1.0, 1.0))
 
 
-
 def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
                   columns: np.ndarray | None = None, products: bool = True) -> "GridJacobian":
     """Residuals r (N K 3,) of every SMR at every pose against ``target`` (N, K, 3), in the
@@ -685,10 +684,3 @@ class GridJacobian:
             flat = moved.reshape(h, -1)
             squares += np.einsum("ij,ij->i", flat, flat)
         return np.sqrt(squares)
-
-
-def grid_normal_equations(model: RobotModel, q: np.ndarray, target: np.ndarray,
-                          columns: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``grid_jacobian``'s residuals, J^T J and J^T r."""
-    g = grid_jacobian(model, q, target, columns, products=False)
-    return g.residuals, g.gram, g.gradient

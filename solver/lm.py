@@ -62,7 +62,7 @@ class NormalEquationsFn(Protocol):
     residuals (m,) with J^T J and J^T r of the ``columns`` of its Jacobian, to rounding what
     ``residuals(model, columns)`` gives, without J; or None where it cannot (LM then asks for J).
     LM's trials need only these: at 10^4 poses x 3 SMRs J (90,000 x 33) and its J^T J were 19 ms
-    of a trial (``kinematics.grid_normal_equations``)."""
+    of a trial (``kinematics.grid_jacobian``)."""
 
     def __call__(self, model: RobotModel, columns: np.ndarray, /) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None: ...
 

@@ -15,7 +15,7 @@ from solver.calibrate import calibrate, holdout_poses, with_model
 from solver.compliance import compliance_for
 from solver.identifiability import analyse
 from solver.joint_errors import backlash_for, periodic_for
-from solver.kinematics import grid_jacobian, grid_normal_equations, identification_jacobian, point_positions
+from solver.kinematics import grid_jacobian, identification_jacobian, point_positions
 from solver.lm import levenberg_marquardt
 from solver.measurements import Measurements
 from solver.metrics import evaluate
@@ -317,7 +317,7 @@ def test_lm_on_the_free_columns_is_the_fit_on_whole_jacobians(nominal: RobotMode
 
 @pytest.mark.parametrize("robot", ["irb2600.yaml", "tx2-90.yaml"])
 def test_grid_normal_equations_are_those_of_the_jacobian(robot: str) -> None:
-    """``kinematics.grid_normal_equations`` (J^T J and J^T r from 6 rows a pose, no J) equals the
+    """``kinematics.grid_jacobian`` (J^T J and J^T r from 6 rows a pose, no J) equals the
     identification Jacobian's, to rounding: every column, SMR offsets and base included, and a
     shuffled subset (SMR coordinates and base rotations among them), on the DH and the MDH chain,
     at a model away from nominal (so no length or angle is zero), with the same residuals and
@@ -336,7 +336,8 @@ def test_grid_normal_equations_are_those_of_the_jacobian(robot: str) -> None:
         p, J = identification_jacobian(model, q_pose, data.smr, pose_of_row, None, columns)
         J = J.reshape(-1, J.shape[2])
         r = (p - data.xyz).ravel()
-        r_ne, gram, jtr = grid_normal_equations(model, q_pose, target, columns)
+        trial = grid_jacobian(model, q_pose, target, columns, products=False)     # what LM's trials take
+        r_ne, gram, jtr = trial.residuals, trial.gram, trial.gradient
         assert np.array_equal(r_ne, r)
         reference = J.T @ J
         np.testing.assert_allclose(gram, reference, rtol=0, atol=1e-13 * np.abs(reference).max())
