@@ -40,7 +40,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 
 from solver.frames import ChainFrames
-from solver.model import JointErrorTerm, RobotModel
+from solver.model import RobotModel
 
 if TYPE_CHECKING:
     from typing_extensions import Self      # typing's own from Python 3.11

@@ -43,7 +43,6 @@ data set a residual was trained on saw it.
 """
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass, replace
 from functools import cached_property
 

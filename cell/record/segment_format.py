@@ -8,7 +8,6 @@ are never reused: a ``.damaged`` copy keeps its number taken.
 """
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 from cell.names import segment_family_number, segment_number
