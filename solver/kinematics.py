@@ -340,11 +340,9 @@ def identification_jacobian(model: RobotModel, q: np.ndarray, smr: np.ndarray,
     phi = np.empty((n_pose, model.n_joints, errors.stop - errors.start)) if model.joint_errors else None
     chain = CHAINS[model.convention]
     slot = _column_slots(layout.size, columns)         # layout column -> its place in J, or -1
-    chain_columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
-                     for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
+    chain_columns = _chain_columns(model)
     # base columns (motion -1): B · [Exp(r) | t] moves p by base_R t and (base_R r) x (p - base_t)
     base_R, base_t, base_cols = model.base[:3, :3], model.base[:3, 3], layout.base
-    chain_columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
     # the joint errors' columns are made from the theta columns (below): those are computed even
     # when not asked for, into a buffer of their own
     theta_cols = layout.joint_columns["theta"]
@@ -447,6 +445,18 @@ def _spread(size: int, n_smr: int) -> np.ndarray:
     return index
 
 
+def _chain_columns(model: RobotModel) -> list[tuple[int, int, str]]:
+    """(layout column, motion, kind) of every column a joint's or the base's motion moves the
+    points by: motion joint * steps + step of the convention's chain (-1 for the base), kind
+    "R" (an angle) or "T" (a length). The one map from the layout to the chain's motions, for
+    both Jacobians (``identification_jacobian``, ``grid_jacobian``)."""
+    layout, chain = model.layout, CHAINS[model.convention]
+    columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
+               for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
+    base = layout.base
+    return columns + [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base.start, base.stop)]
+
+
 def _column_slots(size: int, columns: np.ndarray | None) -> np.ndarray:
     """(size,) where each layout column goes in a Jacobian of ``columns`` (None: all, in layout
     order), -1 where it is left out."""
@@ -512,12 +522,8 @@ def grid_jacobian(model: RobotModel, q: np.ndarray, target: np.ndarray,
     n_out = int((slot >= 0).sum())
     smr_cols = [(k, a, int(slot[blk.start + a])) for k, blk in enumerate(layout.smr_blocks)
                 for a in range(3) if slot[blk.start + a] >= 0]
-    chain = CHAINS[model.convention]
-    chain_columns = [(int(c), int(motion), kind) for m, (key, kind, _) in enumerate(chain)
-                     for c, motion in zip(layout.joint_columns[key], layout.joint_rows[key] * len(chain) + m)]
     base_R, base_t, base_cols = model.base[:3, :3], model.base[:3, 3], layout.base
-    chain_columns += [(c, -1, "T" if c < layout.base_rotation.start else "R") for c in range(base_cols.start, base_cols.stop)]
-    asked = [col for col in chain_columns if slot[col[0]] >= 0]
+    asked = [col for col in _chain_columns(model) if slot[col[0]] >= 0]
     # rotations first (w rows), then translations; the chain's motions before the base's
     rot = [col for col in asked if col[2] == "R"]
     tra = [col for col in asked if col[2] == "T"]

@@ -103,6 +103,14 @@ class Measurements:
         first, inverse = pose_groups(self.pose)
         return self.q[first], inverse
 
+    def on_grid(self, n_smrs: int) -> bool:
+        """Every one of ``n_smrs`` SMRs read at every pose, pose by pose and SMR by SMR (a
+        campaign's readings, a simulation's): row i is SMR i % n_smrs at the (i // n_smrs)-th
+        pose, so the readings are a (poses, n_smrs, 3) grid without a gather."""
+        first, pose_of_row = pose_groups(self.pose)
+        n = len(self)
+        return n == first.size * n_smrs and bool((pose_of_row * n_smrs + self.smr == np.arange(n)).all())
+
     def approach_by_pose(self) -> np.ndarray:
         """The approach once per distinct pose (P, n), rows as ``joints_by_pose``'s."""
         return self.approach[pose_groups(self.pose)[0]]

@@ -39,9 +39,8 @@ class _PointResiduals:
             return None
         k = model.n_smrs
         if k not in self._grid:
-            n_pose, d = self.q_pose.shape[0], self.data
-            on_grid = len(d) == n_pose * k and bool((self.pose_of_row * k + d.smr == np.arange(len(d))).all())
-            self._grid[k] = d.xyz.reshape(n_pose, k, 3) if on_grid else None
+            d = self.data
+            self._grid[k] = d.xyz.reshape(self.q_pose.shape[0], k, 3) if d.on_grid(k) else None
         target = self._grid[k]
         return None if target is None else grid_jacobian(model, self.q_pose, target, columns, products)
 

@@ -70,8 +70,7 @@ def register(model: RobotModel, data: Measurements, rounds: int = 8) -> RobotMod
     n_smr = model.n_smrs
     # the usual campaign: every SMR at every pose, pose by pose; SMR k's readings are then every
     # n_smr-th row (a view; a boolean gather of each was 0.2 ms)
-    grid = len(data) == q_pose.shape[0] * n_smr and bool(
-        (pose_of_row * n_smr + data.smr == np.arange(len(data))).all())
+    grid = data.on_grid(n_smr)
     sum_t, t_xc = np.zeros(3), np.zeros((3, 3))
     sums: list[tuple[int, np.ndarray, np.ndarray, np.ndarray] | None] = []   # per SMR: count, sum R,
     # sum R^T t, sum R_ia xc_j (i, a, j); None without readings

@@ -396,8 +396,14 @@ def _linearise(nominal: RobotModel, train: Measurements, test: Measurements, ter
     _, start = identification_jacobian(with_model(geometric.nominal, train, terms), q_pose, train.smr, rows,
                                        train.approach_by_pose())
     r_start = scipy.linalg.qr(start.reshape(-1, start.shape[2]), mode="r", overwrite_a=True, check_finite=False)[0]
-    residual = (point_positions(geometric.model, train.q, train.smr, train.approach) - train.xyz).ravel() * root
-    return _Fold(train, test, geometric, superset, q, r, r_start[:r.shape[0]], root, weights, q.T @ residual)
+    return _Fold(train, test, geometric, superset, q, r, r_start[:r.shape[0]], root, weights,
+                 q.T @ _weighted_residual(geometric.model, train, root))
+
+
+def _weighted_residual(model: RobotModel, train: Measurements, root: np.ndarray) -> np.ndarray:
+    """(3 n_train,) ``model``'s point residuals on the fold's training readings times the square
+    roots of their weights: what the chord steps project on the fold's Q."""
+    return (point_positions(model, train.q, train.smr, train.approach) - train.xyz).ravel() * root
 
 
 @dataclass(frozen=True)
@@ -446,8 +452,7 @@ def _physical_fit(nominal: RobotModel, fold: _Fold, physical: str, fits: dict) -
         if step == 0:
             qtr = fold.start_qtr            # at the start: the fold's (``_Fold.start``)
         else:
-            qtr = fold.q.T @ ((point_positions(model, train.q, train.smr, train.approach) - train.xyz).ravel()
-                              * fold.root)
+            qtr = fold.q.T @ _weighted_residual(model, train, fold.root)
         dx = scipy.linalg.lstsq(block, -qtr, check_finite=False)[0]
         delta = np.zeros(len(names))
         delta[free] = dx * scale[free]

@@ -142,3 +142,18 @@ def test_readings_out_of_pose_order_group_as_in_order(readings: Measurements) ->
     assert np.array_equal(q, q_s) and np.array_equal(q_s[row_s], shuffled.q)
     assert np.array_equal(readings.approach_by_pose(), shuffled.approach_by_pose())
     assert np.array_equal(q[row], readings.q)
+
+
+def test_readings_are_a_grid_only_with_every_smr_at_every_pose_in_order(readings: Measurements) -> None:
+    """``Measurements.on_grid``, what lets registration and the sum fit read SMR k as every K-th
+    row: a simulated campaign is one; shuffled, less one reading, SMRs swapped at a pose or
+    counted with another K it is not."""
+    k = ROBOT.n_smrs
+    assert readings.on_grid(k)
+    assert not readings.on_grid(k - 1) and not readings.on_grid(k + 1)
+    assert not readings.select(np.random.default_rng(5).permutation(len(readings))).on_grid(k)
+    assert not readings.select(np.arange(1, len(readings))).on_grid(k)
+    swapped = np.arange(len(readings))
+    swapped[[0, 1]] = swapped[[1, 0]]
+    assert not readings.select(swapped).on_grid(k)
+    assert readings.of_poses(readings.pose_ids()[2:5]).on_grid(k)
